@@ -1,0 +1,32 @@
+# Quick start:  make demo   (venv + install + detect on the bundled mOSD frames)
+#               make test   (venv + install + pytest)
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+OUT ?= out
+
+.PHONY: demo test install bench clean
+
+$(BIN)/geomdet: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e ".[test,plot]"
+	touch $(BIN)/geomdet
+
+install: $(BIN)/geomdet
+
+demo: install
+	mkdir -p $(OUT)
+	$(BIN)/geomdet detect --color geomdet/data/mosd/learn0-color.png --depth geomdet/data/mosd/learn0-depth.png \
+	    --camera geomdet/data/mosd/camera.json --json $(OUT)/learn0.json --labels $(OUT)/learn0-labels.png \
+	    --overlay $(OUT)/learn0-overlay.png
+	@echo "wrote $(OUT)/learn0.json, $(OUT)/learn0-overlay.png, $(OUT)/learn0-labels.png"
+
+test: install
+	$(BIN)/python -m pytest tests
+
+bench: install
+	$(BIN)/geomdet bench
+
+clean:
+	rm -rf $(VENV) $(OUT) *.egg-info

@@ -1,0 +1,1 @@
+"""Client library for the geomdet service: numpy + zenoh only."""

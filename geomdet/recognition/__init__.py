@@ -1,0 +1,1 @@
+"""Recognition: JAX models, training, ONNX export, onnxruntime inference, dataset acquisition."""

@@ -1,0 +1,1 @@
+"""Warp kernels: one device-agnostic source for cpu and cuda:N."""

@@ -1,0 +1,1 @@
+"""The zenoh perception service (`geomdet serve`)."""
