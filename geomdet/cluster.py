@@ -1,0 +1,65 @@
+"""Stage 6: Euclidean clustering as connected components over the occupied voxels (Warp union-find)."""
+from __future__ import annotations
+
+import itertools
+from functools import lru_cache
+
+import numpy as np
+import warp as wp
+
+from .kernels import components as kc
+from .voxels import VoxelCloud
+
+
+@lru_cache(maxsize=8)
+def half_neighbourhood(reach: int) -> np.ndarray:
+    """Grid offsets within `reach` cells (Chebyshev), one of each +/- pair, origin excluded: (K, 3) int32."""
+    offs = [o for o in itertools.product(range(-reach, reach + 1), repeat=3) if o > (0, 0, 0)]
+    return np.asarray(offs, dtype=np.int32)
+
+
+def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = 0.02, device: str = "cpu",
+                   max_dense_cells: int = 1 << 23) -> np.ndarray:
+    """Component label per voxel (-1 for voxels not kept): kept voxels whose centroids lie within `tolerance`
+    metres (and whose cells are within ceil(tolerance / leaf) cells) are connected. Labels are the smallest
+    voxel index of each component, so they do not depend on thread order.
+
+    Neighbours are looked up in a dense grid over the kept voxels' bounding box when it has at most
+    max_dense_cells cells, else in the voxel hash table."""
+    n = len(voxels)
+    if n == 0:
+        return np.zeros(0, dtype=np.int32)
+    reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
+    offsets = wp.array(half_neighbourhood(reach), dtype=wp.vec3i, device=device)
+    wp_keep = wp.array(np.ascontiguousarray(keep, dtype=np.int32), dtype=wp.int32, device=device)
+    parent = wp.empty(n, dtype=wp.int32, device=device)
+    root = wp.empty(n, dtype=wp.int32, device=device)
+    wp.launch(kc.init_parents, dim=n, inputs=[wp_keep], outputs=[parent], device=device)
+    kept = voxels.grid[keep.astype(bool)]
+    lo = kept.min(axis=0) if len(kept) else np.zeros(3, np.int32)
+    shape = (kept.max(axis=0) - lo + 1) if len(kept) else np.ones(3, np.int32)
+    if int(np.prod(shape.astype(np.int64))) <= max_dense_cells:
+        origin = wp.vec3i(*lo.tolist())
+        dense = wp.full(tuple(int(x) for x in shape), -1, dtype=wp.int32, device=device)
+        wp.launch(kc.scatter_dense, dim=n, inputs=[voxels.wp_grid, wp_keep, origin], outputs=[dense], device=device)
+        wp.launch(kc.link_neighbours_dense, dim=n,
+                  inputs=[voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, offsets, float(tolerance)],
+                  outputs=[parent], device=device)
+    else:
+        wp.launch(kc.link_neighbours, dim=n,
+                  inputs=[voxels.wp_grid, voxels.wp_centroids, wp_keep, voxels.wp_keys, voxels.wp_slot_voxel,
+                          offsets, float(tolerance)], outputs=[parent], device=device)
+    wp.launch(kc.flatten_roots, dim=n, inputs=[parent, wp_keep], outputs=[root], device=device)
+    return root.numpy()
+
+
+def components_to_clusters(root: np.ndarray, min_voxels: int = 50, max_voxels: int | None = None) -> list[np.ndarray]:
+    """Voxel index arrays of the components with min_voxels <= size <= max_voxels, largest first."""
+    kept = np.flatnonzero(root >= 0)
+    if len(kept) == 0:
+        return []
+    labels, inverse, counts = np.unique(root[kept], return_inverse=True, return_counts=True)
+    order = np.argsort(inverse, kind="stable")
+    groups = np.split(kept[order], np.cumsum(counts)[:-1])
+    ok = [g for g, c in zip(groups, counts) if c >= min_voxels and (max_voxels is None or c <= max_voxels)]
+    return sorted(ok, key=lambda g: (-len(g), int(g[0])))

@@ -1,0 +1,117 @@
+"""Stage 7: per-object measurements: centroid, 3D box, table-frame extent, image box (paper eq. 1), crop box."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .camera import CameraModel
+from .kernels import objects as ko
+from .plane import PlaneFit, plane_basis
+from .voxels import VoxelCloud
+
+
+@dataclass
+class ObjectPixels:
+    """Raw-pixel statistics of K objects: label image (H, W) uint16 (0 = none, k = object k-1), pixel counts,
+    centroids and 3D boxes (metres, depth frame), and colour-image boxes [u_min, v_min, u_max, v_max] of the
+    projected points (pixel coordinates, NaN if no point projects in front of the colour camera)."""
+
+    labels: np.ndarray
+    counts: np.ndarray
+    centroids: np.ndarray
+    box_min: np.ndarray
+    box_max: np.ndarray
+    image_extent: np.ndarray
+
+
+def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, clusters: list[np.ndarray],
+                  device: str = "cpu") -> ObjectPixels:
+    """Gather every valid pixel of each cluster's voxels and measure the objects from those raw points."""
+    k = len(clusters)
+    voxel_object = np.full(len(voxels), -1, dtype=np.int32)
+    for i, c in enumerate(clusters):
+        voxel_object[c] = i
+    h, w = depth.shape
+    d = wp.array(np.ascontiguousarray(depth, dtype=np.float32), dtype=float, device=device,
+                 copy=wp.get_device(device).is_cuda)
+    kk = max(k, 1)
+    u0, u1, v0, v1 = _pixel_region(voxels, np.concatenate(clusters) if k else np.zeros(0, int), camera, w, h)
+    labels = wp.zeros((h, w), dtype=wp.int32, device=device)
+    counts = wp.zeros(kk, dtype=wp.int32, device=device)
+    sums = wp.zeros((kk, 3), dtype=wp.int64, device=device)
+    bmin = wp.full(kk, wp.vec3(np.inf, np.inf, np.inf), dtype=wp.vec3, device=device)
+    bmax = wp.full(kk, wp.vec3(-np.inf, -np.inf, -np.inf), dtype=wp.vec3, device=device)
+    box2d = wp.array(np.tile(np.array([np.inf, np.inf, -np.inf, -np.inf], np.float32), (kk, 1)), dtype=float,
+                     device=device)
+    T = camera.depth_to_color
+    di, ci = camera.depth, camera.color
+    wp.launch(ko.object_pixels, dim=max(v1 - v0, 0),
+              inputs=[d, 1.0 / di.fx, 1.0 / di.fy, di.cx, di.cy, voxels.wp_pixel_slot, voxels.wp_slot_voxel,
+                      wp.array(voxel_object, dtype=wp.int32, device=device),
+                      wp.mat33(T[:3, :3].astype(np.float32)), wp.vec3(*T[:3, 3].astype(np.float32)),
+                      ci.fx, ci.fy, ci.cx, ci.cy, u0, u1, v0],
+              outputs=[labels, counts, sums, bmin, bmax, box2d], device=device)
+    n = counts.numpy()[:k]
+    cen = sums.numpy()[:k] / (np.maximum(n, 1)[:, None] * 1.0e7)
+    ext = box2d.numpy()[:k].astype(np.float64)
+    ext[~np.isfinite(ext)] = np.nan
+    return ObjectPixels(labels=labels.numpy().astype(np.uint16), counts=n, centroids=cen,
+                        box_min=bmin.numpy()[:k].reshape(-1, 3).astype(np.float64),
+                        box_max=bmax.numpy()[:k].reshape(-1, 3).astype(np.float64), image_extent=ext)
+
+
+def _pixel_region(voxels: VoxelCloud, members: np.ndarray, camera: CameraModel, width: int,
+                  height: int) -> tuple[int, int, int, int]:
+    """Depth-image columns [u0, u1) and rows [v0, v1) that hold every pixel of the given voxels: each voxel's
+    centroid projection grown by the projected cell diagonal."""
+    if len(members) == 0:
+        return 0, 0, 0, 0
+    c = voxels.centroids[members].astype(np.float64)
+    z = np.maximum(c[:, 2], 1e-6)
+    di = camera.depth
+    u = di.fx * c[:, 0] / z + di.cx
+    v = di.fy * c[:, 1] / z + di.cy
+    margin = 1.8 * voxels.leaf * max(di.fx, di.fy) / z + 1
+    clamp = lambda x, hi: int(np.clip(x, 0, hi))
+    return (clamp(np.floor((u - margin).min()), width), clamp(np.ceil((u + margin).max()) + 1, width),
+            clamp(np.floor((v - margin).min()), height), clamp(np.ceil((v + margin).max()) + 1, height))
+
+
+def pixel_box(extent: np.ndarray, width: int, height: int) -> list[int]:
+    """Projected extent [u_min, v_min, u_max, v_max] (pixel centres) -> [u0, v0, u1, v1] (u1, v1 exclusive),
+    clamped to the image."""
+    if not np.all(np.isfinite(extent)):
+        return [0, 0, 0, 0]
+    u0, v0 = np.floor(extent[:2] + 0.5).astype(int)
+    u1, v1 = np.floor(extent[2:] + 0.5).astype(int) + 1
+    return [int(np.clip(u0, 0, width)), int(np.clip(v0, 0, height)),
+            int(np.clip(u1, 0, width)), int(np.clip(v1, 0, height))]
+
+
+def grow_box(box: list[int], border: float, width: int, height: int) -> list[int]:
+    """Grow a [u0, v0, u1, v1] pixel box by `border` of its size (half on each side; paper: 40 %) and clamp."""
+    u0, v0, u1, v1 = box
+    du = 0.5 * border * (u1 - u0)
+    dv = 0.5 * border * (v1 - v0)
+    return [int(max(0, np.floor(u0 - du))), int(max(0, np.floor(v0 - dv))),
+            int(min(width, np.ceil(u1 + du))), int(min(height, np.ceil(v1 + dv)))]
+
+
+def table_extent(points: np.ndarray, plane: PlaneFit) -> tuple[np.ndarray, float, float]:
+    """(width, depth, height) in metres of (N, 3) points in the table frame: width >= depth along the principal
+    axes of the points' feet on the plane, height = the highest point above the plane. Also the cluster's
+    thickness (metres, +-2 sigma along its least principal axis) and |cos| of the angle between that axis and
+    the table normal: a thin cluster parallel to the table is a fragment of it, not an object."""
+    p = points.astype(np.float64)
+    h = p @ plane.normal + plane.d
+    q = p - p.mean(axis=0)
+    vals, axes = np.linalg.eigh(q.T @ q / max(len(q), 1))
+    thickness = 4.0 * float(np.sqrt(max(vals[0], 0.0)))
+    alignment = float(abs(axes[:, 0] @ plane.normal))
+    uv = q @ plane_basis(plane.normal).T
+    _, vecs = np.linalg.eigh(uv.T @ uv)
+    uv = uv @ vecs[:, ::-1]
+    span = uv.max(axis=0) - uv.min(axis=0)
+    return np.array([span[0], span[1], max(float(h.max()), 0.0)]), thickness, alignment

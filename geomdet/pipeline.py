@@ -1,0 +1,214 @@
+"""The proposal pipeline (the paper's Algorithm 1) and recognition of its proposals, composed from the stages."""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import warp as wp
+
+from .cluster import cluster_voxels, components_to_clusters
+from .frame import Frame
+from .objects import grow_box, object_pixels, pixel_box, table_extent
+from .plane import choose_support, find_planes
+from .result import DetectedObject, Detection, Plane
+from .voxels import VoxelHasher
+
+
+@dataclass(frozen=True)
+class ProposalConfig:
+    """Parameters of the geometric proposals. Defaults follow the paper and its code (geom_rcnn, PCL-based):
+    1 cm voxel leaf, RANSAC plane at 1-2 cm, Euclidean clusters at 2 cm tolerance with at least 50 points,
+    crops grown by a 40 % border."""
+
+    leaf_size: float = 0.01
+    """voxel grid leaf (metres); the paper's code downsamples at 1 cm."""
+    min_depth: float = 0.2
+    """nearest valid depth (metres); closer pixels are treated as invalid."""
+    max_depth: float = 4.0
+    """farthest valid depth (metres)."""
+    pixel_stride: int = 1
+    """use every n-th pixel in u and v (1 = all pixels)."""
+    workspace: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    """optional pass-through box ((x_min, y_min, z_min), (x_max, y_max, z_max)), metres, depth-camera frame."""
+    distance_threshold: float = 0.015
+    """RANSAC inlier distance to the plane (metres)."""
+    num_hypotheses: int = 256
+    """RANSAC plane hypotheses per plane, scored in parallel."""
+    num_scored: int = 512
+    """random voxels each hypothesis is scored on (the winner is then refined on all voxels)."""
+    max_planes: int = 3
+    """planes extracted as supporting-plane candidates (see geomdet.plane)."""
+    min_plane_points: int = 300
+    """voxels a candidate plane must hold."""
+    min_plane_fraction: float = 0.2
+    """a candidate must hold this fraction of the largest candidate's pixels."""
+    min_height: float = 0.005
+    """lowest kept point above the plane (metres); at least distance_threshold in effect."""
+    max_height: float = 0.5
+    """highest kept point above the plane (metres)."""
+    cluster_tolerance: float = 0.02
+    """Euclidean cluster tolerance between voxel centroids (metres)."""
+    min_cluster_size: int = 50
+    """smallest object, in voxels (downsampled points, as in the paper's code)."""
+    max_cluster_size: int = 25000
+    """largest object, in voxels."""
+    min_thickness: float = 0.012
+    """thin clusters (metres, +-2 sigma across their flattest axis) are plane fragments and dropped when they lie
+    parallel to the table (within ~30 degrees) and low (below fragment_height), or reach the top of the height
+    band (a wall cut off by it)."""
+    fragment_height: float = 0.03
+    """a thin cluster parallel to the table and lower than this (metres) is a piece of the table."""
+    min_on_table: float = 0.5
+    """fraction of a cluster's voxels whose foot must lie on the table's footprint."""
+    border: float = 0.4
+    """crop border: the image box grows by this fraction of its size (paper: 40 %)."""
+    seed: int = 0
+    """RANSAC seed; results are deterministic for a seed."""
+
+    def __post_init__(self):
+        positive = ("leaf_size", "max_depth", "distance_threshold", "max_height", "cluster_tolerance")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ProposalConfig.{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("pixel_stride", "num_hypotheses", "num_scored", "max_planes", "min_plane_points",
+                     "min_cluster_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"ProposalConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.min_depth >= self.max_depth:
+            raise ValueError("ProposalConfig.min_depth must be below max_depth")
+        if self.border < 0:
+            raise ValueError(f"ProposalConfig.border must be >= 0, got {self.border}")
+        if self.workspace is not None:
+            lo, hi = np.asarray(self.workspace, dtype=float)
+            if lo.shape != (3,) or not np.all(lo < hi):
+                raise ValueError("ProposalConfig.workspace must be ((x_min, y_min, z_min), (x_max, y_max, z_max)) "
+                                 "with min < max")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ProposalConfig":
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown proposal parameter(s): {', '.join(sorted(unknown))}")
+        d = dict(d)
+        if d.get("workspace") is not None:
+            d["workspace"] = tuple(tuple(float(x) for x in c) for c in d["workspace"])
+        return cls(**d)
+
+
+def preload(device: str = "cpu") -> None:
+    """Compile (or load from Warp's cache) and run every kernel once on a tiny synthetic frame, so that the first
+    real frame is not slow."""
+    from .camera import CameraModel, Intrinsics
+
+    cam = CameraModel(Intrinsics(64, 48, 60.0, 60.0, 31.5, 23.5))
+    v, u = np.mgrid[0:48, 0:64]
+    depth = (1.0 + 0.002 * v).astype(np.float32)
+    depth[20:28, 28:36] -= 0.08
+    Pipeline(ProposalConfig(min_plane_points=20, min_cluster_size=2), device=device).detect(
+        Frame.from_arrays(depth, None, cam))
+
+
+class Pipeline:
+    """Geometric proposals (and, with a classifier, recognition) for RGB-D frames.
+
+    classifier: an object with ``classify(color, crops) -> [(label, score, known)]`` and an optional ``border``
+    attribute (e.g. geomdet.recognition.Classifier); without one every object is labelled ``object``.
+    """
+
+    def __init__(self, config: ProposalConfig | None = None, device: str = "cpu", classifier=None):
+        wp.config.quiet = True
+        wp.init()
+        self.config = config or ProposalConfig()
+        self.device = str(wp.get_device(device))
+        self.classifier = classifier
+        self._hasher = VoxelHasher(self.device)
+
+    def warmup(self) -> None:
+        """Preload the kernels for this pipeline's device."""
+        preload(self.device)
+
+    def detect(self, frame: Frame) -> Detection:
+        """Find the objects standing on the supporting plane of one frame."""
+        cfg = self.config
+        t_start = time.perf_counter()
+        timing = {}
+        warnings: list[str] = []
+
+        def lap(name, t):
+            now = time.perf_counter()
+            timing[name] = (now - t) * 1e3
+            return now
+
+        def empty(plane=None):
+            timing["total"] = (time.perf_counter() - t_start) * 1e3
+            return Detection([], plane, timing, np.zeros(frame.depth.shape, np.uint16), warnings)
+
+        t = time.perf_counter()
+        voxels = self._hasher(frame.depth, frame.camera.depth, cfg.leaf_size, cfg.min_depth, cfg.max_depth,
+                              cfg.pixel_stride)
+        t = lap("voxels", t)
+        if len(voxels) < 3:
+            warnings.append("no valid depth in range")
+            return empty()
+        pts = voxels.centroids
+        in_ws = np.ones(len(pts), dtype=bool)
+        if cfg.workspace is not None:
+            lo, hi = np.asarray(cfg.workspace, dtype=np.float32)
+            in_ws = np.all((pts >= lo) & (pts <= hi), axis=1)
+        ws_idx = np.flatnonzero(in_ws)
+        fits = find_planes(pts[ws_idx], max_planes=cfg.max_planes, min_plane_points=cfg.min_plane_points,
+                           seed=cfg.seed, distance_threshold=cfg.distance_threshold,
+                           num_hypotheses=cfg.num_hypotheses, num_scored=cfg.num_scored, device=self.device)
+        low = max(cfg.min_height, cfg.distance_threshold)
+        support = choose_support(pts[ws_idx], voxels.counts[ws_idx], fits, low, cfg.max_height,
+                                 cfg.min_plane_fraction, cfg.min_cluster_size)
+        t = lap("plane", t)
+        if support is None:
+            warnings.append("no supporting plane found")
+            return empty()
+        fit = support.fit
+        plane = Plane(tuple(float(x) for x in fit.normal), float(fit.d), int(fit.inliers.sum()))
+        inliers = np.zeros(len(pts), dtype=bool)
+        inliers[ws_idx[fit.inliers]] = True
+        h = fit.height(pts)
+        keep = in_ws & ~inliers & (h > low) & (h <= cfg.max_height)
+        root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device)
+        clusters = components_to_clusters(root, cfg.min_cluster_size, cfg.max_cluster_size)
+        t = lap("cluster", t)
+        objects_pts, extents = [], []
+        for c in clusters:
+            cp = pts[c]
+            extent, thickness, alignment = table_extent(cp, fit)
+            flat_on_table = alignment > 0.85 and extent[2] < cfg.fragment_height
+            if thickness < cfg.min_thickness and (flat_on_table or extent[2] > cfg.max_height - cfg.leaf_size):
+                continue
+            if support.footprint.contains(cp).mean() < cfg.min_on_table:
+                continue
+            objects_pts.append(c)
+            extents.append(extent)
+        if not objects_pts:
+            t = lap("objects", t)
+            return empty(plane)
+        stats = object_pixels(frame.depth, frame.camera, voxels, objects_pts, self.device)
+        cw, ch = frame.camera.color.width, frame.camera.color.height
+        border = getattr(self.classifier, "border", cfg.border) if self.classifier is not None else cfg.border
+        objects = []
+        for k, c in enumerate(objects_pts):
+            box = pixel_box(stats.image_extent[k], cw, ch)
+            objects.append(DetectedObject(box=box, crop=grow_box(box, border, cw, ch),
+                                          position=stats.centroids[k].tolist(), box_min=stats.box_min[k].tolist(),
+                                          box_max=stats.box_max[k].tolist(), extent=extents[k].tolist(),
+                                          n_points=int(stats.counts[k]), n_voxels=len(c)))
+        t = lap("objects", t)
+        if self.classifier is not None and frame.color is not None:
+            for obj, (label, score, known) in zip(objects, self.classifier.classify(frame.color,
+                                                                                     [o.crop for o in objects])):
+                obj.label, obj.score, obj.known = label, float(score), bool(known)
+            t = lap("classify", t)
+        timing["total"] = (time.perf_counter() - t_start) * 1e3
+        return Detection(objects, plane, timing, stats.labels, warnings)

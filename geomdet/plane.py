@@ -1,0 +1,185 @@
+"""Stage 4: the supporting plane, by RANSAC (hypotheses scored in parallel by Warp) and least-squares refinement.
+
+The table is not always the largest plane: seen from afar, the floor or a wall can hold more points. So
+several planes are extracted in turn and the support is chosen by this rule (see `choose_support`):
+
+1. candidates are planes holding at least ``min_fraction`` of the largest candidate's pixels (this rejects
+   the faces of boxes on the table);
+2. of those, keep the ones with objects standing on them: at least ``min_support`` voxels in the height band
+   above the plane whose foot lies on the plane's footprint (the convex hull of its inliers);
+3. take the nearest to the camera (smallest distance |d|): the table lies between the camera and the floor,
+   and in front of the wall. If no candidate has objects on it, the largest plane is reported and nothing is
+   detected.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .kernels import ransac as kr
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """A plane n.p + d = 0 (unit normal toward the camera, metres) and its inlier mask over the input points."""
+
+    normal: np.ndarray
+    d: float
+    inliers: np.ndarray
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        """Signed height (metres) of (N, 3) points above the plane."""
+        return points @ self.normal.astype(points.dtype) + np.asarray(self.d, dtype=points.dtype)
+
+
+def fit_plane_lstsq(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane through (N, 3) points: unit normal and offset (metres)."""
+    p = np.asarray(points, dtype=np.float64)
+    c = p.mean(axis=0)
+    q = p - c
+    _, vecs = np.linalg.eigh(q.T @ q)
+    n = vecs[:, 0]
+    return n, float(-n @ c)
+
+
+def toward_camera(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
+    """Flip the plane so that the camera (the origin) lies on its positive side."""
+    return (normal, d) if d >= 0 else (-normal, -d)
+
+
+def segment_plane(points: np.ndarray, distance_threshold: float = 0.015, num_hypotheses: int = 256,
+                  num_scored: int = 512, refine_iterations: int = 1, seed: int = 0,
+                  device: str = "cpu") -> PlaneFit | None:
+    """Dominant plane of (N, 3) points (metres) by RANSAC.
+
+    num_hypotheses planes through random triplets are scored in parallel against num_scored random points;
+    the best is refined by least squares on all its inliers (points within distance_threshold metres).
+    Deterministic for a given seed. Returns None when no plane can be formed (too few or degenerate points).
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    if len(pts) < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    sample = pts[rng.integers(0, len(pts), size=min(len(pts), num_scored))] if len(pts) > num_scored else pts
+    wp_sample = wp.array(sample, dtype=wp.vec3, device=device)
+    planes = wp.empty(num_hypotheses, dtype=wp.vec4, device=device)
+    scores = wp.empty(num_hypotheses, dtype=wp.int32, device=device)
+    wp.launch(kr.plane_hypotheses, dim=num_hypotheses, inputs=[wp_sample, int(seed), float(distance_threshold)],
+              outputs=[planes], device=device)
+    wp.launch(kr.score_planes, dim=num_hypotheses, inputs=[planes, wp_sample, float(distance_threshold)],
+              outputs=[scores], device=device)
+    s = scores.numpy()
+    best = int(np.argmax(s))
+    if s[best] < 3:
+        return None
+    q = planes.numpy()[best].astype(np.float64)
+    normal, d = q[:3], float(q[3])
+    inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+    for _ in range(refine_iterations):
+        if inliers.sum() < 3:
+            break
+        normal, d = fit_plane_lstsq(pts[inliers])
+        inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+    normal, d = toward_camera(normal, d)
+    return PlaneFit(normal=normal, d=d, inliers=inliers)
+
+
+def plane_basis(normal: np.ndarray) -> np.ndarray:
+    """(2, 3) orthonormal in-plane axes for a unit normal."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(normal, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(normal, e1)])
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Where a plane's surface lies, as the convex hull of its inliers' feet rasterised on a 2-D grid in the
+    plane (cell in metres). The hull also covers the table seen behind objects, which the objects occlude."""
+
+    basis: np.ndarray
+    origin: np.ndarray
+    cell: float
+    grid: np.ndarray
+
+    @classmethod
+    def of(cls, inlier_points: np.ndarray, normal: np.ndarray, cell: float = 0.02) -> "Footprint":
+        import cv2
+
+        basis = plane_basis(normal)
+        uv = inlier_points @ basis.T
+        origin = uv.min(axis=0) - 2 * cell
+        ij = ((uv - origin) / cell).astype(np.int32)
+        grid = np.zeros(ij.max(axis=0) + 3, dtype=np.uint8)
+        grid[ij[:, 0], ij[:, 1]] = 1
+        cells = cv2.findNonZero(grid)
+        cv2.fillConvexPoly(grid, cv2.convexHull(cells), 1)
+        return cls(basis, origin, cell, grid.astype(bool))
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Whether each point's foot (its projection onto the plane) falls on the footprint."""
+        ij = np.floor((points @ self.basis.T - self.origin) / self.cell).astype(np.int64)
+        ok = (ij >= 0).all(axis=1) & (ij[:, 0] < self.grid.shape[0]) & (ij[:, 1] < self.grid.shape[1])
+        out = np.zeros(len(points), dtype=bool)
+        out[ok] = self.grid[ij[ok, 0], ij[ok, 1]]
+        return out
+
+
+@dataclass(frozen=True)
+class SupportCandidate:
+    """A candidate supporting plane with its pixel weight, support (voxels standing on it) and footprint."""
+
+    fit: PlaneFit
+    pixels: int
+    support: int
+    footprint: Footprint
+
+
+def find_planes(points: np.ndarray, max_planes: int = 3, min_plane_points: int = 300, seed: int = 0,
+                **ransac) -> list[PlaneFit]:
+    """Up to max_planes planes of (N, 3) points (metres), each found by `segment_plane` among the points above
+    all previous planes (a plane below an earlier one is farther from the camera and could never be chosen
+    as the support). Inlier masks refer to the full point array."""
+    remaining = np.ones(len(points), dtype=bool)
+    threshold = ransac.get("distance_threshold", 0.015)
+    fits = []
+    for k in range(max_planes):
+        idx = np.flatnonzero(remaining)
+        if len(idx) < min_plane_points:
+            break
+        fit = segment_plane(points[idx], seed=seed + k, **ransac)
+        if fit is None or fit.inliers.sum() < min_plane_points:
+            break
+        full = np.zeros(len(points), dtype=bool)
+        full[idx[fit.inliers]] = True
+        fits.append(PlaneFit(fit.normal, fit.d, full))
+        remaining &= ~full & (fits[-1].height(points) > threshold)
+    return fits
+
+
+def choose_support(points: np.ndarray, pixels: np.ndarray, fits: list[PlaneFit], min_height: float,
+                   max_height: float, min_fraction: float = 0.2, min_support: int = 50,
+                   footprint_cell: float = 0.02) -> SupportCandidate | None:
+    """Pick the supporting plane among `fits` by the rule in this module's docstring.
+
+    points: (N, 3) voxel centroids (metres); pixels: (N,) pixels per voxel; heights in metres.
+    """
+    if not fits:
+        return None
+    weight = [int(pixels[f.inliers].sum()) for f in fits]
+    largest = max(weight)
+    candidates = []
+    for fit, w in zip(fits, weight):
+        if w < min_fraction * largest:
+            continue
+        footprint = Footprint.of(points[fit.inliers], fit.normal, footprint_cell)
+        h = fit.height(points)
+        band = (h > min_height) & (h <= max_height) & ~fit.inliers
+        support = int(footprint.contains(points[band]).sum()) if band.any() else 0
+        candidates.append(SupportCandidate(fit, w, support, footprint))
+    supported = [c for c in candidates if c.support >= min_support]
+    if supported:
+        return min(supported, key=lambda c: c.fit.d)
+    return max(candidates, key=lambda c: c.pixels)

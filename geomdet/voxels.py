@@ -1,0 +1,122 @@
+"""Stage 1-2: deproject the depth image and voxel-hash downsample it (Warp kernels in geomdet.kernels.voxel)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .camera import Intrinsics
+from .kernels import voxel as kv
+
+
+@dataclass
+class VoxelCloud:
+    """The downsampled cloud: one entry per occupied voxel, in a reproducible order (by key on CUDA).
+
+    centroids: (N, 3) float32 metres, depth-camera frame; counts: (N,) pixels per voxel; grid: (N, 3) int32 cell
+    coordinates (floor(p * (1 / leaf))); pixel_slot: (H, W) hash slot of each pixel (-1 if invalid) and slot_voxel
+    the voxel of each slot. The ``wp_*`` fields are the same data on the Warp device for later kernels.
+    """
+
+    centroids: np.ndarray
+    counts: np.ndarray
+    grid: np.ndarray
+    leaf: float
+    slot_voxel: np.ndarray
+    pixel_slot: np.ndarray
+    wp_centroids: wp.array
+    wp_grid: wp.array
+    wp_keys: wp.array
+    wp_slot_voxel: wp.array
+    wp_pixel_slot: wp.array
+
+    def __len__(self) -> int:
+        return len(self.centroids)
+
+    @property
+    def pixel_voxel(self) -> np.ndarray:
+        """(H, W) int32 voxel index of each pixel, -1 where the pixel is invalid or out of range."""
+        return np.where(self.pixel_slot >= 0, self.slot_voxel[self.pixel_slot], -1).astype(np.int32)
+
+
+def deproject(depth: np.ndarray, intrinsics: Intrinsics, device: str = "cpu") -> np.ndarray:
+    """(H, W) depth in metres -> (H, W, 3) points in the depth-camera frame; invalid pixels give (0, 0, 0)."""
+    d = wp.array(np.ascontiguousarray(depth, dtype=np.float32), dtype=float, device=device)
+    points = wp.empty(d.shape, dtype=wp.vec3, device=device)
+    i = intrinsics
+    wp.launch(kv.deproject, dim=d.shape, inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy], outputs=[points], device=device)
+    return points.numpy()
+
+
+class VoxelHasher:
+    """Voxel-hash downsampling with buffers reused across frames; the table grows when a frame overflows it."""
+
+    def __init__(self, device: str = "cpu", capacity: int = 1 << 15):
+        self.device = device
+        cuda = wp.get_device(device).is_cuda
+        self._run = 16 if cuda else 1 << 30  # pixels per thread along a row
+        # CUDA threads race for hash slots, so voxels are sorted by key to make their order reproducible;
+        # the CPU runs threads in order and needs no sort.
+        self._sort = cuda
+        self._capacity = 0
+        self._shape = None
+        self._reserve(capacity)
+
+    def _reserve(self, capacity: int):
+        capacity = 1 << max(10, int(np.ceil(np.log2(capacity))))
+        if capacity == self._capacity:
+            return
+        dev = self.device
+        self._capacity = capacity
+        self._keys = wp.empty(capacity, dtype=wp.int64, device=dev)
+        self._sums = wp.empty((capacity, 3), dtype=wp.int64, device=dev)
+        self._counts = wp.empty(capacity, dtype=wp.int32, device=dev)
+        self._occupied = wp.empty(capacity, dtype=wp.int32, device=dev)
+        self._offsets = wp.empty(capacity, dtype=wp.int32, device=dev)
+        self._slot_voxel = wp.empty(capacity, dtype=wp.int32, device=dev)
+        self._n_keys = wp.empty(1, dtype=wp.int32, device=dev)
+
+    def __call__(self, depth: np.ndarray, intrinsics: Intrinsics, leaf: float, min_depth: float = 0.1,
+                 max_depth: float = 4.0, stride: int = 1) -> VoxelCloud:
+        """Downsample a (H, W) metres depth image to one centroid per occupied leaf-sized voxel (metres)."""
+        dev = self.device
+        d = wp.array(np.ascontiguousarray(depth, dtype=np.float32), dtype=float, device=dev,
+                     copy=wp.get_device(dev).is_cuda)
+        pixel_slot = wp.empty(d.shape, dtype=wp.int32, device=dev)
+        if stride > 1:
+            pixel_slot.fill_(-1)
+        i = intrinsics
+        while True:
+            self._keys.fill_(-1)
+            self._sums.zero_()
+            self._counts.zero_()
+            self._n_keys.zero_()
+            run = min(self._run, d.shape[1])
+            wp.launch(kv.hash_pixels, dim=d.shape[0] * -(-d.shape[1] // run),
+                      inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / float(leaf), float(min_depth), float(max_depth), int(stride), run,
+                              self._keys, self._sums, self._counts, self._n_keys, pixel_slot], device=dev)
+            n = int(self._n_keys.numpy()[0])
+            if 2 * n <= self._capacity:
+                break
+            self._reserve(4 * n)
+        wp.launch(kv.mark_occupied, dim=self._capacity, inputs=[self._keys], outputs=[self._occupied], device=dev)
+        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
+        keys = wp.empty(max(2 * n, 2), dtype=wp.int64, device=dev)
+        slots = wp.empty(max(2 * n, 2), dtype=wp.int32, device=dev)
+        wp.launch(kv.gather_voxels, dim=self._capacity, inputs=[self._keys, self._offsets], outputs=[keys, slots],
+                  device=dev)
+        order = wp.array(np.arange(max(2 * n, 2), dtype=np.int32), device=dev)
+        if n > 1 and self._sort:
+            wp.utils.radix_sort_pairs(keys, order, n)
+        centroids = wp.empty(n, dtype=wp.vec3, device=dev)
+        counts = wp.empty(n, dtype=wp.int32, device=dev)
+        grid = wp.empty(n, dtype=wp.vec3i, device=dev)
+        self._slot_voxel.fill_(-1)
+        if n:
+            wp.launch(kv.finish_voxels, dim=n, inputs=[order, slots, self._keys, self._sums, self._counts],
+                      outputs=[self._slot_voxel, centroids, counts, grid], device=dev)
+        return VoxelCloud(centroids=centroids.numpy().reshape(-1, 3), counts=counts.numpy(),
+                          grid=grid.numpy().reshape(-1, 3), leaf=float(leaf), slot_voxel=self._slot_voxel.numpy(),
+                          pixel_slot=pixel_slot.numpy(), wp_centroids=centroids, wp_grid=grid, wp_keys=self._keys,
+                          wp_slot_voxel=self._slot_voxel, wp_pixel_slot=pixel_slot)

@@ -1,0 +1,97 @@
+"""Connected components over occupied voxels: lock-free union-find on the voxel hash.
+
+Two kept voxels are connected when their grid cells are within `reach` cells of each other and their
+centroids within the cluster tolerance. Roots always hook onto the smaller index, so every component
+ends labelled by its smallest voxel index, whatever order threads run in.
+"""
+import warp as wp
+
+from .voxel import find_slot, pack_key
+
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
+
+@wp.func
+def find_root(parent: wp.array(dtype=wp.int32), x: int):
+    """Root of x's tree."""
+    r = x
+    while parent[r] != r:
+        r = parent[r]
+    return r
+
+
+@wp.func
+def union(parent: wp.array(dtype=wp.int32), a: int, b: int):
+    """Merge the trees of a and b, hooking the larger root under the smaller."""
+    ra = find_root(parent, a)
+    rb = find_root(parent, b)
+    while ra != rb:
+        hi = wp.max(ra, rb)
+        lo = wp.min(ra, rb)
+        old = wp.atomic_cas(parent, hi, hi, lo)
+        if old == hi:
+            return
+        ra = find_root(parent, old)
+        rb = find_root(parent, lo)
+
+
+@wp.kernel
+def init_parents(keep: wp.array(dtype=wp.int32), parent: wp.array(dtype=wp.int32)):
+    """Every voxel starts as its own component (dropped voxels stay singletons and are ignored)."""
+    i = wp.tid()
+    parent[i] = i
+
+
+@wp.kernel
+def link_neighbours(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
+                    keys: wp.array(dtype=wp.int64), slot_voxel: wp.array(dtype=wp.int32),
+                    offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
+    """Union each kept voxel with its kept neighbours (half neighbourhood: every pair is visited once)."""
+    i = wp.tid()
+    if keep[i] == 0:
+        return
+    g = grid[i]
+    c = centroids[i]
+    for k in range(offsets.shape[0]):
+        o = offsets[k]
+        slot = find_slot(keys, pack_key(g[0] + o[0], g[1] + o[1], g[2] + o[2]))
+        if slot >= 0:
+            j = slot_voxel[slot]
+            if keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
+                union(parent, i, j)
+
+
+@wp.kernel
+def flatten_roots(parent: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32), root: wp.array(dtype=wp.int32)):
+    """root[i] = component label of kept voxel i (its smallest member's index); -1 for dropped voxels."""
+    i = wp.tid()
+    root[i] = wp.where(keep[i] != 0, find_root(parent, i), -1)
+
+
+@wp.kernel
+def scatter_dense(grid: wp.array(dtype=wp.vec3i), keep: wp.array(dtype=wp.int32), origin: wp.vec3i,
+                  dense: wp.array3d(dtype=wp.int32)):
+    """dense[cell - origin] = index of the kept voxel in that cell (dense starts at -1)."""
+    i = wp.tid()
+    if keep[i] != 0:
+        g = grid[i] - origin
+        dense[g[0], g[1], g[2]] = i
+
+
+@wp.kernel
+def link_neighbours_dense(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
+                          keep: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32),
+                          offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
+    """link_neighbours on a dense grid of the kept voxels' bounding box instead of the hash table."""
+    i = wp.tid()
+    if keep[i] == 0:
+        return
+    g = grid[i] - origin
+    c = centroids[i]
+    for k in range(offsets.shape[0]):
+        n = g + offsets[k]
+        if n[0] >= 0 and n[1] >= 0 and n[2] >= 0 and n[0] < dense.shape[0] and n[1] < dense.shape[1] and (
+                n[2] < dense.shape[2]):
+            j = dense[n[0], n[1], n[2]]
+            if j >= 0 and wp.length(centroids[j] - c) <= tolerance:
+                union(parent, i, j)

@@ -1,0 +1,195 @@
+"""Deprojection and voxel-hash downsampling of a depth image.
+
+Voxels live in an open-addressing hash table keyed by their packed grid coordinate; every valid pixel adds
+its point to its voxel with atomics, so one launch builds the whole downsampled cloud. Sums are kept in
+fixed point (0.1 micrometre) so that the result does not depend on the order threads add in.
+"""
+import warp as wp
+
+EMPTY = wp.constant(wp.int64(-1))
+KEY_OFFSET = wp.constant(wp.int64(1 << 20))  # grid coordinates are packed as 21-bit fields, offset to be >= 0
+KEY_MASK = wp.constant(wp.int64((1 << 21) - 1))
+FIXED_POINT = wp.constant(1.0e7)  # fixed-point units per metre for the centroid sums
+
+
+@wp.func
+def deproject_pixel(u: int, v: int, z: float, inv_fx: float, inv_fy: float, cx: float, cy: float):
+    """Pixel (u, v) at depth z (metres) -> point in the depth-camera frame (metres); focal lengths given inverted."""
+    return wp.vec3((float(u) - cx) * z * inv_fx, (float(v) - cy) * z * inv_fy, z)
+
+
+@wp.func
+def pack_key(ix: int, iy: int, iz: int):
+    """Grid coordinate -> 63-bit hash key."""
+    return ((wp.int64(ix) + KEY_OFFSET) << wp.int64(42)) | ((wp.int64(iy) + KEY_OFFSET) << wp.int64(21)) | (
+        wp.int64(iz) + KEY_OFFSET)
+
+
+@wp.func
+def unpack_key(key: wp.int64):
+    """63-bit hash key -> grid coordinate."""
+    return wp.vec3i(int((key >> wp.int64(42)) - KEY_OFFSET), int(((key >> wp.int64(21)) & KEY_MASK) - KEY_OFFSET),
+                    int((key & KEY_MASK) - KEY_OFFSET))
+
+
+@wp.func
+def hash_slot(key: wp.int64, mask: int):
+    """First probe slot of a key (multiplicative hashing of its 64 bits)."""
+    h = wp.uint64(key) * wp.uint64(11400714819323198485)
+    return int(h >> wp.uint64(40)) & mask
+
+
+@wp.func
+def find_slot(keys: wp.array(dtype=wp.int64), key: wp.int64):
+    """Slot holding key, or -1 when the key is absent."""
+    mask = keys.shape[0] - 1
+    slot = hash_slot(key, mask)
+    for _probe in range(keys.shape[0]):
+        k = keys[slot]
+        if k == key:
+            return slot
+        if k == EMPTY:
+            return -1
+        slot = (slot + 1) & mask
+    return -1
+
+
+@wp.kernel
+def deproject(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx: float, cy: float,
+              points: wp.array2d(dtype=wp.vec3)):
+    """points[v, u] = deprojected pixel (metres); invalid pixels (0, NaN) give z = 0."""
+    v, u = wp.tid()
+    z = depth[v, u]
+    if z > 0.0:
+        points[v, u] = deproject_pixel(u, v, z, inv_fx, inv_fy, cx, cy)
+    else:
+        points[v, u] = wp.vec3(0.0, 0.0, 0.0)
+
+
+@wp.func
+def insert_key(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.array(dtype=wp.int32)):
+    """Slot of key, inserting it if new; -1 when the table is full."""
+    mask = keys.shape[0] - 1
+    slot = hash_slot(key, mask)
+    for _probe in range(keys.shape[0]):
+        prev = wp.atomic_cas(keys, slot, EMPTY, key)
+        if prev == EMPTY:
+            wp.atomic_add(n_keys, 0, 1)
+            return slot
+        if prev == key:
+            return slot
+        slot = (slot + 1) & mask
+    wp.atomic_add(n_keys, 0, keys.shape[0])
+    return -1
+
+
+@wp.func
+def fixed_point(x: wp.float64):
+    """Metres -> fixed-point units (truncated; the bias is below 1e-7 m)."""
+    return wp.int64(x * wp.float64(FIXED_POINT))
+
+
+@wp.func
+def cell(x: float):
+    """floor(x) as an int, without a libm call."""
+    i = int(x)
+    if float(i) > x:
+        i -= 1
+    return i
+
+
+@wp.func
+def flush_voxel(sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32), slot: int,
+                sx: wp.float64, sy: wp.float64, sz: wp.float64, n: int):
+    """Add a run's partial sums (metres) to its voxel, in fixed point."""
+    wp.atomic_add(sums, slot, 0, fixed_point(sx))
+    wp.atomic_add(sums, slot, 1, fixed_point(sy))
+    wp.atomic_add(sums, slot, 2, fixed_point(sz))
+    wp.atomic_add(counts, slot, n)
+
+
+@wp.kernel
+def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx: float, cy: float,
+                inv_leaf: float, min_depth: float, max_depth: float, stride: int, run: int,
+                keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
+                n_keys: wp.array(dtype=wp.int32), pixel_slot: wp.array2d(dtype=wp.int32)):
+    """Insert every valid pixel's point into its voxel: key, fixed-point coordinate sums and pixel count.
+
+    Each thread walks a run of `run` pixels along a row, where neighbours mostly share a voxel, and adds to
+    the table only when the voxel changes. Pixels off the stride grid are left untouched (pre-fill with -1).
+    """
+    t = wp.tid()
+    width = depth.shape[1]
+    runs_per_row = (width + run - 1) / run
+    v = t / runs_per_row
+    u0 = (t - v * runs_per_row) * run
+    u1 = wp.min(u0 + run, width)
+    if (v % stride) != 0:
+        return
+    cur_key = EMPTY
+    cur_slot = int(-1)
+    sx = wp.float64(0.0)
+    sy = wp.float64(0.0)
+    sz = wp.float64(0.0)
+    n = int(0)
+    for u in range(u0, u1, stride):
+        slot_out = int(-1)
+        z = depth[v, u]
+        if z >= min_depth and z <= max_depth:
+            p = deproject_pixel(u, v, z, inv_fx, inv_fy, cx, cy)
+            key = pack_key(cell(p[0] * inv_leaf), cell(p[1] * inv_leaf), cell(p[2] * inv_leaf))
+            if key != cur_key:
+                if n > 0:
+                    flush_voxel(sums, counts, cur_slot, sx, sy, sz, n)
+                cur_key = key
+                cur_slot = insert_key(keys, key, n_keys)
+                sx = wp.float64(0.0)
+                sy = wp.float64(0.0)
+                sz = wp.float64(0.0)
+                n = 0
+            if cur_slot >= 0:
+                sx += wp.float64(p[0])
+                sy += wp.float64(p[1])
+                sz += wp.float64(p[2])
+                n += 1
+                slot_out = cur_slot
+        pixel_slot[v, u] = slot_out
+    if n > 0:
+        flush_voxel(sums, counts, cur_slot, sx, sy, sz, n)
+
+
+@wp.kernel
+def mark_occupied(keys: wp.array(dtype=wp.int64), occupied: wp.array(dtype=wp.int32)):
+    """occupied[slot] = 1 where the slot holds a voxel."""
+    s = wp.tid()
+    occupied[s] = wp.where(keys[s] != EMPTY, 1, 0)
+
+
+@wp.kernel
+def gather_voxels(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=wp.int32),
+                  voxel_keys: wp.array(dtype=wp.int64), voxel_slot: wp.array(dtype=wp.int32)):
+    """Compact the occupied slots into a dense voxel list (slot order)."""
+    s = wp.tid()
+    if keys[s] != EMPTY:
+        i = offsets[s]
+        voxel_keys[i] = keys[s]
+        voxel_slot[i] = s
+
+
+@wp.kernel
+def finish_voxels(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(dtype=wp.int32),
+                  keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
+                  slot_voxel: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
+                  voxel_count: wp.array(dtype=wp.int32), voxel_grid: wp.array(dtype=wp.vec3i)):
+    """Voxel i (sorted by key) gets its centroid (metres), pixel count and grid coordinate; its slot maps back to i."""
+    i = wp.tid()
+    s = voxel_slot[order[i]]
+    n = counts[s]
+    inv = wp.float64(1.0) / (wp.float64(n) * wp.float64(FIXED_POINT))
+    centroids[i] = wp.vec3(float(wp.float64(sums[s, 0]) * inv), float(wp.float64(sums[s, 1]) * inv),
+                           float(wp.float64(sums[s, 2]) * inv))
+    voxel_count[i] = n
+    voxel_grid[i] = unpack_key(keys[s])
+    slot_voxel[s] = i
+
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
