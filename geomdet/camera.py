@@ -87,7 +87,7 @@ def _num(v, name: str) -> float:
     return float(v)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CameraModel:
     """An RGB-D camera: depth intrinsics, depth scale, colour intrinsics and the depth->colour transform.
 
@@ -114,6 +114,12 @@ class CameraModel:
             raise CameraError("depth_to_color is not a rigid transform (its rotation is not orthonormal with det +1)")
         T.setflags(write=False)
         object.__setattr__(self, "depth_to_color", T)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, CameraModel) and self.to_dict() == other.to_dict()
+
+    def __hash__(self) -> int:
+        return hash(json.dumps(self.to_dict(), sort_keys=True))
 
     @classmethod
     def from_dict(cls, d: dict) -> "CameraModel":

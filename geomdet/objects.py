@@ -27,8 +27,9 @@ class ObjectPixels:
 
 
 def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, clusters: list[np.ndarray],
-                  device: str = "cpu") -> ObjectPixels:
-    """Gather every valid pixel of each cluster's voxels and measure the objects from those raw points."""
+                  min_depth: float, max_depth: float, device: str = "cpu") -> ObjectPixels:
+    """Gather every valid pixel (min_depth..max_depth metres) of each cluster's voxels and measure the objects
+    from those raw points."""
     k = len(clusters)
     voxel_object = np.full(len(voxels), -1, dtype=np.int32)
     for i, c in enumerate(clusters):
@@ -38,7 +39,7 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
                  copy=wp.get_device(device).is_cuda)
     kk = max(k, 1)
     u0, u1, v0, v1 = _pixel_region(voxels, np.concatenate(clusters) if k else np.zeros(0, int), camera, w, h)
-    labels = wp.zeros((h, w), dtype=wp.int32, device=device)
+    labels = wp.zeros((h, w), dtype=wp.uint16, device=device)
     counts = wp.zeros(kk, dtype=wp.int32, device=device)
     sums = wp.zeros((kk, 3), dtype=wp.int64, device=device)
     bmin = wp.full(kk, wp.vec3(np.inf, np.inf, np.inf), dtype=wp.vec3, device=device)
@@ -48,7 +49,8 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
     T = camera.depth_to_color
     di, ci = camera.depth, camera.color
     wp.launch(ko.object_pixels, dim=max(v1 - v0, 0),
-              inputs=[d, 1.0 / di.fx, 1.0 / di.fy, di.cx, di.cy, voxels.wp_pixel_slot, voxels.wp_slot_voxel,
+              inputs=[d, 1.0 / di.fx, 1.0 / di.fy, di.cx, di.cy, 1.0 / voxels.leaf, float(min_depth),
+                      float(max_depth), voxels.wp_keys, voxels.wp_slot_voxel,
                       wp.array(voxel_object, dtype=wp.int32, device=device),
                       wp.mat33(T[:3, :3].astype(np.float32)), wp.vec3(*T[:3, 3].astype(np.float32)),
                       ci.fx, ci.fy, ci.cx, ci.cy, u0, u1, v0],
@@ -57,7 +59,7 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
     cen = sums.numpy()[:k] / (np.maximum(n, 1)[:, None] * 1.0e7)
     ext = box2d.numpy()[:k].astype(np.float64)
     ext[~np.isfinite(ext)] = np.nan
-    return ObjectPixels(labels=labels.numpy().astype(np.uint16), counts=n, centroids=cen,
+    return ObjectPixels(labels=labels.numpy(), counts=n, centroids=cen,
                         box_min=bmin.numpy()[:k].reshape(-1, 3).astype(np.float64),
                         box_max=bmax.numpy()[:k].reshape(-1, 3).astype(np.float64), image_extent=ext)
 

@@ -10,7 +10,7 @@ import warp as wp
 from .cluster import cluster_voxels, components_to_clusters
 from .frame import Frame
 from .objects import grow_box, object_pixels, pixel_box, table_extent
-from .plane import choose_support, find_planes
+from .plane import find_support
 from .result import DetectedObject, Detection, Plane
 from .voxels import VoxelHasher
 
@@ -27,8 +27,10 @@ class ProposalConfig:
     """nearest valid depth (metres); closer pixels are treated as invalid."""
     max_depth: float = 4.0
     """farthest valid depth (metres)."""
-    pixel_stride: int = 1
-    """use every n-th pixel in u and v (1 = all pixels)."""
+    pixel_stride: int = 2
+    """hash every n-th pixel in u and v (the paper's point fraction alpha; 2 keeps a quarter). A 1 cm voxel spans
+    two or more Kinect pixels up to ~2.6 m, so voxels stay filled; objects are still measured from all
+    their pixels."""
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     """optional pass-through box ((x_min, y_min, z_min), (x_max, y_max, z_max)), metres, depth-camera frame."""
     distance_threshold: float = 0.015
@@ -37,12 +39,12 @@ class ProposalConfig:
     """RANSAC plane hypotheses per plane, scored in parallel."""
     num_scored: int = 512
     """random voxels each hypothesis is scored on (the winner is then refined on all voxels)."""
-    max_planes: int = 3
+    max_planes: int = 4
     """planes extracted as supporting-plane candidates (see geomdet.plane)."""
     min_plane_points: int = 300
     """voxels a candidate plane must hold."""
-    min_plane_fraction: float = 0.2
-    """a candidate must hold this fraction of the largest candidate's pixels."""
+    min_plane_density: float = 0.25
+    """a candidate plane's inliers must fill this fraction of its footprint (leaf-sized cells)."""
     min_height: float = 0.005
     """lowest kept point above the plane (metres); at least distance_threshold in effect."""
     max_height: float = 0.5
@@ -55,10 +57,12 @@ class ProposalConfig:
     """largest object, in voxels."""
     min_thickness: float = 0.012
     """thin clusters (metres, +-2 sigma across their flattest axis) are plane fragments and dropped when they lie
-    parallel to the table (within ~30 degrees) and low (below fragment_height), or reach the top of the height
-    band (a wall cut off by it)."""
+    parallel to the table (within ~30 degrees) and low (below fragment_height), or are wider than
+    max_fragment_width or reach the top of the height band (a wall or board behind the table)."""
     fragment_height: float = 0.03
     """a thin cluster parallel to the table and lower than this (metres) is a piece of the table."""
+    max_fragment_width: float = 0.5
+    """a thin cluster wider than this (metres) is a wall or board, not a tabletop object."""
     min_on_table: float = 0.5
     """fraction of a cluster's voxels whose foot must lie on the table's footprint."""
     border: float = 0.4
@@ -121,7 +125,6 @@ class Pipeline:
     """
 
     def __init__(self, config: ProposalConfig | None = None, device: str = "cpu", classifier=None):
-        wp.config.quiet = True
         wp.init()
         self.config = config or ProposalConfig()
         self.device = str(wp.get_device(device))
@@ -131,6 +134,10 @@ class Pipeline:
     def warmup(self) -> None:
         """Preload the kernels for this pipeline's device."""
         preload(self.device)
+
+    def detect_batch(self, frames: list[Frame]) -> list[Detection]:
+        """Detect in several frames."""
+        return [self.detect(f) for f in frames]
 
     def detect(self, frame: Frame) -> Detection:
         """Find the objects standing on the supporting plane of one frame."""
@@ -161,18 +168,21 @@ class Pipeline:
             lo, hi = np.asarray(cfg.workspace, dtype=np.float32)
             in_ws = np.all((pts >= lo) & (pts <= hi), axis=1)
         ws_idx = np.flatnonzero(in_ws)
-        fits = find_planes(pts[ws_idx], max_planes=cfg.max_planes, min_plane_points=cfg.min_plane_points,
-                           seed=cfg.seed, distance_threshold=cfg.distance_threshold,
-                           num_hypotheses=cfg.num_hypotheses, num_scored=cfg.num_scored, device=self.device)
         low = max(cfg.min_height, cfg.distance_threshold)
-        support = choose_support(pts[ws_idx], voxels.counts[ws_idx], fits, low, cfg.max_height,
-                                 cfg.min_plane_fraction, cfg.min_cluster_size)
+        support, qualified = find_support(pts[ws_idx], voxels.counts[ws_idx], low, cfg.max_height, cfg.leaf_size,
+                               max_planes=cfg.max_planes, min_plane_points=cfg.min_plane_points,
+                               min_density=cfg.min_plane_density, min_support=cfg.min_cluster_size, seed=cfg.seed,
+                               distance_threshold=cfg.distance_threshold, num_hypotheses=cfg.num_hypotheses,
+                               num_scored=cfg.num_scored, device=self.device)
         t = lap("plane", t)
         if support is None:
             warnings.append("no supporting plane found")
             return empty()
         fit = support.fit
         plane = Plane(tuple(float(x) for x in fit.normal), float(fit.d), int(fit.inliers.sum()))
+        if not qualified:
+            warnings.append("nothing stands on the plane")
+            return empty(plane)
         inliers = np.zeros(len(pts), dtype=bool)
         inliers[ws_idx[fit.inliers]] = True
         h = fit.height(pts)
@@ -185,7 +195,8 @@ class Pipeline:
             cp = pts[c]
             extent, thickness, alignment = table_extent(cp, fit)
             flat_on_table = alignment > 0.85 and extent[2] < cfg.fragment_height
-            if thickness < cfg.min_thickness and (flat_on_table or extent[2] > cfg.max_height - cfg.leaf_size):
+            structure = extent[0] > cfg.max_fragment_width or extent[2] > cfg.max_height - cfg.leaf_size
+            if thickness < cfg.min_thickness and (flat_on_table or structure):
                 continue
             if support.footprint.contains(cp).mean() < cfg.min_on_table:
                 continue
@@ -194,7 +205,8 @@ class Pipeline:
         if not objects_pts:
             t = lap("objects", t)
             return empty(plane)
-        stats = object_pixels(frame.depth, frame.camera, voxels, objects_pts, self.device)
+        stats = object_pixels(frame.depth, frame.camera, voxels, objects_pts, cfg.min_depth, cfg.max_depth,
+                              self.device)
         cw, ch = frame.camera.color.width, frame.camera.color.height
         border = getattr(self.classifier, "border", cfg.border) if self.classifier is not None else cfg.border
         objects = []

@@ -1,15 +1,16 @@
 """Stage 4: the supporting plane, by RANSAC (hypotheses scored in parallel by Warp) and least-squares refinement.
 
 The table is not always the largest plane: seen from afar, the floor or a wall can hold more points. So
-several planes are extracted in turn and the support is chosen by this rule (see `choose_support`):
+several planes are extracted in turn (each among the points neither on nor standing on an earlier one) and
+the support is chosen by this rule (see `choose_support`):
 
-1. candidates are planes holding at least ``min_fraction`` of the largest candidate's pixels (this rejects
-   the faces of boxes on the table);
-2. of those, keep the ones with objects standing on them: at least ``min_support`` voxels in the height band
-   above the plane whose foot lies on the plane's footprint (the convex hull of its inliers);
-3. take the nearest to the camera (smallest distance |d|): the table lies between the camera and the floor,
-   and in front of the wall. If no candidate has objects on it, the largest plane is reported and nothing is
-   detected.
+1. a candidate must be a real surface: its inliers cover at least ``min_density`` of its footprint (the convex
+   hull of its inliers' feet); scattered points that happen to fit a plane do not;
+2. a candidate that stands on another one (most of its inliers in the other's height band, over its
+   footprint) is the face of an object on it, like the top of a box or of a stack, and is dropped;
+3. of the rest, those with objects on them (at least ``min_support`` voxels standing on them) qualify, and
+   the nearest to the camera (smallest distance d) wins: the table lies between the camera and the floor and
+   in front of the wall. With no qualifying candidate, the largest plane is reported and nothing detected.
 """
 from __future__ import annotations
 
@@ -96,8 +97,9 @@ def plane_basis(normal: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Footprint:
-    """Where a plane's surface lies, as the convex hull of its inliers' feet rasterised on a 2-D grid in the
-    plane (cell in metres). The hull also covers the table seen behind objects, which the objects occlude."""
+    """Where a plane's surface lies, as the convex hull of its inliers' feet (at most ~8k of them) rasterised
+    on a 2-D grid in the plane (cell in metres). The hull also covers the table behind objects, which they
+    occlude."""
 
     basis: np.ndarray
     origin: np.ndarray
@@ -109,7 +111,7 @@ class Footprint:
         import cv2
 
         basis = plane_basis(normal)
-        uv = inlier_points @ basis.T
+        uv = inlier_points[:: max(1, len(inlier_points) // 4096)] @ basis.T
         origin = uv.min(axis=0) - 2 * cell
         ij = ((uv - origin) / cell).astype(np.int32)
         grid = np.zeros(ij.max(axis=0) + 3, dtype=np.uint8)
@@ -129,22 +131,43 @@ class Footprint:
 
 @dataclass(frozen=True)
 class SupportCandidate:
-    """A candidate supporting plane with its pixel weight, support (voxels standing on it) and footprint."""
+    """A candidate supporting plane: its fit, footprint, pixel weight and the voxels standing on it."""
 
     fit: PlaneFit
-    pixels: int
-    support: int
     footprint: Footprint
+    pixels: int
+    density: float
+    on_top: np.ndarray
+
+    @property
+    def support(self) -> int:
+        """Voxels standing on the plane (in its height band, over its footprint)."""
+        return int(self.on_top.sum())
 
 
-def find_planes(points: np.ndarray, max_planes: int = 3, min_plane_points: int = 300, seed: int = 0,
-                **ransac) -> list[PlaneFit]:
-    """Up to max_planes planes of (N, 3) points (metres), each found by `segment_plane` among the points above
-    all previous planes (a plane below an earlier one is farther from the camera and could never be chosen
-    as the support). Inlier masks refer to the full point array."""
+def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height: float, max_height: float,
+              cell: float, leaf: float) -> SupportCandidate:
+    """Measure a plane as a support candidate: footprint, inlier density over it (fraction of footprint cells of
+    leaf size that hold an inlier), and which points stand on it."""
+    footprint = Footprint.of(points[fit.inliers], fit.normal, cell)
+    area = footprint.grid.sum() * cell * cell
+    density = float(fit.inliers.sum() * leaf * leaf / max(area, 1e-9))
+    h = fit.height(points)
+    band = (h > min_height) & (h <= max_height) & ~fit.inliers
+    on_top = np.zeros(len(points), dtype=bool)
+    on_top[band] = footprint.contains(points[band])
+    return SupportCandidate(fit, footprint, int(pixels[fit.inliers].sum()), density, on_top)
+
+
+def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
+                 max_planes: int = 3, min_plane_points: int = 300, min_density: float = 0.25,
+                 min_support: int = 50, footprint_cell: float = 0.02, seed: int = 0,
+                 **ransac) -> tuple[SupportCandidate | None, bool]:
+    """The supporting plane of (N, 3) voxel centroids (metres; `pixels` per voxel) by the rule in this module's
+    docstring, and whether it qualified (has objects on it). Planes are extracted in turn by `segment_plane`,
+    each among the points that are neither inliers of an earlier plane nor standing on one."""
     remaining = np.ones(len(points), dtype=bool)
-    threshold = ransac.get("distance_threshold", 0.015)
-    fits = []
+    found: list[SupportCandidate] = []
     for k in range(max_planes):
         idx = np.flatnonzero(remaining)
         if len(idx) < min_plane_points:
@@ -154,32 +177,21 @@ def find_planes(points: np.ndarray, max_planes: int = 3, min_plane_points: int =
             break
         full = np.zeros(len(points), dtype=bool)
         full[idx[fit.inliers]] = True
-        fits.append(PlaneFit(fit.normal, fit.d, full))
-        remaining &= ~full & (fits[-1].height(points) > threshold)
-    return fits
+        c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, footprint_cell,
+                      leaf)
+        found.append(c)
+        remaining &= ~full & ~c.on_top
+    return choose_support(found, min_density, min_support)
 
 
-def choose_support(points: np.ndarray, pixels: np.ndarray, fits: list[PlaneFit], min_height: float,
-                   max_height: float, min_fraction: float = 0.2, min_support: int = 50,
-                   footprint_cell: float = 0.02) -> SupportCandidate | None:
-    """Pick the supporting plane among `fits` by the rule in this module's docstring.
-
-    points: (N, 3) voxel centroids (metres); pixels: (N,) pixels per voxel; heights in metres.
-    """
-    if not fits:
-        return None
-    weight = [int(pixels[f.inliers].sum()) for f in fits]
-    largest = max(weight)
-    candidates = []
-    for fit, w in zip(fits, weight):
-        if w < min_fraction * largest:
-            continue
-        footprint = Footprint.of(points[fit.inliers], fit.normal, footprint_cell)
-        h = fit.height(points)
-        band = (h > min_height) & (h <= max_height) & ~fit.inliers
-        support = int(footprint.contains(points[band]).sum()) if band.any() else 0
-        candidates.append(SupportCandidate(fit, w, support, footprint))
-    supported = [c for c in candidates if c.support >= min_support]
+def choose_support(found: list[SupportCandidate], min_density: float = 0.25,
+                   min_support: int = 50) -> tuple[SupportCandidate | None, bool]:
+    """Apply the support rule to measured candidates: (the support, True), or (the largest real plane or None,
+    False) when no candidate has objects on it."""
+    real = [c for c in found if c.density >= min_density]
+    free = [c for c in real
+            if not any(o is not c and o.on_top[c.fit.inliers].mean() > 0.5 for o in real)]
+    supported = [c for c in free if c.support >= min_support]
     if supported:
-        return min(supported, key=lambda c: c.fit.d)
-    return max(candidates, key=lambda c: c.pixels)
+        return min(supported, key=lambda c: c.fit.d), True
+    return (max(free or real, key=lambda c: c.pixels) if real else None), False

@@ -75,7 +75,7 @@ class VoxelHasher:
         self._occupied = wp.empty(capacity, dtype=wp.int32, device=dev)
         self._offsets = wp.empty(capacity, dtype=wp.int32, device=dev)
         self._slot_voxel = wp.empty(capacity, dtype=wp.int32, device=dev)
-        self._n_keys = wp.empty(1, dtype=wp.int32, device=dev)
+        self._n_keys = wp.empty(2, dtype=wp.int32, device=dev)
 
     def __call__(self, depth: np.ndarray, intrinsics: Intrinsics, leaf: float, min_depth: float = 0.1,
                  max_depth: float = 4.0, stride: int = 1) -> VoxelCloud:
@@ -96,10 +96,10 @@ class VoxelHasher:
             wp.launch(kv.hash_pixels, dim=d.shape[0] * -(-d.shape[1] // run),
                       inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / float(leaf), float(min_depth), float(max_depth), int(stride), run,
                               self._keys, self._sums, self._counts, self._n_keys, pixel_slot], device=dev)
-            n = int(self._n_keys.numpy()[0])
-            if 2 * n <= self._capacity:
+            n, overflow = (int(x) for x in self._n_keys.numpy())
+            if overflow == 0 and 2 * n <= self._capacity:
                 break
-            self._reserve(4 * n)
+            self._reserve(max(4 * n, 2 * self._capacity))
         wp.launch(kv.mark_occupied, dim=self._capacity, inputs=[self._keys], outputs=[self._occupied], device=dev)
         wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
         keys = wp.empty(max(2 * n, 2), dtype=wp.int64, device=dev)

@@ -68,7 +68,8 @@ def deproject(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx: 
 
 @wp.func
 def insert_key(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.array(dtype=wp.int32)):
-    """Slot of key, inserting it if new; -1 when the table is full."""
+    """Slot of key, inserting it if new (n_keys[0] counts insertions); -1 and n_keys[1] += 1 when the table is
+    full."""
     mask = keys.shape[0] - 1
     slot = hash_slot(key, mask)
     for _probe in range(keys.shape[0]):
@@ -79,7 +80,7 @@ def insert_key(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.array(d
         if prev == key:
             return slot
         slot = (slot + 1) & mask
-    wp.atomic_add(n_keys, 0, keys.shape[0])
+    wp.atomic_add(n_keys, 1, 1)
     return -1
 
 

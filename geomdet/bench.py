@@ -1,0 +1,171 @@
+"""`geomdet bench`: the proposal stages against an Open3D pipeline with matched parameters, in one process.
+
+Open3D side: depth -> points (create_from_depth_image), voxel_down_sample, segment_plane, drop inliers and
+points below, cluster_dbscan (min_points=1, i.e. Euclidean connected components). Both sides get the same
+frames in the same order; medians per stage and the ratio are printed.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .camera import CameraModel
+from .frame import Frame, find_frames, load_png_pair
+
+STAGES = ("voxels", "plane", "cluster", "objects", "total")
+
+
+def add_arguments(p):
+    p.add_argument("--frames", help="folder of NAME-color.png / NAME-depth.png (default: the bundled mOSD samples)")
+    p.add_argument("--camera", help="camera.json (default: FRAMES/camera.json)")
+    p.add_argument("--repeat", type=int, default=10, help="passes over the frames (default 10)")
+    p.add_argument("--device", default="cpu", help="Warp device for geomdet: cpu or cuda:N")
+    p.add_argument("--batch", type=int, default=0, help="also time detect_batch on batches of this many frames")
+    p.add_argument("--no-open3d", action="store_true", help="skip the Open3D baseline")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--plot", help="write a bar chart of the stage medians to this PNG")
+
+
+def bundled_frames() -> Path:
+    return Path(__file__).parent / "data" / "mosd"
+
+
+def load_frames(folder: Path, camera: CameraModel) -> list[Frame]:
+    return [load_png_pair(c, d, camera) for _, c, d in find_frames(folder)]
+
+
+def open3d_proposals(frame: Frame, leaf: float, distance: float, iterations: int, tolerance: float,
+                     min_size: int, max_height: float) -> tuple[dict, int]:
+    """The baseline pipeline in Open3D; returns stage times (ms) and the number of clusters kept."""
+    import open3d as o3d
+
+    cam = frame.camera.depth
+    t0 = time.perf_counter()
+    intr = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    pcd = o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(frame.depth), intr, depth_scale=1.0,
+                                                          depth_trunc=4.0)
+    down = pcd.voxel_down_sample(leaf)
+    t1 = time.perf_counter()
+    model, inliers = down.segment_plane(distance, 3, iterations)
+    t2 = time.perf_counter()
+    pts = np.asarray(down.points)
+    n = np.asarray(model[:3])
+    d = model[3]
+    if d < 0:
+        n, d = -n, -d
+    h = pts @ n + d
+    keep = np.ones(len(pts), bool)
+    keep[inliers] = False
+    keep &= (h > distance) & (h <= max_height)
+    above = down.select_by_index(np.flatnonzero(keep))
+    labels = np.asarray(above.cluster_dbscan(tolerance, 1))
+    t3 = time.perf_counter()
+    n_clusters = int((np.bincount(labels[labels >= 0]) >= min_size).sum()) if len(labels) else 0
+    return {"voxels": (t1 - t0) * 1e3, "plane": (t2 - t1) * 1e3, "cluster": (t3 - t2) * 1e3,
+            "total": (t3 - t0) * 1e3}, n_clusters
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return f"{cpu}, {os.cpu_count()} cores"
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from .pipeline import Pipeline, ProposalConfig
+
+    folder = Path(args.frames) if args.frames else bundled_frames()
+    camera = CameraModel.load(args.camera or folder / "camera.json")
+    frames = load_frames(folder, camera)
+    cfg = ProposalConfig()
+    pipe = Pipeline(cfg, device=args.device)
+    pipe.warmup()
+    for f in frames:
+        pipe.detect(f)
+    ours = {s: [] for s in STAGES}
+    theirs = {s: [] for s in STAGES if s != "objects"}
+    counts_ours, counts_o3d = [], []
+    for _ in tqdm(range(args.repeat), desc="bench", unit="pass", file=sys.stderr, disable=args.json):
+        for f in frames:
+            det = pipe.detect(f)
+            for s in STAGES:
+                ours[s].append(det.timing_ms.get(s, 0.0))
+            counts_ours.append(len(det.objects))
+            if not args.no_open3d:
+                t, n = open3d_proposals(f, cfg.leaf_size, cfg.distance_threshold, cfg.num_hypotheses,
+                                        cfg.cluster_tolerance, cfg.min_cluster_size, cfg.max_height)
+                for s in theirs:
+                    theirs[s].append(t[s])
+                counts_o3d.append(n)
+    med = lambda v: float(np.median(v)) if v else None
+    result = {"machine": machine(), "device": pipe.device, "frames": len(frames), "repeat": args.repeat,
+              "resolution": [camera.depth.width, camera.depth.height],
+              "geomdet_ms": {s: med(v) for s, v in ours.items()},
+              "open3d_ms": {s: med(v) for s, v in theirs.items()} if not args.no_open3d else None,
+              "geomdet_fps": 1e3 / med(ours["total"]), "objects_per_frame": med(counts_ours)}
+    if not args.no_open3d:
+        result["speedup"] = {s: theirs[s] and med(theirs[s]) / med(ours[s]) for s in theirs}
+        result["open3d_objects_per_frame"] = med(counts_o3d)
+    if args.batch:
+        batch = (frames * (args.batch // len(frames) + 1))[: args.batch]
+        pipe.detect_batch(batch)
+        times = []
+        for _ in range(max(3, args.repeat // 2)):
+            t = time.perf_counter()
+            pipe.detect_batch(batch)
+            times.append(time.perf_counter() - t)
+        result["batch"] = {"size": args.batch, "ms": med(times) * 1e3, "fps": args.batch / med(times)}
+    if args.plot:
+        plot(result, args.plot)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"geomdet bench: {len(frames)} frames x {args.repeat}, {result['resolution'][0]}x{result['resolution'][1]}, "
+          f"{result['machine']}, geomdet on {pipe.device}")
+    print(f"{'stage':10s} {'geomdet ms':>11s} {'open3d ms':>10s} {'ratio':>7s}")
+    for s in STAGES:
+        o = result["open3d_ms"].get(s) if result["open3d_ms"] else None
+        r = f"{o / result['geomdet_ms'][s]:6.1f}x" if o else "      -"
+        print(f"{s:10s} {result['geomdet_ms'][s]:11.2f} {o if o is not None else float('nan'):10.2f} {r}")
+    print(f"geomdet {result['geomdet_fps']:.0f} frames/s, {result['objects_per_frame']:.0f} objects/frame median"
+          + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
+    if args.batch:
+        b = result["batch"]
+        print(f"batch of {b['size']}: {b['ms']:.1f} ms, {b['fps']:.0f} frames/s")
+    return 0
+
+
+def plot(result: dict, path: str) -> None:
+    """Bar chart of per-stage medians, geomdet beside Open3D."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stages = [s for s in STAGES]
+    x = np.arange(len(stages))
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.bar(x - 0.2, [result["geomdet_ms"][s] for s in stages], 0.4, label=f"geomdet ({result['device']})")
+    if result.get("open3d_ms"):
+        ax.bar(x + 0.2, [result["open3d_ms"].get(s) or 0 for s in stages], 0.4, label="Open3D")
+    ax.set_xticks(x, stages)
+    ax.set_ylabel("median ms / frame")
+    ax.set_title(f"{result['resolution'][0]}x{result['resolution'][1]} frames, {result['machine']}", fontsize=8)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)

@@ -1,0 +1,227 @@
+"""The whole proposal pipeline on real mOSD frames (ground truth) and analytic box-world scenes."""
+import csv
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from geomdet import CameraModel, Frame, FrameError, Intrinsics, load_png_pair
+from geomdet.pipeline import Pipeline, ProposalConfig
+from scenes import KINECT, Scene, look_at, render, world_to_camera
+
+TOUCH_GAP_M = 0.025  # objects closer than this (3D, from the ground-truth labels) count as touching
+
+
+def mosd_ground_truth(mosd):
+    gt = {}
+    for r in csv.DictReader(open(mosd / "gt_objects.csv")):
+        gt.setdefault(r["file"].split("/")[-1][:-4], []).append(r)
+    return gt
+
+
+def separated_single_part_frames(mosd, gt, camera):
+    """Learn frames whose objects are each one segment and lie > TOUCH_GAP_M apart, judged from the ground-truth
+    label image (independent of the pipeline)."""
+    out = []
+    for name, rows in sorted(gt.items(), key=lambda kv: int(kv[0][5:])):
+        if any(" " in r["part_labels"] for r in rows):
+            continue
+        lab = cv2.imread(str(mosd / "learn" / f"{name}-label.png"), cv2.IMREAD_ANYDEPTH)
+        dep = cv2.imread(str(mosd / "learn" / f"{name}-depth.png"), cv2.IMREAD_ANYDEPTH) * camera.depth_scale
+        v, u = np.nonzero(lab >= 20)
+        pts = camera.depth.deproject(np.stack([u, v], 1), dep[v, u])
+        ids = lab[v, u] // 10
+        trees = {o: cKDTree(pts[ids == o]) for o in np.unique(ids)}
+        gaps = [trees[a].query(pts[ids == b])[0].min() for a in trees for b in trees if a < b]
+        if min(gaps) > TOUCH_GAP_M:
+            out.append(name)
+    return out
+
+
+def match(det, gt_labels):
+    """Ground-truth object id of each detection: the id most of its pixels carry (0 or 1 = table/none)."""
+    ids = gt_labels // 10
+    out = []
+    for k in range(len(det.objects)):
+        vals, counts = np.unique(ids[det.labels == k + 1], return_counts=True)
+        out.append(int(vals[np.argmax(counts)]))
+    return out
+
+
+def test_mosd_separated_objects_found_once(mosd, pipeline):
+    cam = CameraModel.load(mosd / "camera.json")
+    gt = mosd_ground_truth(mosd)
+    names = separated_single_part_frames(mosd, gt, cam)
+    assert len(names) >= 15
+    for name in names:
+        f = load_png_pair(mosd / "learn" / f"{name}-color.png", mosd / "learn" / f"{name}-depth.png", cam)
+        det = pipeline.detect(f)
+        lab = cv2.imread(str(mosd / "learn" / f"{name}-label.png"), cv2.IMREAD_ANYDEPTH)
+        got = match(det, lab)
+        want = sorted(int(r["object_id"]) for r in gt[name])
+        assert sorted(got) == want, f"{name}: detections matched {got}, ground truth {want}"
+        for r in gt[name]:
+            o = det.objects[got.index(int(r["object_id"]))]
+            err = np.linalg.norm(np.array(o.position) - [float(r["cx"]), float(r["cy"]), float(r["cz"])])
+            assert err < 0.015, f"{name} object {r['object_id']}: centroid off by {err * 100:.1f} cm"
+
+
+def test_detection_fields_are_consistent(samples, pipeline):
+    cam = CameraModel.load(samples / "camera.json")
+    f = load_png_pair(samples / "learn0-color.png", samples / "learn0-depth.png", cam)
+    det = pipeline.detect(f)
+    assert len(det.objects) == 2 and det.labels.dtype == np.uint16
+    n = np.asarray(det.plane.normal)
+    assert abs(np.linalg.norm(n) - 1) < 1e-6 and det.plane.d > 0
+    for k, o in enumerate(det.objects):
+        v, u = np.nonzero(det.labels == k + 1)
+        assert len(v) == o.n_points
+        z = f.depth[v, u]
+        pts = cam.depth.deproject(np.stack([u, v], 1), z)
+        np.testing.assert_allclose(o.position, pts.mean(0), atol=2e-6)
+        np.testing.assert_allclose(o.box_min, pts.min(0), atol=2e-6)
+        np.testing.assert_allclose(o.box_max, pts.max(0), atol=2e-6)
+        assert o.box == [u.min(), v.min(), u.max() + 1, v.max() + 1]
+        c = o.crop
+        assert c[0] <= o.box[0] and c[1] <= o.box[1] and c[2] >= o.box[2] and c[3] >= o.box[3]
+        assert 0 <= c[0] and 0 <= c[1] and c[2] <= cam.color.width and c[3] <= cam.color.height
+        height = (pts @ n + det.plane.d).max()
+        assert abs(o.extent[2] - height) < 0.01
+    d = det.to_dict()
+    assert set(d) >= {"objects", "plane", "timing_ms"} and "total" in d["timing_ms"]
+    assert set(d["objects"][0]) >= {"label", "score", "known", "box", "crop", "position", "box3d", "n_points"}
+
+
+BOXES = [((-0.3, -0.1, 0.0), (-0.2, 0.0, 0.12)), ((-0.05, -0.1, 0.0), (0.05, 0.0, 0.2)),
+         ((0.15, 0.05, 0.0), (0.3, 0.2, 0.08)), ((0.0, 0.15, 0.0), (0.06, 0.21, 0.25))]
+
+
+def camera_frame(depth, camera=None):
+    return Frame.from_arrays(depth, None, camera or CameraModel(KINECT))
+
+
+def assert_boxes_found(det, boxes, eye, target):
+    """One detection per box, each centroid inside its box (camera frame), none extra."""
+    assert len(det.objects) == len(boxes), f"{len(det.objects)} detections for {len(boxes)} boxes"
+    R, c = look_at(eye, target)
+    world = [np.asarray(o.position) @ R.T + c for o in det.objects]
+    for lo, hi in boxes:
+        inside = [np.all(w >= np.array(lo) - 0.005) and np.all(w <= np.array(hi) + 0.005) for w in world]
+        assert sum(inside) == 1, f"box {lo}-{hi}: {sum(inside)} detections inside"
+
+
+@pytest.mark.parametrize("eye", [(0.0, -0.7, 0.5), (0.4, -0.6, 0.8), (-0.3, -0.9, 0.45)])
+def test_box_world_scene(eye, pipeline):
+    depth = render(Scene(boxes=BOXES), eye, (0, 0, 0), KINECT, noise_m=0.0015)
+    det = pipeline.detect(camera_frame(depth))
+    assert_boxes_found(det, BOXES, eye, (0, 0, 0))
+    n_world = np.asarray(det.plane.normal) @ look_at(eye, (0, 0, 0))[0].T
+    assert n_world[2] > 0.999  # the table's normal is world-up
+
+
+def test_floor_larger_than_table_is_not_the_support(pipeline):
+    """Seen from 2 m up and away, the floor holds far more points than the small table; the table must win."""
+    scene = Scene(table=(0.6, 0.5), boxes=[((-0.15, -0.1, 0.0), (-0.05, 0.0, 0.15)),
+                                           ((0.05, 0.0, 0.0), (0.15, 0.12, 0.1))])
+    eye, target = (0.0, -1.9, 1.3), (0.0, 0.0, -0.3)
+    depth = render(scene, eye, target, KINECT)
+    det = pipeline.detect(camera_frame(depth))
+    R, c = look_at(eye, target)
+    n_world = np.asarray(det.plane.normal) @ R.T
+    table_point = world_to_camera([[0.0, 0.0, 0.0]], eye, target)[0]
+    assert abs(table_point @ np.asarray(det.plane.normal) + det.plane.d) < 0.005, "support plane is not the table"
+    assert n_world[2] > 0.999
+    assert_boxes_found(det, scene.boxes, eye, target)
+
+
+def test_wall_behind_table_gives_no_false_objects(pipeline):
+    scene = Scene(boxes=BOXES[:2], wall_y=0.45)
+    eye = (0.0, -0.8, 0.55)
+    det = pipeline.detect(camera_frame(render(scene, eye, (0, 0.1, 0), KINECT)))
+    assert_boxes_found(det, scene.boxes, eye, (0, 0.1, 0))
+
+
+def test_unregistered_colour_box_is_eq1_projection(pipeline):
+    T = np.eye(4)
+    T[:3, 3] = [-0.025, 0.0, 0.0]
+    cam = CameraModel(KINECT, 0.001, Intrinsics(1280, 1024, 1050.0, 1050.0, 639.5, 511.5), T)
+    depth = render(Scene(boxes=BOXES), (0.0, -0.7, 0.5), (0, 0, 0), KINECT)
+    det = pipeline.detect(Frame.from_arrays(depth, np.zeros((1024, 1280, 3), np.uint8), cam))
+    assert len(det.objects) == 4
+    for k, o in enumerate(det.objects):
+        v, u = np.nonzero(det.labels == k + 1)
+        uv = cam.project_to_color(cam.depth.deproject(np.stack([u, v], 1), depth[v, u]))
+        want = [np.floor(uv[:, 0].min() + 0.5), np.floor(uv[:, 1].min() + 0.5),
+                np.floor(uv[:, 0].max() + 0.5) + 1, np.floor(uv[:, 1].max() + 0.5) + 1]
+        assert o.box == [int(x) for x in want]
+        w, h = o.box[2] - o.box[0], o.box[3] - o.box[1]
+        assert abs((o.crop[2] - o.crop[0]) - 1.4 * w) <= 2 and abs((o.crop[3] - o.crop[1]) - 1.4 * h) <= 2
+
+
+def test_same_seed_same_result(samples):
+    cam = CameraModel.load(samples / "camera.json")
+    f = load_png_pair(samples / "learn20-color.png", samples / "learn20-depth.png", cam)
+    a, b = Pipeline().detect(f), Pipeline().detect(f)
+    assert [o.to_dict() for o in a.objects] == [o.to_dict() for o in b.objects]
+    np.testing.assert_array_equal(a.labels, b.labels)
+
+
+def test_workspace_box_restricts_objects(pipeline):
+    """Camera x is world x for this pose, so a workspace of camera x <= -0.12 m holds only the first box."""
+    eye = (0.0, -0.7, 0.5)
+    frame = camera_frame(render(Scene(boxes=BOXES), eye, (0, 0, 0), KINECT))
+    assert len(pipeline.detect(frame).objects) == 4
+    left = Pipeline(ProposalConfig(workspace=((-2.0, -2.0, 0.0), (-0.12, 2.0, 3.0)))).detect(frame)
+    assert_boxes_found(left, BOXES[:1], eye, (0, 0, 0))
+
+
+# --- bad input: an empty result with a reason, or a clear error; never a crash or a hang ---------------------
+
+def test_all_invalid_depth(pipeline):
+    for depth in (np.zeros((480, 640), np.float32), np.full((480, 640), np.nan, np.float32),
+                  np.full((480, 640), np.inf, np.float32)):
+        det = pipeline.detect(camera_frame(depth))
+        assert det.objects == [] and det.plane is None and det.warnings
+        assert det.to_dict()["objects"] == []
+
+
+def test_no_plane(pipeline):
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 3.5, (480, 640)).astype(np.float32)
+    det = pipeline.detect(camera_frame(depth))
+    assert det.objects == []
+
+
+def test_plane_with_nothing_on_it(pipeline):
+    depth = render(Scene(table=(3.0, 3.0)), (0.0, -0.7, 0.6), (0, 0, 0), KINECT, noise_m=0.002)
+    det = pipeline.detect(camera_frame(depth))
+    assert det.objects == [] and det.plane is not None
+
+
+def test_single_huge_object(pipeline):
+    """A box covering most of the table: its faces are planes too, but it stands on the table."""
+    boxes = [((-0.4, -0.3, 0.0), (0.4, 0.3, 0.3))]
+    eye = (0.0, -1.1, 0.9)
+    det = pipeline.detect(camera_frame(render(Scene(boxes=boxes), eye, (0, 0, 0), KINECT)))
+    assert_boxes_found(det, boxes, eye, (0, 0, 0))
+
+
+def test_mismatched_and_wrong_dtype_inputs():
+    cam = CameraModel(KINECT)
+    with pytest.raises(FrameError, match="640x480"):
+        Frame.from_arrays(np.zeros((240, 320), np.uint16), None, cam)
+    with pytest.raises(FrameError, match="uint16"):
+        Frame.from_arrays(np.zeros((480, 640), np.uint8), None, cam)
+    with pytest.raises(FrameError, match="colour image"):
+        Frame.from_arrays(np.zeros((480, 640), np.uint16), np.zeros((240, 320, 3), np.uint8), cam)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="leaf_size"):
+        ProposalConfig(leaf_size=0)
+    with pytest.raises(ValueError, match="workspace"):
+        ProposalConfig(workspace=((0, 0, 0), (0, 1, 1)))
+    with pytest.raises(ValueError, match="unknown"):
+        ProposalConfig.from_dict({"leaf": 0.01})
+    assert ProposalConfig.from_dict(ProposalConfig().to_dict()) == ProposalConfig()

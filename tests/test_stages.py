@@ -1,0 +1,194 @@
+"""Each proposal stage against an independent oracle: numpy's np.unique, Open3D's segment_plane and DBSCAN,
+and a brute-force connected-components search."""
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from geomdet import CameraModel, load_png_pair
+from geomdet.cluster import cluster_voxels, components_to_clusters
+from geomdet.plane import segment_plane
+from geomdet.voxels import VoxelHasher, deproject
+from scenes import KINECT, Scene, look_at, render
+
+
+@pytest.fixture(scope="module")
+def frame(samples):
+    cam = CameraModel.load(samples / "camera.json")
+    return load_png_pair(samples / "learn0-color.png", samples / "learn0-depth.png", cam)
+
+
+def unique_oracle(points, leaf):
+    """Voxel keys, pixel counts and float64 centroids by np.unique over floor(p * (1 / leaf))."""
+    keys = np.floor(points * np.float32(1.0 / leaf)).astype(np.int64)
+    grid, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(grid), 3))
+    np.add.at(sums, inverse.ravel(), points.astype(np.float64))
+    return grid, counts, sums / counts[:, None]
+
+
+def sort_by_grid(grid, *arrays):
+    order = np.lexsort(grid.T[::-1])
+    return (grid[order],) + tuple(a[order] for a in arrays)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3])
+@pytest.mark.parametrize("leaf", [0.01, 0.025])
+def test_voxels_equal_np_unique(frame, stride, leaf):
+    vox = VoxelHasher()(frame.depth, frame.camera.depth, leaf, 0.2, 4.0, stride)
+    pts = deproject(frame.depth, frame.camera.depth)
+    mask = (frame.depth >= 0.2) & (frame.depth <= 4.0)
+    sampled = np.zeros_like(mask)
+    sampled[::stride, ::stride] = True
+    grid, counts, centroids = unique_oracle(pts[mask & sampled], leaf)
+    assert len(vox) == len(grid)
+    g, c, cen = sort_by_grid(vox.grid.astype(np.int64), vox.counts, vox.centroids)
+    np.testing.assert_array_equal(g, grid)
+    np.testing.assert_array_equal(c, counts)
+    np.testing.assert_allclose(cen, centroids, atol=1e-6)
+    # the voxel -> pixel map sends every sampled valid pixel to the voxel that holds its point
+    pv = vox.pixel_voxel
+    assert np.array_equal(pv >= 0, mask & sampled)
+    cells = np.floor(pts[pv >= 0] * np.float32(1.0 / leaf)).astype(np.int64)
+    np.testing.assert_array_equal(vox.grid[pv[pv >= 0]], cells)
+
+
+def test_voxel_table_grows_when_full(frame):
+    small = VoxelHasher(capacity=1024)
+    vox = small(frame.depth, frame.camera.depth, 0.01)
+    ref = VoxelHasher()(frame.depth, frame.camera.depth, 0.01)
+    assert len(vox) == len(ref) > 1024
+    np.testing.assert_array_equal(np.sort(vox.counts), np.sort(ref.counts))
+
+
+def noisy_plane(rng, normal, d, n=20000, noise=0.003, outliers=0.4):
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    a = np.cross(normal, [1, 0, 0] if abs(normal[0]) < 0.9 else [0, 1, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    s = rng.uniform(-0.6, 0.6, size=(n, 2))
+    p = -d * normal + s[:, :1] * a + s[:, 1:] * b + rng.normal(0, noise, (n, 1)) * normal
+    k = int(outliers * n)
+    p[:k] = rng.uniform(p.min(0) - 0.2, p.max(0) + 0.3, size=(k, 3))
+    return p.astype(np.float32)
+
+
+def open3d_plane(points, threshold):
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    model, _ = pcd.segment_plane(threshold, 3, 2000, probability=1.0)
+    n, d = np.asarray(model[:3]), model[3]
+    s = np.linalg.norm(n)
+    n, d = n / s, d / s
+    return (n, d) if d >= 0 else (-n, -d)
+
+
+def assert_same_plane(ours, theirs):
+    n, d = theirs
+    angle = np.degrees(np.arccos(np.clip(abs(ours.normal @ n), -1, 1)))
+    assert angle < 1.0, f"normals differ by {angle:.2f} degrees"
+    assert abs(ours.d - d) < 0.003, f"offsets differ by {abs(ours.d - d) * 1000:.1f} mm"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_plane_matches_open3d_on_generated_clouds(seed):
+    rng = np.random.default_rng(seed)
+    normal = rng.normal(size=3)
+    normal[2] = -abs(normal[2]) - 1.0
+    pts = noisy_plane(rng, normal, 0.9)
+    ours = segment_plane(pts, 0.015, seed=seed)
+    assert_same_plane(ours, open3d_plane(pts, 0.015))
+    assert ours.d > 0  # the camera (origin) is on the positive side
+
+
+def test_plane_matches_open3d_on_real_voxels(frame):
+    vox = VoxelHasher()(frame.depth, frame.camera.depth, 0.01)
+    assert_same_plane(segment_plane(vox.centroids, 0.015), open3d_plane(vox.centroids, 0.015))
+
+
+def test_plane_is_deterministic_for_a_seed(frame):
+    vox = VoxelHasher()(frame.depth, frame.camera.depth, 0.01)
+    a, b = segment_plane(vox.centroids, seed=7), segment_plane(vox.centroids, seed=7)
+    np.testing.assert_array_equal(a.normal, b.normal)
+    np.testing.assert_array_equal(a.inliers, b.inliers)
+
+
+def test_plane_degenerate_inputs():
+    assert segment_plane(np.zeros((2, 3), np.float32)) is None
+    assert segment_plane(np.zeros((500, 3), np.float32)) is None  # all points coincide
+    line = np.stack([np.linspace(0, 1, 500)] * 3, 1).astype(np.float32)
+    assert segment_plane(line) is None
+
+
+def brute_force_components(centroids, grid, keep, tolerance, reach):
+    """Reference: pairs of kept voxels within `tolerance` metres and `reach` cells, via a k-d tree."""
+    idx = np.flatnonzero(keep)
+    tree = cKDTree(centroids[idx])
+    pairs = tree.query_pairs(tolerance, output_type="ndarray")
+    near = np.abs(grid[idx[pairs[:, 0]]] - grid[idx[pairs[:, 1]]]).max(axis=1) <= reach
+    pairs = pairs[near]
+    n = len(idx)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    return idx, labels
+
+
+def partition(labels_per_index):
+    groups = {}
+    for i, l in labels_per_index:
+        groups.setdefault(int(l), set()).add(int(i))
+    return sorted(map(frozenset, groups.values()), key=min)
+
+
+def box_scene_voxels(gaps_m=0.06):
+    """Voxels of four separated boxes on a table seen by a Kinect from 1 m, and which voxels lie above the
+    table top (world z > 1.5 cm, from the known camera pose)."""
+    boxes = [((-0.3, -0.1, 0.0), (-0.2, 0.05, 0.12)), ((-0.2 + gaps_m, -0.1, 0.0), (0.0, 0.0, 0.2)),
+             ((0.1, 0.05, 0.0), (0.25, 0.2, 0.08)), ((0.0, -0.3, 0.0), (0.05, -0.25, 0.3))]
+    eye, target = (0.0, -0.8, 0.6), (0.0, 0.0, 0.0)
+    depth = render(Scene(boxes=boxes), eye=eye, target=target, intr=KINECT)
+    vox = VoxelHasher()(depth, KINECT, 0.01)
+    R, c = look_at(eye, target)
+    world = vox.centroids.astype(np.float64) @ R.T + c
+    return vox, world[:, 2] > 0.015, len(boxes)
+
+
+@pytest.mark.parametrize("tolerance", [0.01, 0.02, 0.035])
+def test_clusters_equal_brute_force_components(frame, tolerance):
+    vox = VoxelHasher()(frame.depth, frame.camera.depth, 0.01)
+    fit = segment_plane(vox.centroids, 0.015)
+    keep = ~fit.inliers & (fit.height(vox.centroids) > 0.015)
+    root = cluster_voxels(vox, keep, tolerance)
+    reach = int(np.ceil(tolerance / vox.leaf - 1e-9))
+    idx, ref = brute_force_components(vox.centroids, vox.grid, keep, tolerance, reach)
+    assert np.array_equal(np.flatnonzero(root >= 0), idx)
+    assert partition(zip(idx, root[idx])) == partition(zip(idx, ref))
+
+
+def test_hash_and_dense_neighbour_lookup_agree(frame):
+    vox = VoxelHasher()(frame.depth, frame.camera.depth, 0.01)
+    fit = segment_plane(vox.centroids, 0.015)
+    keep = ~fit.inliers & (fit.height(vox.centroids) > 0.015)
+    np.testing.assert_array_equal(cluster_voxels(vox, keep, 0.02), cluster_voxels(vox, keep, 0.02, max_dense_cells=0))
+
+
+def test_clusters_equal_open3d_dbscan_on_separated_objects():
+    import open3d as o3d
+
+    vox, keep, n_boxes = box_scene_voxels()
+    root = cluster_voxels(vox, keep, 0.02)
+    clusters = components_to_clusters(root, min_voxels=1)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vox.centroids[keep].astype(np.float64)))
+    labels = np.asarray(pcd.cluster_dbscan(0.02, 1))
+    idx = np.flatnonzero(keep)
+    assert partition(zip(idx, labels)) == sorted(map(frozenset, (set(c.tolist()) for c in clusters)), key=min)
+    assert len([c for c in clusters if len(c) >= 20]) == n_boxes
+
+
+def test_components_size_filter():
+    root = np.array([-1, 1, 1, 1, 4, 4, 6, -1], np.int32)
+    assert [c.tolist() for c in components_to_clusters(root, 2)] == [[1, 2, 3], [4, 5]]
+    assert [c.tolist() for c in components_to_clusters(root, 1, 2)] == [[4, 5], [6]]
+    assert components_to_clusters(np.full(5, -1, np.int32)) == []
