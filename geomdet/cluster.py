@@ -18,6 +18,24 @@ def half_neighbourhood(reach: int) -> np.ndarray:
     return np.asarray(offs, dtype=np.int32)
 
 
+def dense_grid(voxels: VoxelCloud, wp_keep: wp.array, keep: np.ndarray, max_cells: int,
+               device: str) -> tuple[wp.vec3i, wp.array] | None:
+    """Dense int32 grid over the kept voxels' bounding box (cell = voxel index, -1 = empty) and its origin cell;
+    None when the box has more than max_cells cells."""
+    kept = voxels.grid[keep.astype(bool)]
+    if len(kept) == 0:
+        return None
+    lo = kept.min(axis=0)
+    shape = kept.max(axis=0) - lo + 1
+    if int(np.prod(shape.astype(np.int64))) > max_cells:
+        return None
+    origin = wp.vec3i(*lo.tolist())
+    dense = wp.full(tuple(int(x) for x in shape), -1, dtype=wp.int32, device=device)
+    wp.launch(kc.scatter_dense, dim=len(voxels), inputs=[voxels.wp_grid, wp_keep, origin], outputs=[dense],
+              device=device)
+    return origin, dense
+
+
 def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = 0.02, device: str = "cpu",
                    max_dense_cells: int = 1 << 23) -> np.ndarray:
     """Component label per voxel (-1 for voxels not kept): kept voxels whose centroids lie within `tolerance`
@@ -35,13 +53,9 @@ def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = 0.02
     parent = wp.empty(n, dtype=wp.int32, device=device)
     root = wp.empty(n, dtype=wp.int32, device=device)
     wp.launch(kc.init_parents, dim=n, inputs=[wp_keep], outputs=[parent], device=device)
-    kept = voxels.grid[keep.astype(bool)]
-    lo = kept.min(axis=0) if len(kept) else np.zeros(3, np.int32)
-    shape = (kept.max(axis=0) - lo + 1) if len(kept) else np.ones(3, np.int32)
-    if int(np.prod(shape.astype(np.int64))) <= max_dense_cells:
-        origin = wp.vec3i(*lo.tolist())
-        dense = wp.full(tuple(int(x) for x in shape), -1, dtype=wp.int32, device=device)
-        wp.launch(kc.scatter_dense, dim=n, inputs=[voxels.wp_grid, wp_keep, origin], outputs=[dense], device=device)
+    grid = dense_grid(voxels, wp_keep, keep, max_dense_cells, device)
+    if grid is not None:
+        origin, dense = grid
         wp.launch(kc.link_neighbours_dense, dim=n,
                   inputs=[voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, offsets, float(tolerance)],
                   outputs=[parent], device=device)
@@ -63,3 +77,29 @@ def components_to_clusters(root: np.ndarray, min_voxels: int = 50, max_voxels: i
     groups = np.split(kept[order], np.cumsum(counts)[:-1])
     ok = [g for g, c in zip(groups, counts) if c >= min_voxels and (max_voxels is None or c <= max_voxels)]
     return sorted(ok, key=lambda g: (-len(g), int(g[0])))
+
+
+def grow_objects(voxels: VoxelCloud, objects: list[np.ndarray], candidates: np.ndarray, steps: int = 2,
+                 device: str = "cpu") -> list[np.ndarray]:
+    """Grow each object (voxel index arrays) into the candidate voxels it touches, one cell per step, each
+    candidate joining its nearest object. Used for the object's base, the band just above the table that
+    the plane's inlier distance cuts off."""
+    n = len(voxels)
+    label = np.full(n, -1, dtype=np.int32)
+    for k, o in enumerate(objects):
+        label[o] = k
+    region = (label >= 0) | candidates
+    wp_region = wp.array(region.astype(np.int32), dtype=wp.int32, device=device)
+    grid = dense_grid(voxels, wp_region, region, 1 << 23, device)
+    if grid is None or not candidates.any():
+        return objects
+    origin, dense = grid
+    cluster = wp.array(np.where(region, 0, -1).astype(np.int32), dtype=wp.int32, device=device)
+    a = wp.array(label, dtype=wp.int32, device=device)
+    b = wp.empty_like(a)
+    for _ in range(steps):
+        wp.launch(kc.grow_labels, dim=n, inputs=[voxels.wp_grid, voxels.wp_centroids, cluster, origin, dense, 1, a],
+                  outputs=[b], device=device)
+        a, b = b, a
+    grown = a.numpy()
+    return [np.flatnonzero(grown == k) for k in range(len(objects))]

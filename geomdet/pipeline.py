@@ -7,11 +7,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import warp as wp
 
-from .cluster import cluster_voxels, components_to_clusters
+from .cluster import cluster_voxels, components_to_clusters, grow_objects
 from .frame import Frame
 from .objects import grow_box, object_pixels, pixel_box, table_extent
 from .plane import find_support
 from .result import DetectedObject, Detection, Plane
+from .split import split_clusters
 from .voxels import VoxelHasher
 
 
@@ -40,13 +41,19 @@ class ProposalConfig:
     num_scored: int = 512
     """random voxels each hypothesis is scored on (the winner is then refined on all voxels)."""
     max_planes: int = 4
-    """planes extracted as supporting-plane candidates (see geomdet.plane)."""
+    """planes extracted as supporting-plane candidates (see geomdet.plane): e.g. floor, wall, table and a big
+    object's face."""
     min_plane_points: int = 300
     """voxels a candidate plane must hold."""
+    min_plane_area: float = 0.1
+    """a candidate plane's footprint must span this many square metres (a table, not a box face)."""
     min_plane_density: float = 0.25
     """a candidate plane's inliers must fill this fraction of its footprint (leaf-sized cells)."""
     min_height: float = 0.005
     """lowest kept point above the plane (metres); at least distance_threshold in effect."""
+    base_height: float = 0.006
+    """objects regain their base: voxels from this height (metres) up to the cut (min_height or the RANSAC
+    distance) that touch an object join it."""
     max_height: float = 0.5
     """highest kept point above the plane (metres)."""
     cluster_tolerance: float = 0.02
@@ -56,15 +63,23 @@ class ProposalConfig:
     max_cluster_size: int = 25000
     """largest object, in voxels."""
     min_thickness: float = 0.012
-    """thin clusters (metres, +-2 sigma across their flattest axis) are plane fragments and dropped when they lie
-    parallel to the table (within ~30 degrees) and low (below fragment_height), or are wider than
-    max_fragment_width or reach the top of the height band (a wall or board behind the table)."""
+    """a cluster thinner than this (metres, +-2 sigma across its flattest axis), parallel to the table (within
+    ~30 degrees), lower than fragment_height and mostly at the table's edge is a piece of the table; thin
+    and upright with its feet mostly off the visible table, or reaching the top of the height band, it is a
+    wall. Either is dropped (the paper reports no false positives)."""
     fragment_height: float = 0.03
-    """a thin cluster parallel to the table and lower than this (metres) is a piece of the table."""
+    """see min_thickness (metres)."""
     max_fragment_width: float = 0.5
-    """a thin cluster wider than this (metres) is a wall or board, not a tabletop object."""
+    """a cluster wider than this (metres) and flat (thickness under 5 % of its width) is a wall or board."""
     min_on_table: float = 0.5
-    """fraction of a cluster's voxels whose foot must lie on the table's footprint."""
+    """fraction of a cluster's voxels whose foot must lie on the table: the convex hull of the plane's visible
+    inliers grown by table_margin."""
+    table_margin: float = 0.1
+    """margin (metres) around the visible table; objects at its edge hide the table under and behind them."""
+    split: bool = False
+    """split clusters of touching or stacked objects at concave creases (beyond the paper; geomdet.split)."""
+    crease_depth: float = 0.002
+    """a voxel whose neighbours sit this far (metres) in front of its tangent plane lies in a crease."""
     border: float = 0.4
     """crop border: the image box grows by this fraction of its size (paper: 40 %)."""
     seed: int = 0
@@ -171,7 +186,8 @@ class Pipeline:
         low = max(cfg.min_height, cfg.distance_threshold)
         support, qualified = find_support(pts[ws_idx], voxels.counts[ws_idx], low, cfg.max_height, cfg.leaf_size,
                                max_planes=cfg.max_planes, min_plane_points=cfg.min_plane_points,
-                               min_density=cfg.min_plane_density, min_support=cfg.min_cluster_size, seed=cfg.seed,
+                               min_density=cfg.min_plane_density, min_area=cfg.min_plane_area,
+                               min_support=cfg.min_cluster_size, seed=cfg.seed,
                                distance_threshold=cfg.distance_threshold, num_hypotheses=cfg.num_hypotheses,
                                num_scored=cfg.num_scored, device=self.device)
         t = lap("plane", t)
@@ -188,23 +204,35 @@ class Pipeline:
         h = fit.height(pts)
         keep = in_ws & ~inliers & (h > low) & (h <= cfg.max_height)
         root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device)
+        if cfg.split:
+            root = split_clusters(voxels, root, cfg.cluster_tolerance, crease_depth=cfg.crease_depth,
+                                  min_piece=cfg.min_cluster_size, device=self.device)
         clusters = components_to_clusters(root, cfg.min_cluster_size, cfg.max_cluster_size)
         t = lap("cluster", t)
         objects_pts, extents = [], []
+        table = support.footprint.grown(cfg.table_margin)
+        inner = support.footprint.grown(-cfg.table_margin / 3)
         for c in clusters:
             cp = pts[c]
             extent, thickness, alignment = table_extent(cp, fit)
-            flat_on_table = alignment > 0.85 and extent[2] < cfg.fragment_height
-            structure = extent[0] > cfg.max_fragment_width or extent[2] > cfg.max_height - cfg.leaf_size
-            if thickness < cfg.min_thickness and (flat_on_table or structure):
+            thin = thickness < cfg.min_thickness
+            table_piece = thin and alignment > 0.85 and extent[2] < cfg.fragment_height and (
+                inner.contains(cp).mean() < 0.5)
+            wall = (extent[0] > cfg.max_fragment_width and thickness < 0.05 * extent[0]) or (
+                thin and extent[2] > cfg.max_height - cfg.leaf_size) or (
+                thin and alignment < 0.3 and inner.contains(cp).mean() < 0.5)
+            if table_piece or wall:
                 continue
-            if support.footprint.contains(cp).mean() < cfg.min_on_table:
+            if table.contains(cp).mean() < cfg.min_on_table:
                 continue
             objects_pts.append(c)
             extents.append(extent)
         if not objects_pts:
             t = lap("objects", t)
             return empty(plane)
+        if cfg.base_height < low:
+            base = in_ws & ~keep & (h > cfg.base_height) & (h <= low)
+            objects_pts = grow_objects(voxels, objects_pts, base, 2, self.device)
         stats = object_pixels(frame.depth, frame.camera, voxels, objects_pts, cfg.min_depth, cfg.max_depth,
                               self.device)
         cw, ch = frame.camera.color.width, frame.camera.color.height

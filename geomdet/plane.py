@@ -1,12 +1,13 @@
 """Stage 4: the supporting plane, by RANSAC (hypotheses scored in parallel by Warp) and least-squares refinement.
 
 The table is not always the largest plane: seen from afar, the floor or a wall can hold more points. So
-several planes are extracted in turn (each among the points neither on nor standing on an earlier one) and
-the support is chosen by this rule (see `choose_support`):
+several planes are extracted in turn (each among the points the earlier ones left) and the support is chosen
+by this rule (see `choose_support`):
 
-1. a candidate must be a real surface: its inliers cover at least ``min_density`` of its footprint (the convex
-   hull of its inliers' feet); scattered points that happen to fit a plane do not;
-2. a candidate that stands on another one (most of its inliers in the other's height band, over its
+1. a candidate must be a real surface big enough for a table: its inliers cover at least ``min_density`` of
+   its footprint (the convex hull of its inliers' feet), which spans at least ``min_area``; scattered points
+   that happen to fit a plane, and the faces of most boxes, do not qualify;
+2. a candidate that stands on a parallel one (most of its inliers in the other's height band, over its
    footprint) is the face of an object on it, like the top of a box or of a stack, and is dropped;
 3. of the rest, those with objects on them (at least ``min_support`` voxels standing on them) qualify, and
    the nearest to the camera (smallest distance d) wins: the table lies between the camera and the floor and
@@ -120,6 +121,18 @@ class Footprint:
         cv2.fillConvexPoly(grid, cv2.convexHull(cells), 1)
         return cls(basis, origin, cell, grid.astype(bool))
 
+    def grown(self, margin: float) -> "Footprint":
+        """The footprint grown by margin metres on every side (shrunk for a negative margin)."""
+        import cv2
+
+        k = int(np.ceil(abs(margin) / self.cell))
+        if k == 0:
+            return self
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
+        grid = np.pad(self.grid.astype(np.uint8), k)
+        grid = cv2.dilate(grid, disc) if margin > 0 else cv2.erode(grid, disc)
+        return Footprint(self.basis, self.origin - k * self.cell, self.cell, grid.astype(bool))
+
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Whether each point's foot (its projection onto the plane) falls on the footprint."""
         ij = np.floor((points @ self.basis.T - self.origin) / self.cell).astype(np.int64)
@@ -138,6 +151,7 @@ class SupportCandidate:
     pixels: int
     density: float
     on_top: np.ndarray
+    area: float
 
     @property
     def support(self) -> int:
@@ -156,16 +170,16 @@ def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height:
     band = (h > min_height) & (h <= max_height) & ~fit.inliers
     on_top = np.zeros(len(points), dtype=bool)
     on_top[band] = footprint.contains(points[band])
-    return SupportCandidate(fit, footprint, int(pixels[fit.inliers].sum()), density, on_top)
+    return SupportCandidate(fit, footprint, int(pixels[fit.inliers].sum()), density, on_top, float(area))
 
 
 def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
                  max_planes: int = 3, min_plane_points: int = 300, min_density: float = 0.25,
-                 min_support: int = 50, footprint_cell: float = 0.02, seed: int = 0,
+                 min_area: float = 0.1, min_support: int = 50, footprint_cell: float = 0.02, seed: int = 0,
                  **ransac) -> tuple[SupportCandidate | None, bool]:
     """The supporting plane of (N, 3) voxel centroids (metres; `pixels` per voxel) by the rule in this module's
     docstring, and whether it qualified (has objects on it). Planes are extracted in turn by `segment_plane`,
-    each among the points that are neither inliers of an earlier plane nor standing on one."""
+    each among the points that are no earlier plane's inliers."""
     remaining = np.ones(len(points), dtype=bool)
     found: list[SupportCandidate] = []
     for k in range(max_planes):
@@ -180,17 +194,17 @@ def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_
         c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, footprint_cell,
                       leaf)
         found.append(c)
-        remaining &= ~full & ~c.on_top
-    return choose_support(found, min_density, min_support)
+        remaining &= ~full
+    return choose_support(found, min_density, min_area, min_support)
 
 
-def choose_support(found: list[SupportCandidate], min_density: float = 0.25,
+def choose_support(found: list[SupportCandidate], min_density: float = 0.25, min_area: float = 0.1,
                    min_support: int = 50) -> tuple[SupportCandidate | None, bool]:
     """Apply the support rule to measured candidates: (the support, True), or (the largest real plane or None,
     False) when no candidate has objects on it."""
-    real = [c for c in found if c.density >= min_density]
-    free = [c for c in real
-            if not any(o is not c and o.on_top[c.fit.inliers].mean() > 0.5 for o in real)]
+    real = [c for c in found if c.density >= min_density and c.area >= min_area]
+    free = [c for c in real if not any(o is not c and abs(o.fit.normal @ c.fit.normal) > 0.9
+                                       and o.on_top[c.fit.inliers].mean() > 0.5 for o in real)]
     supported = [c for c in free if c.support >= min_support]
     if supported:
         return min(supported, key=lambda c: c.fit.d), True

@@ -95,3 +95,35 @@ def link_neighbours_dense(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dt
             j = dense[n[0], n[1], n[2]]
             if j >= 0 and wp.length(centroids[j] - c) <= tolerance:
                 union(parent, i, j)
+
+
+@wp.func
+def dense_at(dense: wp.array3d(dtype=wp.int32), n: wp.vec3i):
+    """Voxel index in dense cell n, -1 outside the grid or empty."""
+    if n[0] < 0 or n[1] < 0 or n[2] < 0 or n[0] >= dense.shape[0] or n[1] >= dense.shape[1] or n[2] >= dense.shape[2]:
+        return -1
+    return dense[n[0], n[1], n[2]]
+
+
+@wp.kernel
+def grow_labels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), cluster: wp.array(dtype=wp.int32),
+                origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int, label_in: wp.array(dtype=wp.int32),
+                label_out: wp.array(dtype=wp.int32)):
+    """One step of growing piece labels into unlabelled (-1) voxels of the same cluster: each takes the label of
+    its nearest labelled neighbour within `reach` cells."""
+    i = wp.tid()
+    label_out[i] = label_in[i]
+    if cluster[i] < 0 or label_in[i] >= 0:
+        return
+    g = grid[i] - origin
+    c = centroids[i]
+    best = float(1.0e30)
+    for dx in range(-reach, reach + 1):
+        for dy in range(-reach, reach + 1):
+            for dz in range(-reach, reach + 1):
+                j = dense_at(dense, g + wp.vec3i(dx, dy, dz))
+                if j >= 0 and label_in[j] >= 0 and cluster[j] == cluster[i]:
+                    d = wp.length(centroids[j] - c)
+                    if d < best:
+                        best = d
+                        label_out[i] = label_in[j]

@@ -1,0 +1,70 @@
+"""Splitting touching objects: voxel normals and concave creases, on the dense grid of kept voxels.
+
+Objects that touch or stand on each other meet in a concave crease (a valley seen from the camera), while
+each object alone is mostly convex. A voxel lies in a crease when its neighbours' centroid is nearer the
+camera than its own tangent plane: ((mean of neighbours) - centroid) . normal > threshold.
+"""
+import warp as wp
+
+from .components import dense_at, union
+
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
+
+@wp.kernel
+def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
+                  origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int, min_neighbours: int,
+                  threshold: float, crease: wp.array(dtype=wp.int32), normals: wp.array(dtype=wp.vec3)):
+    """Normal (toward the camera, from the covariance of kept neighbours within `reach` cells) and crease flag of
+    each kept voxel."""
+    i = wp.tid()
+    crease[i] = 0
+    normals[i] = wp.vec3(0.0, 0.0, 0.0)
+    if keep[i] == 0:
+        return
+    g = grid[i] - origin
+    c = centroids[i]
+    n = int(0)
+    s = wp.vec3(0.0, 0.0, 0.0)
+    cov = wp.mat33(0.0)
+    for dx in range(-reach, reach + 1):
+        for dy in range(-reach, reach + 1):
+            for dz in range(-reach, reach + 1):
+                j = dense_at(dense, g + wp.vec3i(dx, dy, dz))
+                if j >= 0 and j != i:
+                    d = centroids[j] - c
+                    s += d
+                    cov += wp.outer(d, d)
+                    n += 1
+    if n < min_neighbours:
+        return
+    mean = s / float(n)
+    cov = cov / float(n) - wp.outer(mean, mean)
+    q, e = wp.eig3(cov)
+    k = int(0)
+    if e[1] < e[k]:
+        k = 1
+    if e[2] < e[k]:
+        k = 2
+    normal = wp.vec3(q[0, k], q[1, k], q[2, k])
+    if wp.dot(normal, c) > 0.0:
+        normal = -normal
+    normals[i] = normal
+    if wp.dot(mean, normal) > threshold:
+        crease[i] = 1
+
+
+@wp.kernel
+def link_pieces(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), piece: wp.array(dtype=wp.int32),
+                origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), offsets: wp.array(dtype=wp.vec3i),
+                tolerance: float, parent: wp.array(dtype=wp.int32)):
+    """Union kept, non-crease voxels (piece[i] != 0) with such neighbours within tolerance (metres)."""
+    i = wp.tid()
+    if piece[i] == 0:
+        return
+    g = grid[i] - origin
+    c = centroids[i]
+    for k in range(offsets.shape[0]):
+        j = dense_at(dense, g + offsets[k])
+        if j >= 0 and piece[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
+            union(parent, i, j)
