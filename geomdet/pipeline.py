@@ -45,9 +45,9 @@ class ProposalConfig:
     object's face."""
     min_plane_points: int = 300
     """voxels a candidate plane must hold."""
-    min_plane_area: float = 0.1
+    min_plane_area: float = 0.06
     """a candidate plane's footprint must span this many square metres (a table, not a box face)."""
-    min_plane_density: float = 0.25
+    min_plane_density: float = 0.15
     """a candidate plane's inliers must fill this fraction of its footprint (leaf-sized cells)."""
     min_height: float = 0.005
     """lowest kept point above the plane (metres); at least distance_threshold in effect."""

@@ -4,11 +4,13 @@ The table is not always the largest plane: seen from afar, the floor or a wall c
 several planes are extracted in turn (each among the points the earlier ones left) and the support is chosen
 by this rule (see `choose_support`):
 
-1. a candidate must be a real surface big enough for a table: its inliers cover at least ``min_density`` of
-   its footprint (the convex hull of its inliers' feet), which spans at least ``min_area``; scattered points
-   that happen to fit a plane, and the faces of most boxes, do not qualify;
-2. a candidate that stands on a parallel one (most of its inliers in the other's height band, over its
-   footprint) is the face of an object on it, like the top of a box or of a stack, and is dropped;
+1. a candidate is the largest connected patch of a plane's inliers, and must be a real surface big enough
+   for a table: its inliers cover at least ``min_density`` of its footprint (the convex hull of their feet),
+   which spans at least ``min_area``; scattered points that happen to fit a plane, the coplanar fronts of
+   boxes in a row, and the faces of most boxes do not qualify;
+2. a candidate that stands on another (over half of its inliers in the other's height band and over its
+   footprint if the two are parallel, over 80 % if not) is the face of an object on it, like the top of a
+   box or of a stack, and is dropped, unless the other also stands on it (a small table against a wall);
 3. of the rest, those with objects on them (at least ``min_support`` voxels standing on them) qualify, and
    the nearest to the camera (smallest distance d) wins: the table lies between the camera and the floor and
    in front of the wall. With no qualifying candidate, the largest plane is reported and nothing detected.
@@ -159,10 +161,32 @@ class SupportCandidate:
         return int(self.on_top.sum())
 
 
+def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float, bridge: np.ndarray | None = None) -> PlaneFit:
+    """The plane with only the inliers of its largest 8-connected patch on a grid of `cell` metres; `bridge`
+    points (on the plane but claimed by another) connect patches without becoming inliers."""
+    import cv2
+
+    idx = np.flatnonzero(fit.inliers | bridge) if bridge is not None else np.flatnonzero(fit.inliers)
+    uv = points[idx] @ plane_basis(fit.normal).T
+    ij = ((uv - uv.min(axis=0)) / cell).astype(np.int32)
+    grid = np.zeros(ij.max(axis=0) + 1, dtype=np.uint8)
+    grid[ij[:, 0], ij[:, 1]] = 1
+    n, labels = cv2.connectedComponents(grid, connectivity=8)
+    if n <= 2:
+        return fit
+    lab = labels[ij[:, 0], ij[:, 1]]
+    own = fit.inliers[idx]
+    keep = np.zeros(len(points), dtype=bool)
+    keep[idx[own & (lab == np.argmax(np.bincount(lab[own])))]] = True
+    return PlaneFit(fit.normal, fit.d, keep)
+
+
 def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height: float, max_height: float,
-              cell: float, leaf: float) -> SupportCandidate:
-    """Measure a plane as a support candidate: footprint, inlier density over it (fraction of footprint cells of
-    leaf size that hold an inlier), and which points stand on it."""
+              cell: float, leaf: float, bridge: np.ndarray | None = None) -> SupportCandidate:
+    """Measure a plane as a support candidate: its largest connected patch of inliers (a surface, not the
+    coplanar faces of several objects), the patch's footprint, inlier density over it (fraction of footprint
+    cells of leaf size that hold an inlier), and which points stand on it."""
+    fit = largest_patch(points, fit, cell, bridge)
     footprint = Footprint.of(points[fit.inliers], fit.normal, cell)
     area = footprint.grid.sum() * cell * cell
     density = float(fit.inliers.sum() * leaf * leaf / max(area, 1e-9))
@@ -174,13 +198,15 @@ def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height:
 
 
 def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
-                 max_planes: int = 3, min_plane_points: int = 300, min_density: float = 0.25,
-                 min_area: float = 0.1, min_support: int = 50, footprint_cell: float = 0.02, seed: int = 0,
+                 max_planes: int = 3, min_plane_points: int = 300, min_density: float = 0.15,
+                 min_area: float = 0.06, min_support: int = 50, footprint_cell: float = 0.02, seed: int = 0,
                  **ransac) -> tuple[SupportCandidate | None, bool]:
     """The supporting plane of (N, 3) voxel centroids (metres; `pixels` per voxel) by the rule in this module's
     docstring, and whether it qualified (has objects on it). Planes are extracted in turn by `segment_plane`,
-    each among the points that are no earlier plane's inliers."""
+    each among the points that are no earlier plane's inliers; where a plane crosses an earlier one, the
+    points they share still connect its patches."""
     remaining = np.ones(len(points), dtype=bool)
+    threshold = ransac.get("distance_threshold", 0.015)
     found: list[SupportCandidate] = []
     for k in range(max_planes):
         idx = np.flatnonzero(remaining)
@@ -191,20 +217,25 @@ def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_
             break
         full = np.zeros(len(points), dtype=bool)
         full[idx[fit.inliers]] = True
+        bridge = ~remaining & (np.abs(fit.height(points)) <= threshold)
         c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, footprint_cell,
-                      leaf)
+                      leaf, bridge)
         found.append(c)
         remaining &= ~full
-    return choose_support(found, min_density, min_area, min_support)
+    return choose_support(found, min_density, min_area, min_support, min_plane_points)
 
 
-def choose_support(found: list[SupportCandidate], min_density: float = 0.25, min_area: float = 0.1,
-                   min_support: int = 50) -> tuple[SupportCandidate | None, bool]:
+def choose_support(found: list[SupportCandidate], min_density: float = 0.15, min_area: float = 0.06,
+                   min_support: int = 50, min_points: int = 300) -> tuple[SupportCandidate | None, bool]:
     """Apply the support rule to measured candidates: (the support, True), or (the largest real plane or None,
     False) when no candidate has objects on it."""
-    real = [c for c in found if c.density >= min_density and c.area >= min_area]
-    free = [c for c in real if not any(o is not c and abs(o.fit.normal @ c.fit.normal) > 0.9
-                                       and o.on_top[c.fit.inliers].mean() > 0.5 for o in real)]
+    real = [c for c in found
+            if c.density >= min_density and c.area >= min_area and c.fit.inliers.sum() >= min_points]
+    def stands_on(c, o):
+        share = o.on_top[c.fit.inliers].mean()
+        return share > (0.5 if abs(o.fit.normal @ c.fit.normal) > 0.9 else 0.8)
+
+    free = [c for c in real if not any(o is not c and stands_on(c, o) and not stands_on(o, c) for o in real)]
     supported = [c for c in free if c.support >= min_support]
     if supported:
         return min(supported, key=lambda c: c.fit.d), True
