@@ -17,7 +17,7 @@ import numpy as np
 from .camera import CameraModel
 from .frame import Frame, find_frames, load_png_pair
 
-STAGES = ("voxels", "plane", "cluster", "objects", "total")
+STAGES = ("voxels", "plane", "cluster", "split", "objects", "total")
 
 
 def add_arguments(p):
@@ -98,7 +98,7 @@ def run(args) -> int:
     for f in frames:
         pipe.detect(f)
     ours = {s: [] for s in STAGES}
-    theirs = {s: [] for s in STAGES if s != "objects"}
+    theirs = {s: [] for s in STAGES if s not in ("split", "objects")}
     counts_ours, counts_o3d = [], []
     for _ in tqdm(range(args.repeat), desc="bench", unit="pass", file=sys.stderr, disable=args.json):
         for f in frames:

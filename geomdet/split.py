@@ -10,18 +10,52 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .cluster import dense_grid, half_neighbourhood
+from .cluster import components_to_clusters, dense_grid, half_neighbourhood
 from .kernels import components as kc
 from .kernels import split as ks
 from .voxels import VoxelCloud
 
 
+def _components(voxels: VoxelCloud, mask: np.ndarray, origin, dense, tolerance: float, device: str) -> np.ndarray:
+    """Connected components (smallest member index, -1 outside mask) of the masked voxels on the dense grid."""
+    n = len(voxels)
+    reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
+    wp_mask = wp.array(mask.astype(np.int32), dtype=wp.int32, device=device)
+    parent = wp.empty(n, dtype=wp.int32, device=device)
+    wp.launch(kc.init_parents, dim=n, inputs=[wp_mask], outputs=[parent], device=device)
+    wp.launch(ks.link_pieces, dim=n,
+              inputs=[voxels.wp_grid, voxels.wp_centroids, wp_mask, origin, dense,
+                      wp.array(half_neighbourhood(reach), dtype=wp.vec3i, device=device), float(tolerance)],
+              outputs=[parent], device=device)
+    out = wp.empty(n, dtype=wp.int32, device=device)
+    wp.launch(kc.flatten_roots, dim=n, inputs=[parent, wp_mask], outputs=[out], device=device)
+    return out.numpy()
+
+
+def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: float) -> np.ndarray:
+    """Crease components wider than max_width metres (+-2 sigma across their length): concave surfaces such as
+    a bowl's inside, not junctions between objects."""
+    wide = np.zeros(len(voxels), dtype=bool)
+    for members in components_to_clusters(crease_label, 1):
+        if len(members) < 8:
+            continue
+        q = voxels.centroids[members].astype(np.float64)
+        q -= q.mean(axis=0)
+        width = 4.0 * np.sqrt(max(np.linalg.eigvalsh(q.T @ q / len(q))[1], 0.0))
+        if width > max_width:
+            wide[members] = True
+    return wide
+
+
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02, normal_reach: int = 2,
-                   min_neighbours: int = 8, crease_depth: float = 0.002, min_piece: int = 40, grow_steps: int = 8,
+                   min_neighbours: int = 8, crease_depth: float = 0.002, crease_dilation: int = 1,
+                   max_crease_width: float = 0.1, min_piece: int = 40, grow_steps: int = 4,
                    device: str = "cpu", max_dense_cells: int = 1 << 23) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within normal_reach cells) sit more than crease_depth metres in
-    front of their tangent plane. Pieces under min_piece voxels are dissolved into their neighbours."""
+    front of their tangent plane, grown by crease_dilation cells to close gaps. Creases wider than
+    max_crease_width metres are concave surfaces and do not cut. Pieces under min_piece voxels are dissolved
+    into their neighbours; crease voxels no piece reaches in grow_steps cells are dropped."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -36,18 +70,16 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
     wp.launch(ks.crease_voxels, dim=n,
               inputs=[voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(normal_reach),
                       int(min_neighbours), float(crease_depth)], outputs=[crease, normals], device=device)
-    piece_mask = keep & (crease.numpy() == 0)
-    reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
-    parent = wp.empty(n, dtype=wp.int32, device=device)
-    wp_piece = wp.array(piece_mask.astype(np.int32), dtype=wp.int32, device=device)
-    wp.launch(kc.init_parents, dim=n, inputs=[wp_piece], outputs=[parent], device=device)
-    wp.launch(ks.link_pieces, dim=n,
-              inputs=[voxels.wp_grid, voxels.wp_centroids, wp_piece, origin, dense,
-                      wp.array(half_neighbourhood(reach), dtype=wp.vec3i, device=device), float(tolerance)],
-              outputs=[parent], device=device)
-    pieces = wp.empty(n, dtype=wp.int32, device=device)
-    wp.launch(kc.flatten_roots, dim=n, inputs=[parent, wp_piece], outputs=[pieces], device=device)
-    label = pieces.numpy().copy()
+    for _ in range(crease_dilation):
+        grown = wp.empty_like(crease)
+        wp.launch(ks.dilate, dim=n, inputs=[voxels.wp_grid, crease, origin, dense], outputs=[grown], device=device)
+        crease = grown
+    cut = keep & (crease.numpy() != 0)
+    if not cut.any():
+        return root
+    cut &= ~_surface_creases(voxels, _components(voxels, cut, origin, dense, 1.5 * voxels.leaf, device),
+                             max_crease_width)
+    label = _components(voxels, keep & ~cut, origin, dense, tolerance, device).copy()
     ids, counts = np.unique(label[label >= 0], return_counts=True)
     label[np.isin(label, ids[counts < min_piece])] = -1
     wp_cluster = wp.array(root.astype(np.int32), dtype=wp.int32, device=device)
@@ -59,5 +91,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
         a, b = b, a
     label = a.numpy().copy()
     lost = keep & (label < 0)
-    label[lost] = root[lost] + n  # voxels no piece reached keep their cluster, apart from every piece
-    return np.where(keep, label, -1).astype(np.int32)
+    pieced = np.zeros(n + 1, dtype=bool)
+    pieced[np.unique(root[keep & (label >= 0)])] = True
+    whole = lost & ~pieced[np.where(root >= 0, root, n)]
+    label[whole] = root[whole]  # a cluster no piece survived in stays whole; other leftovers are crease, dropped
+    return np.where(keep & (label >= 0), label, -1).astype(np.int32)

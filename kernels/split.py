@@ -68,3 +68,20 @@ def link_pieces(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec
         j = dense_at(dense, g + offsets[k])
         if j >= 0 and piece[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
             union(parent, i, j)
+
+
+@wp.kernel
+def dilate(grid: wp.array(dtype=wp.vec3i), mask_in: wp.array(dtype=wp.int32), origin: wp.vec3i,
+           dense: wp.array3d(dtype=wp.int32), mask_out: wp.array(dtype=wp.int32)):
+    """mask_out[i] = 1 where voxel i or one of its 26 neighbours is set in mask_in (closes gaps in a crease)."""
+    i = wp.tid()
+    mask_out[i] = mask_in[i]
+    if mask_in[i] != 0:
+        return
+    g = grid[i] - origin
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                j = dense_at(dense, g + wp.vec3i(dx, dy, dz))
+                if j >= 0 and mask_in[j] != 0:
+                    mask_out[i] = 1
