@@ -18,6 +18,7 @@ class Scene:
     table_height: float = 0.75  # floor is at z = -table_height
     boxes: list[tuple[tuple[float, float, float], tuple[float, float, float]]] = field(default_factory=list)
     wall_y: float | None = None  # a wall at y = wall_y facing -y
+    cylinders: list[tuple[float, float, float, float]] = field(default_factory=list)  # upright (x, y, radius, height)
 
 
 def look_at(eye, target) -> tuple[np.ndarray, np.ndarray]:
@@ -42,6 +43,23 @@ def _slab(o, d, lo, hi):
     return np.where(hit, np.where(tmin > 0, tmin, np.inf), np.inf)
 
 
+def _cylinder(o, d, x, y, radius, height):
+    """Ray entry distance into an upright cylinder standing on z = 0 (side and top cap), inf when missed."""
+    ox, oy = o[0] - x, o[1] - y
+    a = d[:, 0] ** 2 + d[:, 1] ** 2
+    b = 2 * (ox * d[:, 0] + oy * d[:, 1])
+    c = ox ** 2 + oy ** 2 - radius ** 2
+    disc = b * b - 4 * a * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ts = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+        zs = o[2] + ts * d[:, 2]
+        side = np.where((disc >= 0) & (ts > 0) & (zs >= 0) & (zs <= height), ts, np.inf)
+        tc = (height - o[2]) / d[:, 2]
+        px, py = ox + tc * d[:, 0], oy + tc * d[:, 1]
+        cap = np.where((tc > 0) & (px ** 2 + py ** 2 <= radius ** 2), tc, np.inf)
+    return np.minimum(side, cap)
+
+
 def render(scene: Scene, eye, target, intr: Intrinsics, noise_m: float = 0.0, seed: int = 0) -> np.ndarray:
     """Depth image (H, W) float32 metres of the scene seen from eye looking at target."""
     R, c = look_at(eye, target)
@@ -61,6 +79,8 @@ def render(scene: Scene, eye, target, intr: Intrinsics, noise_m: float = 0.0, se
             t = np.where(tw > 0, np.minimum(t, tw), t)
     for lo, hi in scene.boxes:
         t = np.minimum(t, _slab(c, d, np.asarray(lo, float), np.asarray(hi, float)))
+    for x, y, r, h in scene.cylinders:
+        t = np.minimum(t, _cylinder(c, d, x, y, r, h))
     depth = np.where(np.isfinite(t), t, 0.0).reshape(intr.height, intr.width)
     if noise_m:
         rng = np.random.default_rng(seed)

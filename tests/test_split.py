@@ -1,0 +1,95 @@
+"""Splitting touching and stacked objects (geomdet.split) and the segmentation metric (geomdet.evalseg)."""
+import numpy as np
+import pytest
+
+from geomdet import CameraModel, Frame
+from geomdet.evalseg import overlap_prf
+from geomdet.pipeline import Pipeline, ProposalConfig
+from scenes import KINECT, Scene, look_at, render
+
+EYE, TARGET = (0.05, -0.65, 0.55), (0.0, 0.0, 0.05)
+
+
+def detect(scene, split=True, noise_m=0.0015):
+    depth = render(scene, EYE, TARGET, KINECT, noise_m=noise_m)
+    return Pipeline(ProposalConfig(split=split)).detect(Frame.from_arrays(depth, None, CameraModel(KINECT)))
+
+
+def world(det):
+    R, c = look_at(EYE, TARGET)
+    return [np.asarray(o.position) @ R.T + c for o in det.objects]
+
+
+def inside(p, lo, hi, margin=0.01):
+    return bool(np.all(p >= np.subtract(lo, margin)) and np.all(p <= np.add(hi, margin)))
+
+
+CASES = {
+    "box on a box": Scene(boxes=[((-0.12, -0.09, 0.0), (0.12, 0.09, 0.1)), ((-0.07, -0.05, 0.1), (0.05, 0.06, 0.17))]),
+    "boxes face to face": Scene(boxes=[((-0.16, -0.07, 0.0), (0.0, 0.07, 0.12)), ((0.0, -0.04, 0.0), (0.1, 0.1, 0.2))]),
+    "can against a box": Scene(boxes=[((-0.15, -0.06, 0.0), (0.0, 0.08, 0.15))], cylinders=[(0.04, 0.0, 0.04, 0.11)]),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_touching_objects_are_split(name):
+    scene = CASES[name]
+    parts = [(lo, hi) for lo, hi in scene.boxes] + [((x - r, y - r, 0.0), (x + r, y + r, h))
+                                                    for x, y, r, h in scene.cylinders]
+    assert len(detect(scene, split=False).objects) == 1, "the paper's clustering merges them"
+    det = detect(scene)
+    assert len(det.objects) == len(parts), f"{name}: {len(det.objects)} objects"
+    centres = world(det)
+    for lo, hi in parts:
+        assert sum(inside(p, lo, hi) for p in centres) == 1, f"{name}: no single detection inside {lo}-{hi}"
+
+
+@pytest.mark.parametrize("scene", [
+    Scene(boxes=[((-0.1, -0.07, 0.0), (0.1, 0.07, 0.15))]),
+    Scene(cylinders=[(0.0, 0.0, 0.05, 0.14)]),
+    Scene(boxes=[((-0.12, -0.08, 0.0), (0.12, 0.08, 0.08))], cylinders=[(0.3, 0.1, 0.035, 0.1)]),
+], ids=["box", "can", "separate box and can"])
+def test_convex_objects_are_not_split(scene):
+    assert len(detect(scene).objects) == len(scene.boxes) + len(scene.cylinders)
+
+
+YCB = ["025_mug", "024_bowl", "003_cracker_box", "006_mustard_bottle"]
+
+
+@pytest.fixture(scope="module")
+def synthesizer():
+    from conftest import ROOT
+
+    meshes = ROOT.parent / "shared" / "data" / "ycb"
+    if not meshes.is_dir():
+        pytest.skip(f"YCB meshes not found at {meshes}")
+    from geomdet.synth import MeshLibrary, Synthesizer
+
+    return Synthesizer(MeshLibrary(meshes, texture_size=256), light_shadows=False)
+
+
+@pytest.mark.parametrize("mesh", YCB)
+def test_single_ycb_objects_are_not_split(synthesizer, mesh):
+    """A mug with its handle, a bowl, textured boxes: each one object from three views (texture edges cannot
+    split what geometry joins)."""
+    pipe = Pipeline()
+    for index in range(3):
+        scene = synthesizer.scene(seed=5, index=index, names=[mesh])
+        frame = synthesizer.render(scene, synthesizer.poses(scene, 1)[0], np.random.default_rng(index))
+        det = pipe.detect(Frame.from_arrays(frame.depth, frame.color, synthesizer.camera))
+        assert len(det.objects) == 1, f"{mesh} view {index}: {len(det.objects)} objects"
+
+
+def test_overlap_prf_by_hand():
+    gt = np.zeros((4, 6), np.uint16)
+    gt[:, :3], gt[:, 3:] = 1, 2
+    pred = np.zeros_like(gt)
+    pred[:, :3] = 5  # object 1 exactly
+    pred[:2, 3:] = 7  # half of object 2
+    m = overlap_prf(pred, gt, np.ones_like(gt, bool))
+    assert m["P"] == pytest.approx(1.0) and m["R"] == pytest.approx(18 / 24)
+    assert m["F"] == pytest.approx(2 * 0.75 / 1.75) and m["F75"] == pytest.approx(0.5)
+    merged = np.where(gt > 0, 9, 0).astype(np.uint16)  # one prediction over both objects
+    m = overlap_prf(merged, gt, np.ones_like(gt, bool))
+    assert m["P"] == pytest.approx(0.5) and m["R"] == pytest.approx(0.5) and m["F75"] == 0.0
+    assert overlap_prf(np.zeros_like(gt), gt, np.ones_like(gt, bool))["F"] == 0.0
