@@ -3,7 +3,8 @@
 ``WarpRayCaster`` runs one Warp kernel (``wp.Mesh`` + ``mesh_query_ray``) on ``cpu`` or ``cuda:N``;
 ``Open3DRayCaster`` uses Open3D's Embree-backed RaycastingScene, which is faster on a small CPU.
 Both keep each registered mesh in its own local frame (its BVH is built once and reused), and both answer
-a batch of jobs -- rays already expressed in a mesh's local frame -- with the closest hit per ray.
+a batch of jobs -- rays from one origin, already expressed in a mesh's local frame -- with the closest hit
+per ray.
 
 Barycentric convention of the answers (Embree's): the hit point is ``(1 - b1 - b2) v0 + b1 v1 + b2 v2`` for
 the hit triangle ``(v0, v1, v2)``.
@@ -37,10 +38,11 @@ class Hits:
 
 @dataclass(frozen=True)
 class RayJob:
-    """Rays to cast against one registered mesh: origins and directions (N, 3) in the mesh's local frame."""
+    """Rays to cast against one registered mesh: a shared origin (3,) and directions (N, 3), both in the mesh's
+    local frame (a pinhole camera's rays)."""
 
     key: str
-    origins: np.ndarray
+    origin: np.ndarray
     dirs: np.ndarray
 
 
@@ -73,10 +75,12 @@ def _check_mesh(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray
 
 
 def _check_job(job: RayJob) -> tuple[np.ndarray, np.ndarray]:
-    o = np.ascontiguousarray(job.origins, dtype=np.float32).reshape(-1, 3)
-    d = np.ascontiguousarray(job.dirs, dtype=np.float32).reshape(-1, 3)
-    if len(o) != len(d):
-        raise RayCastError(f"job {job.key!r}: {len(o)} origins but {len(d)} directions")
+    o = np.asarray(job.origin, dtype=np.float32).reshape(-1)
+    d = np.asarray(job.dirs, dtype=np.float32)
+    if o.shape != (3,) or not np.all(np.isfinite(o)):
+        raise RayCastError(f"job {job.key!r}: origin must be a finite 3-vector, got {job.origin!r}")
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise RayCastError(f"job {job.key!r}: directions must be (N, 3), got shape {d.shape}")
     return o, d
 
 
@@ -110,10 +114,13 @@ class Open3DRayCaster:
             if job.key not in self._scenes:
                 raise RayCastError(f"no mesh registered under {job.key!r}")
             o, d = _check_job(job)
-            if len(o) == 0:
+            if len(d) == 0:
                 out.append(_empty_hits())
                 continue
-            rays = self._o3d.core.Tensor(np.hstack([o, d]))
+            rays = np.empty((len(d), 6), np.float32)
+            rays[:, :3] = o
+            rays[:, 3:] = d
+            rays = self._o3d.core.Tensor.from_numpy(rays)
             r = self._scenes[job.key].cast_rays(rays, nthreads=self.nthreads)
             prim = r["primitive_ids"].numpy().astype(np.int64)
             prim[prim == self._o3d.t.geometry.RaycastingScene.INVALID_ID] = -1
@@ -126,12 +133,13 @@ def _empty_hits() -> Hits:
 
 
 @wp.kernel
-def closest_hit(mesh_ids: wp.array(dtype=wp.uint64), ray_mesh: wp.array(dtype=wp.int32),
-                origins: wp.array(dtype=wp.vec3), dirs: wp.array(dtype=wp.vec3), max_t: float,
+def closest_hit(job_mesh: wp.array(dtype=wp.uint64), job_origin: wp.array(dtype=wp.vec3),
+                ray_job: wp.array(dtype=wp.int32), dirs: wp.array(dtype=wp.vec3), max_t: float,
                 t_out: wp.array(dtype=float), prim_out: wp.array(dtype=wp.int32), bary_out: wp.array(dtype=wp.vec2)):
-    """Closest hit of ray i against the mesh ``mesh_ids[ray_mesh[i]]`` (ray in that mesh's local frame)."""
+    """Closest hit of ray i of job j = ray_job[i] against mesh job_mesh[j], from job_origin[j] (mesh frame)."""
     i = wp.tid()
-    q = wp.mesh_query_ray(mesh_ids[ray_mesh[i]], origins[i], dirs[i], max_t)
+    j = ray_job[i]
+    q = wp.mesh_query_ray(job_mesh[j], job_origin[j], dirs[i], max_t)
     if q.result:
         t_out[i] = q.t
         prim_out[i] = q.face
@@ -147,7 +155,6 @@ class WarpRayCaster:
     """Ray casting with Warp's BVH on ``cpu`` or ``cuda:N``: all jobs of a call go out in one kernel launch."""
 
     def __init__(self, device: str = "cpu", max_t: float = 1.0e6):
-        self._wp = wp
         try:
             self._device = wp.get_device(device)
         except Exception as e:  # warp raises several types for unknown or unavailable devices
@@ -159,7 +166,6 @@ class WarpRayCaster:
     def add_mesh(self, key: str, vertices: np.ndarray, triangles: np.ndarray) -> None:
         """Register (or replace) a mesh under ``key``; builds its BVH on the device now."""
         v, f = _check_mesh(vertices, triangles)
-        wp = self._wp
         self._meshes[key] = wp.Mesh(points=wp.array(v, dtype=wp.vec3, device=self._device),
                                     indices=wp.array(f.ravel(), dtype=wp.int32, device=self._device))
 
@@ -170,28 +176,25 @@ class WarpRayCaster:
         return key in self._meshes
 
     def cast(self, jobs: list[RayJob]) -> list[Hits]:
-        wp = self._wp
-        keys = sorted({job.key for job in jobs})
-        missing = [k for k in keys if k not in self._meshes]
+        missing = [job.key for job in jobs if job.key not in self._meshes]
         if missing:
             raise RayCastError(f"no mesh registered under {missing[0]!r}")
-        slot = {k: i for i, k in enumerate(keys)}
         checked = [_check_job(job) for job in jobs]
-        sizes = [len(o) for o, _ in checked]
+        sizes = [len(d) for _, d in checked]
         n = sum(sizes)
         if n == 0:
             return [_empty_hits() for _ in jobs]
-        origins = np.concatenate([o for o, _ in checked])
         dirs = np.concatenate([d for _, d in checked])
-        ray_mesh = np.repeat(np.array([slot[j.key] for j in jobs], np.int32), sizes)
+        ray_job = np.repeat(np.arange(len(jobs), dtype=np.int32), sizes)
         dev = self._device
-        ids = wp.array(np.array([self._meshes[k].id for k in keys], np.uint64), dtype=wp.uint64, device=dev)
+        meshes = np.array([self._meshes[job.key].id for job in jobs], np.uint64)
         t = wp.empty(n, dtype=float, device=dev)
         prim = wp.empty(n, dtype=wp.int32, device=dev)
         bary = wp.empty(n, dtype=wp.vec2, device=dev)
         wp.launch(closest_hit, dim=n, device=dev,
-                  inputs=[ids, wp.array(ray_mesh, dtype=wp.int32, device=dev),
-                          wp.array(origins, dtype=wp.vec3, device=dev), wp.array(dirs, dtype=wp.vec3, device=dev),
+                  inputs=[wp.array(meshes, dtype=wp.uint64, device=dev),
+                          wp.array(np.stack([o for o, _ in checked]), dtype=wp.vec3, device=dev),
+                          wp.array(ray_job, dtype=wp.int32, device=dev), wp.array(dirs, dtype=wp.vec3, device=dev),
                           self.max_t],
                   outputs=[t, prim, bary])
         t, prim, bary = t.numpy(), prim.numpy(), bary.numpy()

@@ -1,0 +1,444 @@
+"""What a simulated RGB-D sensor sees: ray-cast views of a scene, shading, and the sensor's imperfections.
+
+A view casts one ray per pixel of a pinhole camera. The static environment takes every ray; each object only
+takes the rays inside its projected bounding box, in its own local frame, so meshes are registered once and new
+scenes cost no BVH builds. Hits are composited by distance. Per-pixel work is kept to a few array passes
+(textures through cv2.remap, irradiance at half resolution) because it, not the ray casting, bounds the CPU rate.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .camera import Intrinsics
+from .kernels.raycast import RayCaster, RayJob
+from .synth_scene import TOP_TRIANGLE, Model, Scene, TextureBank, look_at
+
+ENV_KEY = "__environment__"
+_SRGB_TO_LINEAR = ((np.arange(256) / 255.0) ** 2.2).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Sensor imperfections (Kinect v1 like). Lengths in metres, angles as cosines, images in pixels.
+
+    Depth: axial noise sigma(z) = noise_a + noise_b (z - noise_z0)^2 (Nguyen et al. 2012), millimetre
+    quantisation (always: it is the PNG's unit), valid range, pixels the IR projector (``projector_baseline`` m
+    along the depth camera's x axis, 0 = none) cannot light, grazing surfaces (|cos| below 2 ``grazing_cos``
+    drop more and more often, always below ``grazing_cos``), ragged depth edges (jumps above ``edge_jump`` +
+    ``edge_jump_z`` z dropped with probability ``edge_dropout``), random holes (Poisson mean ``holes`` per
+    frame, radius range ``hole_radius``) and isolated dropouts (``speckle`` fraction).
+    Colour: exposure gain range, gamma range, Gaussian blur sigma range (pixels), shot and read noise (linear
+    units), vignetting strength (fractional loss at the corners), white-balance jitter (fraction per channel).
+    """
+
+    noise_a: float = 0.0012
+    noise_b: float = 0.0019
+    noise_z0: float = 0.4
+    min_range: float = 0.4
+    max_range: float = 4.0
+    projector_baseline: float = 0.075
+    grazing_cos: float = 0.12
+    edge_jump: float = 0.01
+    edge_jump_z: float = 0.02
+    edge_dropout: float = 0.5
+    holes: float = 2.0
+    hole_radius: tuple[float, float] = (2.0, 10.0)
+    speckle: float = 0.0005
+    exposure: tuple[float, float] = (0.8, 1.25)
+    gamma: tuple[float, float] = (2.0, 2.4)
+    blur: tuple[float, float] = (0.5, 1.1)
+    shot_noise: float = 0.002
+    read_noise: float = 0.006
+    vignetting: float = 0.25
+    white_balance: float = 0.05
+
+    @classmethod
+    def ideal(cls) -> "SensorConfig":
+        """A perfect sensor: exact depth (quantised to mm) wherever a surface is in range; clean colour."""
+        return cls(noise_a=0.0, noise_b=0.0, projector_baseline=0.0, grazing_cos=0.0, edge_dropout=0.0, holes=0.0,
+                   speckle=0.0, exposure=(1.0, 1.0), gamma=(2.2, 2.2), blur=(0.0, 0.0), shot_noise=0.0,
+                   read_noise=0.0, vignetting=0.0, white_balance=0.0)
+
+    def sigma(self, z: np.ndarray) -> np.ndarray:
+        """Axial noise standard deviation (metres) at depth z (metres)."""
+        return self.noise_a + self.noise_b * (np.asarray(z) - self.noise_z0) ** 2
+
+
+@dataclass
+class View:
+    """One ray-cast image, flattened row-major. ``inst``: -1 nothing, 0 environment, k >= 1 the object with id k;
+    ``t``: distance along the unit ray (m, inf = miss); ``z``: camera-frame depth (m, 0 = miss); ``dirs``: unit
+    rays in the world frame; ``unoccluded``: per object id, the pixels it covers with every other surface
+    removed (its whole projection, also outside the image, when the view was cast with ``extend``)."""
+
+    intrinsics: Intrinsics
+    pose: np.ndarray
+    t: np.ndarray
+    z: np.ndarray
+    inst: np.ndarray
+    prim: np.ndarray
+    bary: np.ndarray
+    dirs: np.ndarray
+    unoccluded: dict = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.intrinsics.shape
+
+    def points(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """World points (M, 3) of the pixels ``idx`` (hits only: misses have t = inf)."""
+        p = self.dirs[idx]
+        p = p.copy() if isinstance(idx, slice) else p
+        p *= self.t[idx, None]
+        p += self.pose[:3, 3].astype(np.float32)
+        return p
+
+
+def pixel_dirs(intr: Intrinsics, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit viewing rays (N, 3) in the camera frame through pixel centres (u, v), and their z components."""
+    d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u, dtype=np.float64)], 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d.astype(np.float32), d[:, 2].astype(np.float32)
+
+
+def _table_top_hits(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Rays (mask) that hit the table top, with their distances written into t. The top is the environment's
+    highest surface and nothing of it lies between a camera and the top, so these rays need no casting."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tt = (np.float32(scene.table_height) - origin[2]) / dirs[:, 2]
+    hw, hd = scene.table_size[0] / 2, scene.table_size[1] / 2
+    top = tt > 0
+    top &= np.abs(origin[0] + tt * dirs[:, 0]) <= hw
+    top &= np.abs(origin[1] + tt * dirs[:, 1]) <= hd
+    t[top] = tt[top]
+    return top
+
+
+def _transform(v: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """Rows of v (N, 3) mapped by M (K, 3) as v @ M.T, or by M (K, 4) as affine, -> (N, K) float32; through
+    cv2.transform, many times faster than numpy's matmul for tall, thin arrays."""
+    M = np.asarray(M, np.float32)
+    if len(v) == 0:
+        return np.zeros((0, M.shape[0]), np.float32)
+    return cv2.transform(np.ascontiguousarray(v, np.float32).reshape(-1, 1, 3), M).reshape(-1, M.shape[0])
+
+
+def remap_rows(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap: bool) -> np.ndarray:
+    """Bilinear samples (M, C) of an image at float pixel coordinates x, y (M,), through cv2.remap."""
+    n = len(x)
+    if n == 0:
+        return np.zeros((0, img.shape[2]), img.dtype)
+    width = 1024
+    rows = -(-n // width)
+    mx = np.zeros(rows * width, np.float32)
+    my = np.zeros(rows * width, np.float32)
+    mx[:n], my[:n] = x, y
+    border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE
+    out = cv2.remap(img, mx.reshape(rows, width), my.reshape(rows, width), cv2.INTER_LINEAR, borderMode=border)
+    return out.reshape(rows * width, -1)[:n]
+
+
+class Renderer:
+    """Casts views of scenes through a RayCaster; keeps the registered meshes and per-camera ray tables."""
+
+    def __init__(self, caster: RayCaster, textures: TextureBank | None = None):
+        self.caster = caster
+        self.textures = textures or TextureBank()
+        self._rays: dict[Intrinsics, tuple[np.ndarray, np.ndarray]] = {}
+        self._registered: dict[str, Model] = {}
+        self._scene: Scene | None = None
+
+    @staticmethod
+    def key(model: Model) -> str:
+        return f"model:{model.name}"
+
+    def prepare(self, scene: Scene) -> None:
+        """Register the scene's environment and any of its meshes the caster does not hold yet."""
+        if self._scene is scene:
+            return
+        self.caster.add_mesh(ENV_KEY, scene.env_vertices, scene.env_triangles)
+        for obj in scene.objects:
+            key = self.key(obj.model)
+            if self._registered.get(key) is not obj.model:
+                self.caster.add_mesh(key, obj.model.vertices, obj.model.triangles)
+                self._registered[key] = obj.model
+        self._scene = scene
+
+    def rays(self, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame unit rays (H*W, 3) and their z components for every pixel of ``intr``. The tables of the
+        four most recently used cameras are kept (the rig's two every frame; a light's camera changes per scene)."""
+        if intr in self._rays:
+            self._rays[intr] = self._rays.pop(intr)
+        else:
+            if len(self._rays) >= 4:
+                self._rays.pop(next(iter(self._rays)))
+            v, u = np.mgrid[0:intr.height, 0:intr.width]
+            self._rays[intr] = pixel_dirs(intr, u.ravel().astype(np.float64), v.ravel().astype(np.float64))
+        return self._rays[intr]
+
+    def view(self, scene: Scene, pose: np.ndarray, intr: Intrinsics, extend: bool = False) -> View:
+        """Cast one ray per pixel of camera ``intr`` at ``pose`` (world_from_camera)."""
+        self.prepare(scene)
+        dirs_c, zf = self.rays(intr)
+        R = pose[:3, :3].astype(np.float32)
+        c = pose[:3, 3].astype(np.float32)
+        dirs = _transform(dirs_c, R)
+        n = len(dirs)
+        t = np.full(n, np.inf, np.float32)
+        prim = np.full(n, -1, np.int32)
+        bary = np.zeros((n, 2), np.float32)
+        top = _table_top_hits(scene, c, dirs, t)
+        prim[top] = TOP_TRIANGLE
+        rest = np.flatnonzero(~top)
+        jobs = [RayJob(ENV_KEY, c, dirs[rest])]
+        spans = []
+        for obj in scene.objects:
+            rect = self._rect(obj, pose, intr, extend)
+            if rect is None:
+                continue
+            u0, v0, u1, v1 = rect
+            Ro = obj.pose[:3, :3].astype(np.float32)
+            origin = Ro.T @ (c - obj.pose[:3, 3].astype(np.float32))
+            if u0 >= 0 and v0 >= 0 and u1 <= intr.width and v1 <= intr.height:
+                idx = (np.arange(v0, v1)[:, None] * intr.width + np.arange(u0, u1)).ravel()
+                d_world = dirs[idx]
+            else:
+                vv, uu = np.mgrid[v0:v1, u0:u1]
+                uu, vv = uu.ravel(), vv.ravel()
+                inside = (uu >= 0) & (uu < intr.width) & (vv >= 0) & (vv < intr.height)
+                idx = np.where(inside, vv * intr.width + uu, -1)
+                d_world = _transform(pixel_dirs(intr, uu.astype(np.float64), vv.astype(np.float64))[0], R)
+            jobs.append(RayJob(self.key(obj.model), origin, _transform(d_world, Ro.T)))
+            spans.append((obj.id, idx))
+        hits = self.caster.cast(jobs)
+        env = hits[0]
+        t[rest], prim[rest], bary[rest] = env.t, env.prim, env.bary
+        inst = np.where(prim >= 0, 0, -1).astype(np.int32)
+        unoccluded = {}
+        for (oid, idx), h in zip(spans, hits[1:]):
+            unoccluded[oid] = int(np.count_nonzero(h.hit))
+            ht, hp, hb = h.t, h.prim, h.bary
+            if idx.min() < 0:
+                keep = idx >= 0
+                idx, ht, hp, hb = idx[keep], ht[keep], hp[keep], hb[keep]
+            closer = ht < t[idx]
+            j = idx[closer]
+            t[j], inst[j], prim[j], bary[j] = ht[closer], oid, hp[closer], hb[closer]
+        z = np.where(inst >= 0, t * zf, np.float32(0))
+        return View(intr, pose, t, z, inst, prim, bary, dirs, unoccluded)
+
+    @staticmethod
+    def _rect(obj, pose, intr: Intrinsics, extend: bool):
+        """Pixel rectangle [u0, u1) x [v0, v1) holding the object's projection, or None if it cannot be seen.
+        With ``extend`` the rectangle may reach past the image (up to one image size on each side)."""
+        lo, hi = obj.model.bbox
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        world = corners @ obj.pose[:3, :3].T + obj.pose[:3, 3]
+        cam = (world - pose[:3, 3]) @ pose[:3, :3]
+        if np.all(cam[:, 2] <= 0):
+            return None
+        W, H = intr.width, intr.height
+        if np.any(cam[:, 2] < 0.02):
+            return (0, 0, W, H)
+        u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
+        v = intr.fy * cam[:, 1] / cam[:, 2] + intr.cy
+        lo_u, lo_v, hi_u, hi_v = (-W, -H, 2 * W, 2 * H) if extend else (0, 0, W, H)
+        u0, u1 = max(lo_u, math.floor(u.min()) - 1), min(hi_u, math.ceil(u.max()) + 2)
+        v0, v1 = max(lo_v, math.floor(v.min()) - 1), min(hi_v, math.ceil(v.max()) + 2)
+        if u0 >= u1 or v0 >= v1 or u1 <= 0 or v1 <= 0 or u0 >= W or v0 >= H:
+            return None
+        return (int(u0), int(v0), int(u1), int(v1))
+
+    def normals(self, scene: Scene, view: View, idx: np.ndarray, smooth: bool) -> np.ndarray:
+        """World unit normals (M, 3) at the hit pixels ``idx``, facing the camera (objects: interpolated corner
+        normals if ``smooth``, else face normals; environment: outward face normals)."""
+        inst = view.inst[idx]
+        out = scene.env_normal[np.where(inst == 0, view.prim[idx], 0)]
+        for obj in scene.objects:
+            sel = np.flatnonzero(inst == obj.id)
+            if len(sel) == 0:
+                continue
+            f = view.prim[idx[sel]]
+            if smooth:
+                b = view.bary[idx[sel]]
+                cn = obj.model.corner_normal[f]
+                n = cn[:, 0] + b[:, :1] * (cn[:, 1] - cn[:, 0]) + b[:, 1:] * (cn[:, 2] - cn[:, 0])
+                n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-6)
+            else:
+                n = obj.model.face_normal[f]
+            n = _transform(n, obj.pose[:3, :3])
+            flip = np.einsum("ij,ij->i", n, view.dirs[idx[sel]]) > 0
+            n[flip] *= -1
+            out[sel] = n
+        return out
+
+    def albedo(self, scene: Scene, view: View) -> np.ndarray:
+        """Linear RGB albedo (H*W, 3) of each pixel's surface (dark grey where nothing was hit)."""
+        n = len(view.t)
+        srgb = np.full((n, 3), 60, np.uint8)
+        env = np.flatnonzero(view.inst == 0)
+        surf = scene.env_surface[view.prim[env]]
+        for s in np.flatnonzero(np.bincount(surf, minlength=len(scene.surfaces))):
+            sel = env[surf == s]
+            sfc = scene.surfaces[s]
+            tex = self.textures.get(*sfc.texture)
+            uv = _transform(view.points(sel), sfc.uv)
+            h, w = tex.shape[:2]
+            rows = remap_rows(tex, uv[:, 0] * w - 0.5, uv[:, 1] * h - 0.5, wrap=True)
+            gain = np.asarray(sfc.tint, np.float64) ** (1 / 2.2)  # a linear-space tint, applied to sRGB values
+            srgb[sel] = cv2.multiply(rows.reshape(-1, 1, 3), (*gain, 0.0)).reshape(-1, 3)
+        fx = view.intrinsics.fx
+        for obj in scene.objects:
+            sel = np.flatnonzero(view.inst == obj.id)
+            if len(sel) == 0:
+                continue
+            m = obj.model
+            b = view.bary[sel]
+            cuv = m.corner_uv[view.prim[sel]]
+            uv = cuv[:, 0] + b[:, :1] * (cuv[:, 1] - cuv[:, 0]) + b[:, 1:] * (cuv[:, 2] - cuv[:, 0])
+            texels_per_pixel = m.texel_density * float(np.median(view.t[sel])) / fx
+            level = int(np.clip(math.floor(math.log2(max(texels_per_pixel, 1.0))), 0, len(m.textures) - 1))
+            tex = m.textures[level]
+            h, w = tex.shape[:2]
+            srgb[sel] = remap_rows(tex, uv[:, 0] * w - 0.5, (1.0 - uv[:, 1]) * h - 0.5, wrap=False)
+        return cv2.LUT(srgb.reshape(-1, 1, 3), _SRGB_TO_LINEAR).reshape(n, 3)
+
+
+def shadow_lookup(points: np.ndarray, light: View, bias: np.ndarray) -> np.ndarray:
+    """Fraction (N,) of the 2x2 shadow-map texels around each world point's projection that see the point:
+    1 lit, 0 in shadow (percentage-closer filtering); points outside the map count as lit."""
+    intr = light.intrinsics
+    pc = _transform(points, np.linalg.inv(light.pose)[:3])
+    dist = np.sqrt(np.einsum("ij,ij->i", pc, pc)) - bias
+    z = np.maximum(pc[:, 2], 1e-6)
+    u = intr.fx * pc[:, 0] / z + (intr.cx + 1.0)
+    v = intr.fy * pc[:, 1] / z + (intr.cy + 1.0)
+    depth = np.full((intr.height + 3, intr.width + 3), np.inf, np.float32)
+    depth[1:-2, 1:-2] = light.t.reshape(intr.shape)
+    u = np.clip(u, 0, intr.width + 1)
+    v = np.clip(v, 0, intr.height + 1)
+    u0, v0 = u.astype(np.int32), v.astype(np.int32)
+    fu, fv = u - u0, v - v0
+    top = (dist <= depth[v0, u0]) * (1 - fu) + (dist <= depth[v0, u0 + 1]) * fu
+    bottom = (dist <= depth[v0 + 1, u0]) * (1 - fu) + (dist <= depth[v0 + 1, u0 + 1]) * fu
+    return top * (1 - fv) + bottom * fv
+
+
+def light_view(renderer: Renderer, scene: Scene, size: int = 200, radius: float = 0.9) -> View:
+    """Shadow map of the scene's point light: a square camera at the light looking at the table target, wide
+    enough for ``radius`` metres around it."""
+    dist = float(np.linalg.norm(scene.light_pos - scene.target))
+    f = size / 2 * dist / radius
+    intr = Intrinsics(size, size, f, f, (size - 1) / 2, (size - 1) / 2)
+    return renderer.view(scene, look_at(scene.light_pos, scene.target), intr)
+
+
+def irradiance(renderer: Renderer, scene: Scene, view: View, light: View | None, step: int = 2) -> np.ndarray:
+    """Light reaching the surfaces seen by ``view`` (H, W), relative to white: ambient plus the point light's
+    Lambertian term with inverse-square falloff and shadows. Evaluated on every ``step``-th pixel, upsampled."""
+    h, w = view.shape
+    grid = (np.arange(0, h, step)[:, None] * w + np.arange(0, w, step)).ravel()
+    gh, gw = len(range(0, h, step)), len(range(0, w, step))
+    out = np.zeros(len(grid), np.float32)
+    sel = view.inst[grid] >= 0
+    hit = grid[sel]
+    p = view.points(hit)
+    n = renderer.normals(scene, view, hit, smooth=True)
+    to_light = scene.light_pos.astype(np.float32) - p
+    d2 = np.einsum("ij,ij->i", to_light, to_light)
+    ndl = np.maximum(np.einsum("ij,ij->i", n, to_light), 0) / np.sqrt(d2)
+    ref2 = float(np.sum((scene.light_pos - scene.target) ** 2))
+    direct = ndl * np.clip(ref2 / d2, 0.3, 2.0)
+    if light is not None:
+        lit_any = direct > 0
+        direct[lit_any] *= shadow_lookup(p[lit_any], light, 0.01 + 0.01 * np.sqrt(d2[lit_any]))
+    out[sel] = scene.ambient + direct
+    small = out.reshape(gh, gw)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR) if step > 1 else small
+
+
+def projector_shadow(z: np.ndarray, intr: Intrinsics, baseline: float) -> np.ndarray:
+    """Pixels (H, W) of depth image z (metres, 0 = none) the IR projector cannot light. The projector sits
+    ``baseline`` m along the camera's x axis (Kinect v1: +0.075, beside its colour camera), parallel to it, so a
+    point at column u lands on projector column u - fx b / z of the same row; a pixel is hidden when a pixel on
+    the projector's side of it lands beyond it. The shadows fall on the side of objects away from the projector."""
+    h, w = z.shape
+    zz = z[:, ::-1] if baseline > 0 else z
+    cols = np.arange(w, dtype=np.float32)
+    shift = np.float32(intr.fx * abs(baseline))
+    proj = np.where(zz > 0, cols + shift / np.where(zz > 0, zz, 1), cols).astype(np.float32)
+    reach = np.maximum.accumulate(proj, axis=1)
+    hidden = np.zeros((h, w), bool)
+    hidden[:, 1:] = proj[:, 1:] < reach[:, :-1] - 0.5
+    hidden &= zz > 0
+    return hidden[:, ::-1] if baseline > 0 else hidden
+
+
+def depth_sensor(z: np.ndarray, cos_incidence: np.ndarray | None, intr: Intrinsics, cfg: SensorConfig,
+                 rng: np.random.Generator) -> np.ndarray:
+    """The depth image (H, W) uint16 mm a Kinect-like sensor reports for ideal depth z (H, W, metres, 0 = none);
+    cos_incidence (H, W): |cos| of the angle between ray and surface normal (for grazing dropouts)."""
+    h, w = z.shape
+    valid = (z >= cfg.min_range) & (z <= cfg.max_range)
+    if cfg.projector_baseline != 0:
+        valid &= ~projector_shadow(z, intr, cfg.projector_baseline)
+    if cfg.grazing_cos > 0 or cfg.speckle > 0:
+        r = rng.random((h, w), dtype=np.float32)
+        if cfg.grazing_cos > 0 and cos_incidence is not None:
+            valid &= r * cfg.grazing_cos >= 2 * cfg.grazing_cos - cos_incidence
+        if cfg.speckle > 0:
+            valid &= r <= 1 - cfg.speckle
+    if cfg.edge_dropout > 0:
+        zz = np.where(z > 0, z, np.float32(10))
+        thr = cfg.edge_jump + cfg.edge_jump_z * zz
+        band = np.zeros((h, w), bool)
+        dx = np.abs(zz[:, 1:] - zz[:, :-1]) > thr[:, 1:]
+        dy = np.abs(zz[1:] - zz[:-1]) > thr[1:]
+        band[:, 1:] |= dx
+        band[:, :-1] |= dx
+        band[1:] |= dy
+        band[:-1] |= dy
+        valid &= ~band | (rng.random((h, w), dtype=np.float32) >= cfg.edge_dropout)
+    if cfg.holes > 0:
+        holes = np.zeros((h, w), np.uint8)
+        for _ in range(rng.poisson(cfg.holes)):
+            centre = (int(rng.integers(w)), int(rng.integers(h)))
+            axes = tuple(int(round(rng.uniform(*cfg.hole_radius))) for _ in range(2))
+            cv2.ellipse(holes, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        valid &= holes == 0
+    if cfg.noise_a > 0 or cfg.noise_b > 0:
+        z = z + rng.standard_normal((h, w), dtype=np.float32) * cfg.sigma(z).astype(np.float32)
+    mm = np.rint(z * np.float32(1000))
+    mm[~valid] = 0
+    return np.clip(mm, 0, 65535).astype(np.uint16)
+
+
+def color_sensor(albedo: np.ndarray, light: np.ndarray, light_color: np.ndarray, cfg: SensorConfig,
+                 rng: np.random.Generator) -> np.ndarray:
+    """A colour camera's sRGB uint8 image (H, W, 3) of linear albedo (H, W, 3) under irradiance ``light``
+    (H, W): exposure, white balance, vignetting, shot and read noise, gamma, optical blur."""
+    h, w = light.shape
+    gain = rng.uniform(*cfg.exposure) * (1 + rng.uniform(-cfg.white_balance, cfg.white_balance, 3)) * light_color
+    if cfg.vignetting > 0:
+        yy, xx = np.ogrid[0:h, 0:w]
+        r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
+        light = light * (1 - cfg.vignetting * r2).astype(np.float32)
+    img = _transform(albedo.reshape(-1, 3), np.diag(gain * 4095)).reshape(h, w, 3)
+    img *= light[..., None]
+    if cfg.shot_noise > 0 or cfg.read_noise > 0:
+        sd = np.sqrt(cfg.shot_noise * 0.4 * light + cfg.read_noise ** 2) * np.float32(4095)
+        img += (rng.standard_normal((h, w), dtype=np.float32) * sd)[..., None]
+        chroma = rng.standard_normal((h // 2, w // 2, 3), dtype=np.float32) * np.float32(0.5 * cfg.read_noise * 4095)
+        img += cv2.resize(chroma, (w, h), interpolation=cv2.INTER_NEAREST)
+    np.clip(img, 0, 4095, out=img)
+    gamma = rng.uniform(*cfg.gamma)
+    lut = np.round(255 * (np.arange(4096) / 4095.0) ** (1 / gamma)).astype(np.uint8)
+    out = lut[img.astype(np.uint16)]
+    sigma = rng.uniform(*cfg.blur)
+    if sigma > 0:
+        out = cv2.GaussianBlur(out, (0, 0), sigma)
+    return out
