@@ -38,7 +38,12 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
     d = wp.array(np.ascontiguousarray(depth, dtype=np.float32), dtype=float, device=device,
                  copy=wp.get_device(device).is_cuda)
     kk = max(k, 1)
-    u0, u1, v0, v1 = _pixel_region(voxels, np.concatenate(clusters) if k else np.zeros(0, int), camera, w, h)
+    region = np.zeros((h, w), dtype=np.uint8)
+    boxes = [_pixel_region(voxels, c, camera, w, h) for c in clusters]
+    for bu0, bu1, bv0, bv1 in boxes:
+        region[bv0:bv1, bu0:bu1] = 1
+    u0, u1 = min((b[0] for b in boxes), default=0), max((b[1] for b in boxes), default=0)
+    v0, v1 = min((b[2] for b in boxes), default=0), max((b[3] for b in boxes), default=0)
     labels = wp.zeros((h, w), dtype=wp.uint16, device=device)
     counts = wp.zeros(kk, dtype=wp.int32, device=device)
     sums = wp.zeros((kk, 3), dtype=wp.int64, device=device)
@@ -53,7 +58,7 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
                       float(max_depth), voxels.wp_keys, voxels.wp_slot_voxel,
                       wp.array(voxel_object, dtype=wp.int32, device=device),
                       wp.mat33(T[:3, :3].astype(np.float32)), wp.vec3(*T[:3, 3].astype(np.float32)),
-                      ci.fx, ci.fy, ci.cx, ci.cy, u0, u1, v0],
+                      ci.fx, ci.fy, ci.cx, ci.cy, wp.array(region, dtype=wp.uint8, device=device), u0, u1, v0],
               outputs=[labels, counts, sums, bmin, bmax, box2d], device=device)
     n = counts.numpy()[:k]
     cen = sums.numpy()[:k] / (np.maximum(n, 1)[:, None] * 1.0e7)

@@ -100,28 +100,14 @@ def plane_basis(normal: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Footprint:
-    """Where a plane's surface lies, as the convex hull of its inliers' feet (at most ~8k of them) rasterised
-    on a 2-D grid in the plane (cell in metres). The hull also covers the table behind objects, which they
+    """Where a plane's surface lies: the convex hull of its inliers' feet rasterised on a 2-D grid in the plane
+    (cell in metres, origin in plane coordinates). The hull also covers the table behind objects, which they
     occlude."""
 
     basis: np.ndarray
     origin: np.ndarray
     cell: float
     grid: np.ndarray
-
-    @classmethod
-    def of(cls, inlier_points: np.ndarray, normal: np.ndarray, cell: float = 0.02) -> "Footprint":
-        import cv2
-
-        basis = plane_basis(normal)
-        uv = inlier_points[:: max(1, len(inlier_points) // 4096)] @ basis.T
-        origin = uv.min(axis=0) - 2 * cell
-        ij = ((uv - origin) / cell).astype(np.int32)
-        grid = np.zeros(ij.max(axis=0) + 3, dtype=np.uint8)
-        grid[ij[:, 0], ij[:, 1]] = 1
-        cells = cv2.findNonZero(grid)
-        cv2.fillConvexPoly(grid, cv2.convexHull(cells), 1)
-        return cls(basis, origin, cell, grid.astype(bool))
 
     def grown(self, margin: float) -> "Footprint":
         """The footprint grown by margin metres on every side (shrunk for a negative margin)."""
@@ -161,24 +147,29 @@ class SupportCandidate:
         return int(self.on_top.sum())
 
 
-def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float, bridge: np.ndarray | None = None) -> PlaneFit:
-    """The plane with only the inliers of its largest 8-connected patch on a grid of `cell` metres; `bridge`
-    points (on the plane but claimed by another) connect patches without becoming inliers."""
+def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
+                  bridge: np.ndarray | None = None) -> tuple[PlaneFit, Footprint]:
+    """The plane with only the inliers of its largest 8-connected patch on a grid of `cell` metres, and the
+    patch's footprint. `bridge` points (on the plane but claimed by another) connect patches without becoming
+    inliers."""
     import cv2
 
+    basis = plane_basis(fit.normal)
     idx = np.flatnonzero(fit.inliers | bridge) if bridge is not None else np.flatnonzero(fit.inliers)
-    uv = points[idx] @ plane_basis(fit.normal).T
-    ij = ((uv - uv.min(axis=0)) / cell).astype(np.int32)
-    grid = np.zeros(ij.max(axis=0) + 1, dtype=np.uint8)
+    uv = points[idx] @ basis.T
+    origin = uv.min(axis=0) - 2 * cell
+    ij = ((uv - origin) / cell).astype(np.int32)
+    grid = np.zeros(ij.max(axis=0) + 3, dtype=np.uint8)
     grid[ij[:, 0], ij[:, 1]] = 1
-    n, labels = cv2.connectedComponents(grid, connectivity=8)
-    if n <= 2:
-        return fit
+    _, labels = cv2.connectedComponents(grid, connectivity=8)
     lab = labels[ij[:, 0], ij[:, 1]]
     own = fit.inliers[idx]
+    best = int(np.argmax(np.bincount(lab[own]))) if own.any() else 1
     keep = np.zeros(len(points), dtype=bool)
-    keep[idx[own & (lab == np.argmax(np.bincount(lab[own])))]] = True
-    return PlaneFit(fit.normal, fit.d, keep)
+    keep[idx[own & (lab == best)]] = True
+    patch = (labels == best).astype(np.uint8)
+    cv2.fillConvexPoly(patch, cv2.convexHull(cv2.findNonZero(patch)), 1)
+    return PlaneFit(fit.normal, fit.d, keep), Footprint(basis, origin, cell, patch.astype(bool))
 
 
 def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height: float, max_height: float,
@@ -186,8 +177,7 @@ def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height:
     """Measure a plane as a support candidate: its largest connected patch of inliers (a surface, not the
     coplanar faces of several objects), the patch's footprint, inlier density over it (fraction of footprint
     cells of leaf size that hold an inlier), and which points stand on it."""
-    fit = largest_patch(points, fit, cell, bridge)
-    footprint = Footprint.of(points[fit.inliers], fit.normal, cell)
+    fit, footprint = largest_patch(points, fit, cell, bridge)
     area = footprint.grid.sum() * cell * cell
     density = float(fit.inliers.sum() * leaf * leaf / max(area, 1e-9))
     h = fit.height(points)

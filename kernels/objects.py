@@ -49,13 +49,14 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
                   inv_leaf: float, min_depth: float, max_depth: float,
                   keys: wp.array(dtype=wp.int64), slot_voxel: wp.array(dtype=wp.int32),
                   voxel_object: wp.array(dtype=wp.int32), rotation: wp.mat33, translation: wp.vec3,
-                  cfx: float, cfy: float, ccx: float, ccy: float, u0: int, u1: int, v0: int,
+                  cfx: float, cfy: float, ccx: float, ccy: float, region: wp.array2d(dtype=wp.uint8),
+                  u0: int, u1: int, v0: int,
                   labels: wp.array2d(dtype=wp.uint16), counts: wp.array(dtype=wp.int32),
                   sums: wp.array2d(dtype=wp.int64), box3d_min: wp.array(dtype=wp.vec3),
                   box3d_max: wp.array(dtype=wp.vec3), box2d: wp.array2d(dtype=float)):
-    """For image row v0 + tid, columns u0..u1-1 (the region the objects project to): look up each valid pixel's
-    voxel (also pixels the downsampling stride skipped), paint labels[v, u] = object + 1 (labels starts zeroed)
-    and accumulate each object's pixel count, point sum, 3D box (metres, depth frame) and box in the colour
+    """For image row v0 + tid, columns u0..u1-1 where region is set (the boxes the objects project to): look up
+    each valid pixel's voxel (also pixels the downsampling stride skipped), paint labels[v, u] = object + 1
+    (labels starts zeroed) and accumulate each object's pixel count, point sum, 3D box (metres, depth frame) and box in the colour
     image (pixels: the point goes through depth->colour, then the colour intrinsics)."""
     v = v0 + wp.tid()
     last_key = wp.int64(-1)
@@ -64,7 +65,7 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
     acc = empty_accumulator()
     for u in range(u0, u1):
         z = depth[v, u]
-        if z >= min_depth and z <= max_depth:
+        if region[v, u] != 0 and z >= min_depth and z <= max_depth:
             p = deproject_pixel(u, v, z, inv_fx, inv_fy, cx, cy)
             key = pack_key(cell(p[0] * inv_leaf), cell(p[1] * inv_leaf), cell(p[2] * inv_leaf))
             if key != last_key:
