@@ -17,7 +17,8 @@ import numpy as np
 from .camera import CameraModel
 from .frame import Frame, find_frames, load_png_pair
 
-STAGES = ("voxels", "plane", "cluster", "split", "objects", "total")
+STAGES = ("voxels", "plane", "cluster", "split", "objects", "classify", "total")
+MATCHED = ("voxels", "plane", "cluster")  # the stages Open3D's pipeline also runs
 
 
 def add_arguments(p):
@@ -25,6 +26,8 @@ def add_arguments(p):
     p.add_argument("--camera", help="camera.json (default: FRAMES/camera.json)")
     p.add_argument("--repeat", type=int, default=10, help="passes over the frames (default 10)")
     p.add_argument("--device", default="cpu", help="Warp device for geomdet: cpu or cuda:N")
+    p.add_argument("--model", help="also classify every object with this model folder ('default': the shipped one)")
+    p.add_argument("--config", help="JSON file of ProposalConfig overrides")
     p.add_argument("--batch", type=int, default=0, help="also time detect_batch on batches of this many frames")
     p.add_argument("--no-open3d", action="store_true", help="skip the Open3D baseline")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -87,24 +90,26 @@ def machine() -> str:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from .pipeline import Pipeline, ProposalConfig
+    from .detect import load_classifier, load_config
+    from .pipeline import Pipeline
 
     folder = Path(args.frames) if args.frames else bundled_frames()
     camera = CameraModel.load(args.camera or folder / "camera.json")
     frames = load_frames(folder, camera)
-    cfg = ProposalConfig()
-    pipe = Pipeline(cfg, device=args.device)
+    cfg = load_config(args.config)
+    pipe = Pipeline(cfg, device=args.device, classifier=load_classifier(args.model))
     pipe.warmup()
     for f in frames:
         pipe.detect(f)
     ours = {s: [] for s in STAGES}
-    theirs = {s: [] for s in STAGES if s not in ("split", "objects")}
-    counts_ours, counts_o3d = [], []
+    theirs = {s: [] for s in STAGES if s not in ("split", "objects", "classify")}
+    counts_ours, counts_o3d, matched = [], [], []
     for _ in tqdm(range(args.repeat), desc="bench", unit="pass", file=sys.stderr, disable=args.json):
         for f in frames:
             det = pipe.detect(f)
             for s in STAGES:
                 ours[s].append(det.timing_ms.get(s, 0.0))
+            matched.append(sum(det.timing_ms.get(s, 0.0) for s in MATCHED))
             counts_ours.append(len(det.objects))
             if not args.no_open3d:
                 t, n = open3d_proposals(f, cfg.leaf_size, cfg.distance_threshold, cfg.num_hypotheses,
@@ -114,12 +119,15 @@ def run(args) -> int:
                 counts_o3d.append(n)
     med = lambda v: float(np.median(v)) if v else None
     result = {"machine": machine(), "device": pipe.device, "frames": len(frames), "repeat": args.repeat,
+              "split": cfg.split, "model": args.model,
               "resolution": [camera.depth.width, camera.depth.height],
               "geomdet_ms": {s: med(v) for s, v in ours.items()},
               "open3d_ms": {s: med(v) for s, v in theirs.items()} if not args.no_open3d else None,
+              "geomdet_matched_ms": med(matched),
               "geomdet_fps": 1e3 / med(ours["total"]), "objects_per_frame": med(counts_ours)}
     if not args.no_open3d:
         result["speedup"] = {s: theirs[s] and med(theirs[s]) / med(ours[s]) for s in theirs}
+        result["speedup"]["matched"] = med(theirs["total"]) / med(matched)
         result["open3d_objects_per_frame"] = med(counts_o3d)
     if args.batch:
         batch = (frames * (args.batch // len(frames) + 1))[: args.batch]
@@ -139,9 +147,14 @@ def run(args) -> int:
           f"{result['machine']}, geomdet on {pipe.device}")
     print(f"{'stage':10s} {'geomdet ms':>11s} {'open3d ms':>10s} {'ratio':>7s}")
     for s in STAGES:
+        if not result["geomdet_ms"][s] and s != "total":
+            continue
         o = result["open3d_ms"].get(s) if result["open3d_ms"] else None
         r = f"{o / result['geomdet_ms'][s]:6.1f}x" if o else "      -"
         print(f"{s:10s} {result['geomdet_ms'][s]:11.2f} {o if o is not None else float('nan'):10.2f} {r}")
+    if not args.no_open3d:
+        print(f"{'matched':10s} {result['geomdet_matched_ms']:11.2f} {result['open3d_ms']['total']:10.2f} "
+              f"{result['speedup']['matched']:6.1f}x   (voxels+plane+cluster: the stages both run)")
     print(f"geomdet {result['geomdet_fps']:.0f} frames/s, {result['objects_per_frame']:.0f} objects/frame median"
           + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
     if args.batch:
@@ -157,7 +170,7 @@ def plot(result: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    stages = [s for s in STAGES]
+    stages = [s for s in STAGES if result["geomdet_ms"][s]]
     x = np.arange(len(stages))
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.bar(x - 0.2, [result["geomdet_ms"][s] for s in stages], 0.4, label=f"geomdet ({result['device']})")
