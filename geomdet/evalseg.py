@@ -8,6 +8,7 @@ Metrics per frame, averaged per category and overall:
   mostly on the table or background are false positives; several detections on one object are duplicates;
   centroid error against gt_objects.csv.
 Only pixels with a valid label (label != 0) count. Object id = label // 10 (mOSD: 1..9 table, 20+ objects).
+Frames rendered by `geomdet synth` (NAME-mask.png, NAME-gt.json) are read as well.
 """
 from __future__ import annotations
 
@@ -25,8 +26,8 @@ MOSD_CATEGORIES = (("boxes", 0, 16), ("stacked", 17, 24), ("occluded", 25, 32), 
 
 def add_arguments(p):
     p.add_argument("--frames", required=True, help="folder of NAME-color.png / NAME-depth.png")
-    p.add_argument("--gt", help="folder of NAME-label.png (default: --frames); gt_objects.csv is looked for "
-                                "beside it or one level up")
+    p.add_argument("--gt", help="folder of NAME-label.png (mOSD) or NAME-mask.png + NAME-gt.json (geomdet synth); "
+                                "default: --frames. mOSD's gt_objects.csv is looked for beside it or one level up")
     p.add_argument("--camera", help="camera.json (default: in --frames or its parent)")
     p.add_argument("--config", help="JSON file of ProposalConfig overrides")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N")
@@ -104,6 +105,33 @@ def read_gt_centroids(path: Path | None) -> dict[str, dict[int, np.ndarray]]:
     return out
 
 
+def has_gt_json(folder: Path, name: str) -> bool:
+    return (folder / f"{name}-gt.json").exists()
+
+
+def read_ground_truth(folder: Path, name: str, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Object ids per depth pixel, the valid pixels, and object centroids (metres) when the files give them.
+
+    mOSD: NAME-label.png (0 invalid, 1..9 table, object id = label // 10 for labels >= 20).
+    geomdet synth: NAME-mask.png (0 none, k = object k) with NAME-gt.json (centroid_visible); valid = depth > 0.
+    """
+    import cv2
+
+    label_path, mask_path = folder / f"{name}-label.png", folder / f"{name}-mask.png"
+    label = cv2.imread(str(label_path), cv2.IMREAD_ANYDEPTH) if label_path.exists() else None
+    if label is not None:
+        return (label // 10).astype(np.int64), label > 0, {}
+    mask = cv2.imread(str(mask_path), cv2.IMREAD_ANYDEPTH) if mask_path.exists() else None
+    if mask is None:
+        raise FileNotFoundError(f"no ground truth for {name}: neither {name}-label.png nor {name}-mask.png in {folder}")
+    ids = np.where(mask > 0, mask.astype(np.int64) + 1, 0)  # ids >= 2 are objects, as in mOSD
+    gtc = {}
+    if has_gt_json(folder, name):
+        for o in json.loads((folder / f"{name}-gt.json").read_text())["objects"]:
+            gtc[int(o["id"]) + 1] = np.asarray(o["centroid_visible"], dtype=float)
+    return ids, depth > 0, gtc
+
+
 def category(name: str) -> str:
     m = re.search(r"(\d+)$", name)
     if name.startswith("learn") and m:
@@ -125,19 +153,16 @@ def evaluate(pipe, frames_dir: Path, gt_dir: Path, camera, gt_csv: Path | None, 
     rows = []
     for name, color, depth in tqdm(find_frames(frames_dir), desc="eval-seg", unit="frame", file=sys.stderr,
                                    disable=not progress):
-        lab_path = gt_dir / f"{name}-label.png"
-        lab = cv2.imread(str(lab_path), cv2.IMREAD_ANYDEPTH)
-        if lab is None:
-            raise FileNotFoundError(f"ground-truth label image missing: {lab_path}")
-        det = pipe.detect(load_png_pair(color, depth, camera))
-        ids = (lab // 10).astype(np.int64)
-        gt_inst = np.where(ids >= 2, ids, 0)
-        m = overlap_prf(det.labels, gt_inst, lab > 0)
-        gtc = centroids.get(name) or {int(i): np.zeros(3) for i in np.unique(gt_inst[gt_inst > 0])}
+        frame = load_png_pair(color, depth, camera)
+        det = pipe.detect(frame)
+        ids, valid, gtc = read_ground_truth(gt_dir, name, frame.depth)
+        gtc = gtc or centroids.get(name) or {int(i): np.zeros(3) for i in np.unique(ids[ids >= 2])}
+        m = overlap_prf(det.labels, np.where(np.isin(ids, list(gtc)), ids, 0), valid)
         o = object_scores(det, ids, gtc)
         rows.append({"frame": name, "category": category(name), **m, "n_detected": len(det.objects),
                      "found": o.found, "false_positives": o.false_positives, "duplicates": o.duplicates,
-                     "centroid_errors_m": o.centroid_errors_m if name in centroids else [],
+                     "centroid_errors_m": o.centroid_errors_m if (name in centroids or has_gt_json(gt_dir, name))
+                     else [],
                      "ms": det.timing_ms["total"]})
     return {"frames": rows, "summary": summarize(rows)}
 
@@ -145,7 +170,8 @@ def evaluate(pipe, frames_dir: Path, gt_dir: Path, camera, gt_csv: Path | None, 
 def summarize(rows: list[dict]) -> dict:
     groups = {"overall": rows}
     for r in rows:
-        groups.setdefault(r["category"], []).append(r)
+        if r["category"] != "all":
+            groups.setdefault(r["category"], []).append(r)
     out = {}
     for g, rs in groups.items():
         errs = [e for r in rs for e in r["centroid_errors_m"]]

@@ -151,6 +151,25 @@ class Pipeline:
         """Preload the kernels for this pipeline's device."""
         preload(self.device)
 
+    def _objects_among(self, voxels, root: np.ndarray, fit, table, inner) -> tuple[list[np.ndarray], list]:
+        """The components of `root` that are objects on the table: big enough, on the table (footprint `table`),
+        and not a plane fragment (a piece of the table at its edge, or a wall); with their table-frame extents."""
+        cfg = self.config
+        objects, extents = [], []
+        for c in components_to_clusters(root, cfg.min_cluster_size, cfg.max_cluster_size):
+            cp = voxels.centroids[c]
+            extent, thickness, alignment = table_extent(cp, fit)
+            thin = thickness < cfg.min_thickness
+            at_edge = thin and inner.contains(cp).mean() < 0.5
+            table_piece = at_edge and alignment > 0.85 and extent[2] < cfg.fragment_height
+            wall = (extent[0] > cfg.max_fragment_width and thickness < 0.05 * extent[0]) or (
+                thin and extent[2] > cfg.max_height - cfg.leaf_size) or (at_edge and alignment < 0.3)
+            if table_piece or wall or table.contains(cp).mean() < cfg.min_on_table:
+                continue
+            objects.append(c)
+            extents.append(extent)
+        return objects, extents
+
     def detect_batch(self, frames: list[Frame]) -> list[Detection]:
         """Detect in several frames."""
         return [self.detect(f) for f in frames]
@@ -205,30 +224,18 @@ class Pipeline:
         h = fit.height(pts)
         keep = in_ws & ~inliers & (h > low) & (h <= cfg.max_height)
         root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device)
-        if cfg.split:
-            t = lap("cluster", t)
-            root = split_clusters(voxels, root, cfg.cluster_tolerance, crease_depth=cfg.crease_depth,
-                                  min_piece=cfg.min_cluster_size, device=self.device)
-        clusters = components_to_clusters(root, cfg.min_cluster_size, cfg.max_cluster_size)
-        t = lap("split" if cfg.split else "cluster", t)
-        objects_pts, extents = [], []
         table = support.footprint.grown(cfg.table_margin)
         inner = support.footprint.grown(-cfg.table_margin / 3)
-        for c in clusters:
-            cp = pts[c]
-            extent, thickness, alignment = table_extent(cp, fit)
-            thin = thickness < cfg.min_thickness
-            table_piece = thin and alignment > 0.85 and extent[2] < cfg.fragment_height and (
-                inner.contains(cp).mean() < 0.5)
-            wall = (extent[0] > cfg.max_fragment_width and thickness < 0.05 * extent[0]) or (
-                thin and extent[2] > cfg.max_height - cfg.leaf_size) or (
-                thin and alignment < 0.3 and inner.contains(cp).mean() < 0.5)
-            if table_piece or wall:
-                continue
-            if table.contains(cp).mean() < cfg.min_on_table:
-                continue
-            objects_pts.append(c)
-            extents.append(extent)
+        objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
+        t = lap("cluster", t)
+        if cfg.split and objects_pts:
+            candidates = np.full(len(pts), -1, dtype=np.int32)
+            for c in objects_pts:
+                candidates[c] = root[c]
+            root = split_clusters(voxels, candidates, cfg.cluster_tolerance, crease_depth=cfg.crease_depth,
+                                  min_piece=cfg.min_cluster_size, device=self.device)
+            objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
+            t = lap("split", t)
         if not objects_pts:
             t = lap("objects", t)
             return empty(plane)
