@@ -22,17 +22,16 @@ def find_root(parent: wp.array(dtype=wp.int32), x: int):
 
 @wp.func
 def union(parent: wp.array(dtype=wp.int32), a: int, b: int):
-    """Merge the trees of a and b, hooking the larger root under the smaller."""
-    ra = find_root(parent, a)
-    rb = find_root(parent, b)
-    while ra != rb:
+    """Merge the trees of a and b, hooking the larger root under the smaller; a lost race re-reads both roots."""
+    for _attempt in range(parent.shape[0]):
+        ra = find_root(parent, a)
+        rb = find_root(parent, b)
+        if ra == rb:
+            break
         hi = wp.max(ra, rb)
         lo = wp.min(ra, rb)
-        old = wp.atomic_cas(parent, hi, hi, lo)
-        if old == hi:
-            return
-        ra = find_root(parent, old)
-        rb = find_root(parent, lo)
+        if wp.atomic_cas(parent, hi, hi, lo) == hi:
+            break
 
 
 @wp.kernel
