@@ -55,7 +55,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
     concave creases: voxels whose neighbours (within normal_reach cells) sit more than crease_depth metres in
     front of their tangent plane, grown by crease_dilation cells to close gaps. Creases wider than
     max_crease_width metres are concave surfaces and do not cut. Pieces under min_piece voxels are dissolved
-    into their neighbours; crease voxels no piece reaches in grow_steps cells are dropped."""
+    into their neighbours; crease voxels no piece reaches in grow_steps cells join their cluster's largest
+    piece."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -90,9 +91,14 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
                   outputs=[b], device=device)
         a, b = b, a
     label = a.numpy().copy()
-    lost = keep & (label < 0)
-    pieced = np.zeros(n + 1, dtype=bool)
-    pieced[np.unique(root[keep & (label >= 0)])] = True
-    whole = lost & ~pieced[np.where(root >= 0, root, n)]
-    label[whole] = root[whole]  # a cluster no piece survived in stays whole; other leftovers are crease, dropped
-    return np.where(keep & (label >= 0), label, -1).astype(np.int32)
+    lost = np.flatnonzero(keep & (label < 0))
+    if len(lost):
+        # voxels no piece reached join the largest piece of their cluster, or keep the cluster if none survived
+        placed = np.flatnonzero(keep & (label >= 0))
+        pairs, sizes = np.unique(np.stack([root[placed], label[placed]], 1), axis=0, return_counts=True)
+        largest = {}
+        for (cluster, piece), size in zip(pairs.tolist(), sizes.tolist()):
+            if size > largest.get(cluster, (0, -1))[0]:
+                largest[cluster] = (size, piece)
+        label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
+    return np.where(keep, label, -1).astype(np.int32)
