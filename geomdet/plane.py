@@ -11,9 +11,11 @@ by this rule (see `choose_support`):
 2. a candidate that stands on another (over half of its inliers in the other's height band and over its
    footprint if the two are parallel, over 80 % if not) is the face of an object on it, like the top of a
    box or of a stack, and is dropped, unless the other also stands on it (a small table against a wall);
-3. of the rest, those with objects on them (at least ``min_support`` voxels standing on them) qualify, and
-   the nearest to the camera (smallest distance d) wins: the table lies between the camera and the floor and
-   in front of the wall. With no qualifying candidate, the largest plane is reported and nothing detected.
+3. of the rest, those with objects standing on them qualify: at least ``min_support`` voxels over the
+   footprint in the height band, and a fifth as many (and >= 3 % of them) at its bottom (within 2 cm: the
+   bases of objects resting on it; points of other candidates that have objects on them and do not stand on this one do not count, so
+   a wall does not qualify by the table in front of it). The nearest to the camera (smallest distance d) wins: the table lies between the camera and the floor.
+   With no qualifying candidate, the largest plane is reported and nothing detected.
 """
 from __future__ import annotations
 
@@ -140,11 +142,15 @@ class SupportCandidate:
     density: float
     on_top: np.ndarray
     area: float
+    base: np.ndarray
 
     @property
     def support(self) -> int:
         """Voxels standing on the plane (in its height band, over its footprint)."""
         return int(self.on_top.sum())
+
+
+BASE_BAND = 0.02  # metres above the height band's floor where objects standing on a plane have their base
 
 
 def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
@@ -184,7 +190,8 @@ def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height:
     band = (h > min_height) & (h <= max_height) & ~fit.inliers
     on_top = np.zeros(len(points), dtype=bool)
     on_top[band] = footprint.contains(points[band])
-    return SupportCandidate(fit, footprint, int(pixels[fit.inliers].sum()), density, on_top, float(area))
+    base = on_top & (h <= min_height + BASE_BAND)
+    return SupportCandidate(fit, footprint, int(pixels[fit.inliers].sum()), density, on_top, float(area), base)
 
 
 def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
@@ -212,11 +219,12 @@ def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_
                       leaf, bridge)
         found.append(c)
         remaining &= ~full
-    return choose_support(found, min_density, min_area, min_support, min_plane_points)
+    return choose_support(found, points, min_density, min_area, min_support, min_plane_points)
 
 
-def choose_support(found: list[SupportCandidate], min_density: float = 0.15, min_area: float = 0.06,
-                   min_support: int = 50, min_points: int = 300) -> tuple[SupportCandidate | None, bool]:
+def choose_support(found: list[SupportCandidate], points: np.ndarray, min_density: float = 0.15,
+                   min_area: float = 0.06, min_support: int = 50,
+                   min_points: int = 300) -> tuple[SupportCandidate | None, bool]:
     """Apply the support rule to measured candidates: (the support, True), or (the largest real plane or None,
     False) when no candidate has objects on it."""
     real = [c for c in found
@@ -226,7 +234,16 @@ def choose_support(found: list[SupportCandidate], min_density: float = 0.15, min
         return share > (0.5 if abs(o.fit.normal @ c.fit.normal) > 0.9 else 0.8)
 
     free = [c for c in real if not any(o is not c and stands_on(c, o) and not stands_on(o, c) for o in real)]
-    supported = [c for c in free if c.support >= min_support]
+
+    def bases(c):
+        idx = np.flatnonzero(c.base)
+        near = np.zeros(len(idx), dtype=bool)
+        for o in real:
+            if o is not c and o.support >= min_support and not stands_on(o, c):
+                near |= np.abs(o.fit.height(points[idx])) <= BASE_BAND
+        return int((~near).sum())
+
+    supported = [c for c in free if c.support >= min_support and bases(c) >= max(min_support // 5, 0.02 * c.support)]
     if supported:
         return min(supported, key=lambda c: c.fit.d), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
