@@ -1,0 +1,364 @@
+"""Clients of the geomdet service: `DetectClient` (blocking) and `AsyncDetectClient` (asyncio).
+
+    from geomdet.clients import DetectClient
+    with DetectClient(camera="cam0", connect=["tcp/127.0.0.1:7447"]) as client:
+        client.wait_for_service(timeout=10)
+        result = client.detect(color, depth, camera_json)
+        for obj in result.objects:
+            print(obj.label, obj.position)
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import zenoh
+
+from .results import DetectError, DetectResult, DetectTimeout, ServiceBusy, ServiceInfo, error_for
+from .session import DEFAULT_ENDPOINT, open_session
+from .wire import Keys, decode_error, encode_frame
+
+DEFAULT_TIMEOUT = 2.0
+"""Seconds a query waits for its reply."""
+
+
+class _Instances:
+    """Live service instances (seen through their liveliness tokens) and this client's queries in flight to each.
+
+    zenoh sends a query on the shared ``detect`` key to one fixed instance (they are declared complete), so the
+    client spreads its queries itself: each goes to ``detect/<instance>`` of the instance with the fewest of this
+    client's queries in flight (ties in turn)."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._load: dict[str, int] = {}
+        self._turn = 0
+
+    def on_token(self, sample: zenoh.Sample) -> None:
+        instance = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._load.setdefault(instance, 0)
+                self._cond.notify_all()
+            else:
+                self._load.pop(instance, None)
+
+    def names(self) -> list[str]:
+        with self._cond:
+            return sorted(self._load)
+
+    def wait(self, timeout: float) -> list[str]:
+        with self._cond:
+            self._cond.wait_for(lambda: self._load, timeout)
+            return sorted(self._load)
+
+    def acquire(self, exclude: Sequence[str]) -> str | None:
+        with self._cond:
+            free = [k for k in self._load if k not in exclude]
+            if not free:
+                return None
+            low = min(self._load[k] for k in free)
+            ties = sorted(k for k in free if self._load[k] == low)
+            self._turn += 1
+            instance = ties[self._turn % len(ties)]
+            self._load[instance] += 1
+            return instance
+
+    def release(self, instance: str | None) -> None:
+        with self._cond:
+            if instance in self._load:
+                self._load[instance] = max(0, self._load[instance] - 1)
+
+
+class _Base:
+    def __init__(self, camera: str = "cam0", connect: Sequence[str] = (DEFAULT_ENDPOINT,), *,
+                 listen: Sequence[str] = (), multicast: bool = False, config: str | None = None,
+                 timeout: float = DEFAULT_TIMEOUT, session: zenoh.Session | None = None):
+        self.keys = Keys(camera)
+        self.timeout = float(timeout)
+        self._own_session = session is None
+        self.session = session if session is not None else open_session(
+            listen=listen, connect=connect, multicast=multicast, config_file=config)
+        self._instances = _Instances()
+        self._tokens = self.session.liveliness().declare_subscriber(self.keys.alive_all, self._instances.on_token,
+                                                                    history=True)
+
+    def close(self) -> None:
+        """Stop watching the service's instances; close the zenoh session if this client opened it."""
+        if self.session.is_closed():
+            return
+        self._tokens.undeclare()
+        if self._own_session:
+            self.session.close()
+
+    @property
+    def instances(self) -> list[str]:
+        """Ids of the service instances currently alive."""
+        return self._instances.names()
+
+    def _timeout(self, timeout: float | None) -> float:
+        return self.timeout if timeout is None else float(timeout)
+
+    def _selector(self, instance: str | None, params: dict[str, str]):
+        key = self.keys.detect if instance is None else self.keys.detect_on(instance)
+        return zenoh.Selector(key, params) if params else key
+
+    def _retry(self, outcome: DetectError, instance: str | None, t0: float, timeout: float) -> bool:
+        """Try another instance after a ``busy`` one or one that vanished, while time is left."""
+        return (instance is not None and isinstance(outcome, (ServiceBusy, DetectTimeout))
+                and time.perf_counter() - t0 < 0.95 * timeout)
+
+
+class DetectClient(_Base):
+    """Blocking client for one camera's service, ``geomdet/<camera>/...``; safe to share between threads.
+
+    connect: zenoh endpoints of the service (default tcp/127.0.0.1:7447); multicast: discover by scouting instead;
+    config: a zenoh JSON5 config file; timeout: default seconds per query; session: reuse an open zenoh session.
+    Queries are spread over the live instances; a ``busy`` or vanished instance is retried on another one.
+    Errors from the service raise `DetectError` (`ServiceBusy` when busy, `DetectTimeout` without a reply);
+    arrays that cannot be sent raise `geomdet.clients.wire.WireError` (a ValueError) before anything is sent.
+    """
+
+    def __enter__(self) -> "DetectClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def detect(self, color: np.ndarray | None, depth: np.ndarray, camera=None, *, timeout: float | None = None,
+               frame_id: str = "", stamp: float | None = None, classes: Sequence[str] | None = None,
+               min_score: float | None = None, color_encoding: str = "raw", depth_encoding: str = "raw"
+               ) -> DetectResult:
+        """Detect objects in one frame.
+
+        color: HxWx3 uint8 RGB (or None); depth: HxW uint16 (camera depth_scale units) or float32 metres, 0 = invalid;
+        camera: camera.json dict or `geomdet.CameraModel` (None: the service's stored calibration);
+        classes/min_score: keep only these labels / scores at or above; *_encoding: "raw", "png" or "jpeg" (colour).
+        """
+        payload = encode_frame(color, depth, camera, frame_id=frame_id, stamp=stamp, color_encoding=color_encoding,
+                               depth_encoding=depth_encoding)
+        return self._detect(_params(classes, min_score, None), payload, timeout)
+
+    def detect_payload(self, payload: bytes, *, timeout: float | None = None, classes: Sequence[str] | None = None,
+                       min_score: float | None = None) -> DetectResult:
+        """Detect on an already encoded frame message (`geomdet.clients.wire.encode_frame`)."""
+        return self._detect(_params(classes, min_score, None), payload, timeout)
+
+    def detect_latest(self, *, timeout: float | None = None, classes: Sequence[str] | None = None,
+                      min_score: float | None = None, max_age: float | None = None) -> DetectResult:
+        """Detect on the latest frame a camera driver published on ``geomdet/<camera>/frames``; ``max_age``
+        (seconds) refuses an older frame. The result's ``age_s`` says how old the frame was."""
+        return self._detect(_params(classes, min_score, max_age), b"", timeout)
+
+    def publish_frame(self, color: np.ndarray | None, depth: np.ndarray, camera=None, *, frame_id: str = "",
+                      stamp: float | None = None, color_encoding: str = "raw", depth_encoding: str = "raw") -> None:
+        """Publish a frame on ``geomdet/<camera>/frames`` (what a camera driver does)."""
+        self.session.put(self.keys.frames, encode_frame(color, depth, camera, frame_id=frame_id, stamp=stamp,
+                                                        color_encoding=color_encoding, depth_encoding=depth_encoding))
+
+    def info(self, *, timeout: float | None = None) -> ServiceInfo:
+        """Version, model, classes, parameters, device and counters of one service instance."""
+        infos = self.infos(timeout=timeout)
+        if not infos:
+            raise DetectTimeout("timeout", f"no service answered on {self.keys.info} within {self._timeout(timeout)} s")
+        return infos[0]
+
+    def infos(self, *, timeout: float | None = None) -> list[ServiceInfo]:
+        """`info` of every reachable instance."""
+        replies = self.session.get(self.keys.info, target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE, timeout=self._timeout(timeout))
+        return [ServiceInfo.from_dict(json.loads(r.ok.payload.to_bytes())) for r in replies if r.ok is not None]
+
+    def wait_for_service(self, timeout: float = 10.0) -> list[str]:
+        """Block until at least one service instance is alive (its liveliness token is seen); returns the ids of
+        the live instances. Raises `DetectTimeout` after ``timeout`` seconds."""
+        names = self._instances.wait(timeout)
+        if not names:
+            raise DetectTimeout("timeout", f"no geomdet service for camera {self.keys.camera_id!r} appeared within "
+                                           f"{timeout} s (liveliness {self.keys.alive_all})")
+        return names
+
+    def _detect(self, params: dict[str, str], payload: bytes, timeout: float | None) -> DetectResult:
+        timeout = self._timeout(timeout)
+        t0 = time.perf_counter()
+        tried: list[str] = []
+        last_error = None
+        while True:
+            instance = self._instances.acquire(tried)
+            if instance is None and last_error is not None:
+                raise last_error  # every live instance was busy or gone
+            try:
+                outcome = self._ask(self._selector(instance, params), payload, t0, timeout)
+            finally:
+                self._instances.release(instance)
+            if isinstance(outcome, DetectResult):
+                return outcome
+            if not self._retry(outcome, instance, t0, timeout):
+                raise outcome
+            tried.append(instance)
+            last_error = outcome
+
+    def _ask(self, sel, payload: bytes, t0: float, timeout: float) -> DetectResult | DetectError:
+        left = max(1e-3, timeout - (time.perf_counter() - t0))
+        try:
+            for reply in self.session.get(sel, payload=payload, timeout=left):
+                if _zenoh_timeout(reply):
+                    break
+                return _result(reply, time.perf_counter(), t0)
+        except DetectError as e:
+            return e
+        return _no_reply(str(sel), time.perf_counter() - t0, timeout)
+
+
+class AsyncDetectClient(_Base):
+    """asyncio client: the same methods as `DetectClient`, as coroutines; many queries may be in flight at once.
+    Replies are delivered by zenoh callbacks, so no thread is blocked per query."""
+
+    async def __aenter__(self) -> "AsyncDetectClient":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        self.close()
+
+    async def detect(self, color: np.ndarray | None, depth: np.ndarray, camera=None, *,
+                     timeout: float | None = None, frame_id: str = "", stamp: float | None = None,
+                     classes: Sequence[str] | None = None, min_score: float | None = None,
+                     color_encoding: str = "raw", depth_encoding: str = "raw") -> DetectResult:
+        """See `DetectClient.detect`."""
+        payload = encode_frame(color, depth, camera, frame_id=frame_id, stamp=stamp, color_encoding=color_encoding,
+                               depth_encoding=depth_encoding)
+        return await self._detect(_params(classes, min_score, None), payload, timeout)
+
+    async def detect_payload(self, payload: bytes, *, timeout: float | None = None,
+                             classes: Sequence[str] | None = None, min_score: float | None = None) -> DetectResult:
+        """See `DetectClient.detect_payload`."""
+        return await self._detect(_params(classes, min_score, None), payload, timeout)
+
+    async def detect_latest(self, *, timeout: float | None = None, classes: Sequence[str] | None = None,
+                            min_score: float | None = None, max_age: float | None = None) -> DetectResult:
+        """See `DetectClient.detect_latest`."""
+        return await self._detect(_params(classes, min_score, max_age), b"", timeout)
+
+    async def info(self, *, timeout: float | None = None) -> ServiceInfo:
+        """See `DetectClient.info`."""
+        infos = await self.infos(timeout=timeout)
+        if not infos:
+            raise DetectTimeout("timeout", f"no service answered on {self.keys.info}")
+        return infos[0]
+
+    async def infos(self, *, timeout: float | None = None) -> list[ServiceInfo]:
+        """See `DetectClient.infos`."""
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
+        replies: list[zenoh.Reply] = []
+        self.session.get(self.keys.info, zenoh.handlers.Callback(replies.append,
+                                                                 lambda: _resolve_threadsafe(loop, done, None)),
+                         target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                         timeout=self._timeout(timeout))
+        await done
+        return [ServiceInfo.from_dict(json.loads(r.ok.payload.to_bytes())) for r in replies if r.ok is not None]
+
+    async def wait_for_service(self, timeout: float = 10.0) -> list[str]:
+        """See `DetectClient.wait_for_service`."""
+        deadline = time.monotonic() + timeout
+        while not (names := self._instances.names()):
+            if time.monotonic() >= deadline:
+                raise DetectTimeout("timeout", f"no geomdet service for camera {self.keys.camera_id!r} appeared "
+                                               f"within {timeout} s (liveliness {self.keys.alive_all})")
+            await asyncio.sleep(0.02)
+        return names
+
+    async def _detect(self, params: dict[str, str], payload: bytes, timeout: float | None) -> DetectResult:
+        timeout = self._timeout(timeout)
+        t0 = time.perf_counter()
+        tried: list[str] = []
+        last_error = None
+        while True:
+            instance = self._instances.acquire(tried)
+            if instance is None and last_error is not None:
+                raise last_error  # every live instance was busy or gone
+            try:
+                outcome = await self._ask(self._selector(instance, params), payload, t0, timeout)
+            finally:
+                self._instances.release(instance)
+            if isinstance(outcome, DetectResult):
+                return outcome
+            if not self._retry(outcome, instance, t0, timeout):
+                raise outcome
+            tried.append(instance)
+            last_error = outcome
+
+    async def _ask(self, sel, payload: bytes, t0: float, timeout: float) -> DetectResult | DetectError:
+        reply = await self._first_reply(sel, payload, max(1e-3, timeout - (time.perf_counter() - t0)))
+        if reply is None or _zenoh_timeout(reply[0]):
+            return _no_reply(str(sel), time.perf_counter() - t0, timeout)
+        try:
+            return _result(*reply, t_sent=t0)
+        except DetectError as e:
+            return e
+
+    async def _first_reply(self, sel, payload: bytes, timeout: float):
+        """(first reply, its arrival time) or None when the query ended without one."""
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            _resolve_threadsafe(loop, done, (reply, time.perf_counter()))
+
+        def on_end() -> None:
+            _resolve_threadsafe(loop, done, None)
+
+        self.session.get(sel, zenoh.handlers.Callback(on_reply, on_end), payload=payload, timeout=timeout)
+        return await done
+
+
+def _resolve_threadsafe(loop: asyncio.AbstractEventLoop, fut: asyncio.Future, value) -> None:
+    def resolve():
+        if not fut.done():
+            fut.set_result(value)
+
+    try:
+        loop.call_soon_threadsafe(resolve)
+    except RuntimeError:  # the loop was closed while the query was in flight
+        pass
+
+
+def _params(classes, min_score, max_age) -> dict[str, str]:
+    params = {}
+    if classes is not None:
+        classes = [classes] if isinstance(classes, str) else list(classes)
+        if any("," in c or ";" in c for c in classes):
+            raise ValueError(f"class names may not contain ',' or ';': {classes}")
+        params["classes"] = ",".join(classes)
+    if min_score is not None:
+        params["min_score"] = repr(float(min_score))
+    if max_age is not None:
+        params["max_age"] = repr(float(max_age))
+    return params
+
+
+def _result(reply: zenoh.Reply, t_reply: float, t_sent: float) -> DetectResult:
+    if reply.ok is None:
+        raise error_for(*decode_error(reply.err.payload.to_bytes()))
+    return DetectResult.from_dict(json.loads(reply.ok.payload.to_bytes()), latency_ms=(t_reply - t_sent) * 1e3)
+
+
+def _zenoh_timeout(reply: zenoh.Reply) -> bool:
+    """zenoh itself answers ``Timeout`` (as plain bytes, not a geomdet JSON error) when a query's time is up."""
+    return reply.ok is None and reply.err.encoding != zenoh.Encoding.APPLICATION_JSON and \
+        reply.err.payload.to_bytes() == b"Timeout"
+
+
+def _no_reply(key: str, elapsed: float, timeout: float) -> DetectTimeout:
+    if elapsed < timeout * 0.95:
+        why = f"the query ended after {elapsed:.2f} s without a reply: no service is reachable, or it went away"
+    else:
+        why = f"no reply within the {timeout:g} s timeout"
+    return DetectTimeout("timeout", f"{key}: {why}")
+
+
+__all__ = ["AsyncDetectClient", "DetectClient", "DetectError", "DEFAULT_TIMEOUT"]

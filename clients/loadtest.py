@@ -1,0 +1,281 @@
+"""`geomdet loadtest`: drive a running service with real frames and measure rate, latency and losses.
+
+N asyncio tasks share one zenoh session; ``--rate`` is the total open-loop rate (each task sends on its own
+schedule and does not wait for replies), ``--rate max`` makes every task send its next query as soon as the
+previous one is answered. A query without any reply before ``--timeout`` is *lost*; an error reply (e.g. ``busy``)
+is an *error*. Service CPU comes from the instances' ``info`` (process CPU seconds) before and after the run.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import geomdet
+
+from .client import AsyncDetectClient
+from .results import DetectError, DetectTimeout
+from .session import DEFAULT_ENDPOINT
+from .wire import encode_frame
+
+BUNDLED_FRAMES = Path(geomdet.__file__).resolve().parent / "data" / "mosd"
+
+
+@dataclass(frozen=True)
+class LoadConfig:
+    """clients: concurrent tasks; rate: total queries per second (None = as fast as replies come);
+    duration/warmup/timeout: seconds; encoding: "raw" or "compressed" (JPEG colour + PNG depth)."""
+
+    clients: int = 4
+    rate: float | None = 30.0
+    duration: float = 60.0
+    warmup: float = 2.0
+    timeout: float = 1.0
+    encoding: str = "raw"
+
+
+@dataclass
+class Sample:
+    """One query: send time (seconds since the measured start), latency (ms, None when lost), outcome
+    ("ok", an error code, or "lost"), answering instance."""
+
+    t: float
+    latency_ms: float | None
+    outcome: str
+    instance: str = ""
+
+
+def load_payloads(folder: str | Path, camera: str | Path | None, encoding: str) -> tuple[list[bytes], tuple[int, int]]:
+    """Encode every frame of a folder once: (messages, (width, height))."""
+    from .replay import load_frames
+
+    cam, frames = load_frames(folder, camera)
+    enc = dict(color_encoding="jpeg", depth_encoding="png") if encoding == "compressed" else {}
+    payloads = [encode_frame(c, d, cam, frame_id=name, **enc) for name, c, d in frames]
+    return payloads, (frames[0][2].shape[1], frames[0][2].shape[0])
+
+
+async def _one(client: AsyncDetectClient, payload: bytes, t0: float, timeout: float, out: list[Sample]) -> None:
+    t = time.perf_counter()
+    try:
+        r = await client.detect_payload(payload, timeout=timeout)
+        out.append(Sample(t - t0, r.latency_ms, "ok", r.instance))
+    except DetectTimeout:
+        out.append(Sample(t - t0, None, "lost"))
+    except DetectError as e:
+        out.append(Sample(t - t0, (time.perf_counter() - t) * 1e3, e.code))
+
+
+async def _task(client, payloads, k: int, cfg: LoadConfig, t0: float, t_end: float, out: list, pending: set):
+    """Task k of cfg.clients: open loop at rate/clients (phase-shifted), or closed loop for rate None."""
+    i = k
+    if cfg.rate is None:
+        while time.perf_counter() < t_end:
+            await _one(client, payloads[i % len(payloads)], t0, cfg.timeout, out)
+            i += cfg.clients
+        return
+    period = cfg.clients / cfg.rate
+    t_next = t0 + k / cfg.rate
+    while t_next < t_end:
+        await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
+        job = asyncio.create_task(_one(client, payloads[i % len(payloads)], t0, cfg.timeout, out))
+        pending.add(job)
+        job.add_done_callback(pending.discard)
+        i += cfg.clients
+        t_next += period
+
+
+async def _phase(client, payloads, cfg: LoadConfig, seconds: float, progress=None) -> tuple[list[Sample], float]:
+    out: list[Sample] = []
+    pending: set = set()
+    t0 = time.perf_counter()
+    t_end = t0 + seconds
+    tasks = [asyncio.create_task(_task(client, payloads, k, cfg, t0, t_end, out, pending)) for k in range(cfg.clients)]
+    while not all(t.done() for t in tasks):
+        await asyncio.sleep(0.25)
+        if progress is not None:
+            progress(out, time.perf_counter() - t0)
+    await asyncio.gather(*tasks)
+    while pending:
+        await asyncio.gather(*list(pending))
+    return out, t0
+
+
+async def measure(client: AsyncDetectClient, payloads: list[bytes], cfg: LoadConfig,
+                  progress=None) -> tuple[dict, list[Sample]]:
+    """Warm up, then run cfg.duration seconds of load; returns (report (see `summarize`), samples)."""
+    if cfg.warmup > 0:
+        await _phase(client, payloads, cfg, cfg.warmup)
+    before = {i.instance: i.raw for i in await client.infos()}
+    wall0, cpu0 = time.time(), os.times()
+    samples, _ = await _phase(client, payloads, cfg, cfg.duration, progress)
+    wall1, cpu1 = time.time(), os.times()
+    after = {i.instance: i.raw for i in await client.infos()}
+    report = summarize(samples, cfg)
+    report["service_cpu_pct"] = {k: round(100 * (after[k]["cpu_s"] - before[k]["cpu_s"])
+                                          / max(1e-9, after[k]["uptime_s"] - before[k]["uptime_s"]), 1)
+                                 for k in after if k in before}
+    report["service_cpu_pct_total"] = round(sum(report["service_cpu_pct"].values()), 1)
+    report["client_cpu_pct"] = round(100 * ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system))
+                                     / max(1e-9, wall1 - wall0), 1)
+    report["cpu_count"] = os.cpu_count()
+    return report, samples
+
+
+def summarize(samples: list[Sample], cfg: LoadConfig) -> dict:
+    """The report: achieved_hz (answered queries per second, first send to last reply), sent, replies, errors
+    (error replies, by code), lost (no reply before the timeout), latency_ms of answered queries."""
+    ok = [s for s in samples if s.outcome == "ok"]
+    lat = np.asarray([s.latency_ms for s in ok], dtype=np.float64)
+    span = max((s.t + s.latency_ms / 1e3 for s in ok), default=0.0) - min((s.t for s in samples), default=0.0)
+    errors: dict[str, int] = {}
+    instances: dict[str, int] = {}
+    for s in samples:
+        if s.outcome not in ("ok", "lost"):
+            errors[s.outcome] = errors.get(s.outcome, 0) + 1
+        if s.outcome == "ok":
+            instances[s.instance] = instances.get(s.instance, 0) + 1
+    pct = (lambda q: round(float(np.percentile(lat, q)), 2)) if lat.size else (lambda q: None)
+    return {"achieved_hz": round(len(ok) / span, 2) if span > 0 else 0.0,
+            "target_hz": cfg.rate, "duration_s": cfg.duration, "clients": cfg.clients, "timeout_s": cfg.timeout,
+            "encoding": cfg.encoding, "sent": len(samples), "replies": len(ok), "errors": sum(errors.values()),
+            "errors_by_code": errors, "lost": sum(s.outcome == "lost" for s in samples),
+            "latency_ms": {"p50": pct(50), "p90": pct(90), "p99": pct(99),
+                           "max": round(float(lat.max()), 2) if lat.size else None,
+                           "mean": round(float(lat.mean()), 2) if lat.size else None},
+            "replies_by_instance": instances}
+
+
+def plot(samples: list[Sample], report: dict, path: str | Path) -> None:
+    """Latency over time, one colour per instance, errors and lost queries marked; written as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(10, 4.5), dpi=110)
+    names = sorted({s.instance for s in samples if s.outcome == "ok"})
+    for name in names:
+        pts = [(s.t, s.latency_ms) for s in samples if s.outcome == "ok" and s.instance == name]
+        ax.scatter(*zip(*pts), s=4, alpha=0.6, label=f"instance {name[:8]}" if len(names) > 1 else "reply")
+    top = max([s.latency_ms for s in samples if s.latency_ms is not None] or [1.0])
+    bad = [s for s in samples if s.outcome != "ok"]
+    if bad:
+        ax.scatter([s.t for s in bad], [top * 1.05] * len(bad), marker="x", color="red", s=12,
+                   label=f"error/lost ({len(bad)})")
+    for key, style in (("p50", ":"), ("p99", "--")):
+        if report["latency_ms"][key] is not None:
+            ax.axhline(report["latency_ms"][key], linestyle=style, color="gray", linewidth=1,
+                       label=f"{key} {report['latency_ms'][key]:.1f} ms")
+    rate = "max" if report["target_hz"] is None else f"{report['target_hz']:g} Hz"
+    ax.set(xlabel="time since start (s)", ylabel="latency (ms)",
+           title=f"geomdet loadtest: {rate} target, {report['achieved_hz']:.1f} Hz achieved, "
+                 f"{report['clients']} clients, {report['errors']} errors, {report['lost']} lost")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _progress_bar(duration: float, enabled: bool):
+    """A tqdm bar over the measured seconds; returns (update(samples, elapsed), close())."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=round(duration), unit="s", desc="loadtest", disable=not enabled, file=sys.stderr,
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s {postfix}")
+
+    def update(samples: list[Sample], elapsed: float) -> None:
+        ok = [s.latency_ms for s in samples if s.outcome == "ok"]
+        bar.n = min(bar.total, elapsed)
+        lost = sum(s.outcome == "lost" for s in samples)
+        bar.set_postfix_str(f"sent {len(samples)} ok {len(ok)} err {len(samples) - len(ok) - lost} lost {lost} "
+                            f"p50 {np.median(ok) if ok else 0:.1f} ms", refresh=True)
+
+    return update, bar.close
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = LoadConfig()
+    parser.add_argument("--connect", nargs="*", default=[DEFAULT_ENDPOINT], metavar="ENDPOINT",
+                        help=f"zenoh endpoints of the service instance(s) (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file")
+    parser.add_argument("--camera-id", default="cam0", help="which service: geomdet/<id>/detect (default cam0)")
+    parser.add_argument("--clients", type=int, default=d.clients, help="concurrent client tasks (default %(default)s)")
+    parser.add_argument("--rate", default=str(d.rate), help="total queries per second over all clients, or 'max' "
+                                                            "(default %(default)s)")
+    parser.add_argument("--duration", type=float, default=d.duration, help="measured seconds (default %(default)s)")
+    parser.add_argument("--warmup", type=float, default=d.warmup, help="unmeasured seconds first (default %(default)s)")
+    parser.add_argument("--timeout", type=float, default=d.timeout, help="seconds before a query counts as lost "
+                                                                         "(default %(default)s)")
+    parser.add_argument("--frames", default=str(BUNDLED_FRAMES), metavar="DIR",
+                        help="folder of NAME-color.png / NAME-depth.png + camera.json (default: bundled mOSD frames)")
+    parser.add_argument("--camera", metavar="JSON", help="camera.json (default DIR/camera.json)")
+    parser.add_argument("--encoding", choices=("raw", "compressed"), default=d.encoding,
+                        help="raw arrays, or JPEG colour + PNG depth (default %(default)s)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--plot", metavar="PNG", help="write latency over time to this PNG")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        rate = None if args.rate == "max" else float(args.rate)
+        if rate is not None and not rate > 0:
+            raise ValueError("--rate must be positive or 'max'")
+        if args.clients < 1 or not args.duration > 0 or not args.timeout > 0:
+            raise ValueError("--clients must be >= 1, --duration and --timeout positive")
+        cfg = LoadConfig(args.clients, rate, args.duration, max(0.0, args.warmup), args.timeout, args.encoding)
+        payloads, size = load_payloads(args.frames, args.camera, args.encoding)
+    except (ValueError, OSError) as e:
+        print(f"geomdet loadtest: error: {e}", file=sys.stderr)
+        return 2
+    return asyncio.run(_main(args, cfg, payloads, size))
+
+
+async def _main(args, cfg: LoadConfig, payloads: list[bytes], size: tuple[int, int]) -> int:
+    async with AsyncDetectClient(args.camera_id, connect=args.connect, config=args.config,
+                                 timeout=cfg.timeout) as client:
+        try:
+            await client.wait_for_service(timeout=15.0)
+        except DetectTimeout as e:
+            print(f"geomdet loadtest: error: {e.message}", file=sys.stderr)
+            return 1
+        update, close = _progress_bar(cfg.duration, not args.no_progress)
+        try:
+            report, samples = await measure(client, payloads, cfg, update)
+        finally:
+            close()
+        report["instances_seen"] = len(client.instances)
+    report["frame_size"] = list(size)
+    report["payload_bytes"] = int(np.mean([len(p) for p in payloads]))
+    if args.plot:
+        plot(samples, report, args.plot)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_report(report))
+    return 0
+
+
+def format_report(r: dict) -> str:
+    lat = r["latency_ms"]
+    rate = "max" if r["target_hz"] is None else f"{r['target_hz']:g} Hz"
+    rows = [("target rate", rate), ("achieved", f"{r['achieved_hz']:.1f} Hz"),
+            ("sent / replies", f"{r['sent']} / {r['replies']}"),
+            ("errors", f"{r['errors']} {r['errors_by_code'] or ''}".strip()), ("lost", str(r["lost"])),
+            ("latency p50 / p90 / p99 / max", " / ".join("-" if lat[k] is None else f"{lat[k]:.1f}"
+                                                         for k in ("p50", "p90", "p99", "max")) + " ms"),
+            ("service CPU", f"{r['service_cpu_pct_total']:.0f} % of one core ({r['cpu_count']} cores)"),
+            ("load generator CPU", f"{r['client_cpu_pct']:.0f} %"),
+            ("replies by instance", ", ".join(f"{k[:8]}: {v}" for k, v in r["replies_by_instance"].items())),
+            ("frames", f"{r['frame_size'][0]}x{r['frame_size'][1]}, {r['encoding']}, {r['payload_bytes']} B")]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

@@ -1,0 +1,308 @@
+"""`geomdet serve`: the zenoh perception service.
+
+Under ``geomdet/<camera-id>/`` it declares ``detect`` (queryable: a frame in, the detect JSON out; an empty
+payload means "the latest published frame"), ``frames`` (subscriber: a camera driver publishes frames here),
+``info`` (queryable: version, model, classes, parameters, device, counters) and the liveliness token
+``alive/<instance>``. Detect queries go to a bounded queue served by one worker thread per pipeline; a full queue
+answers ``busy`` at once. docs/service.md describes the service, docs/wire.md the messages.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import re
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from geomdet import __version__
+from geomdet.camera import CameraModel
+from geomdet.clients.replay import load_frames, replay
+from geomdet.clients.session import DEFAULT_ENDPOINT, open_session
+from geomdet.clients.wire import VERSION as WIRE_VERSION
+from geomdet.clients.wire import Keys, WireError, WireLimits, decode_frame, encode_error
+
+from .handling import LatestFrame, RequestError, Stats, detect_reply, parse_params, to_frame
+
+log = logging.getLogger("geomdet.service")
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """camera_id: the key chunk in ``geomdet/<camera_id>/...``; queue: detect queries (>= 1) that may wait for a
+    worker before new ones get ``busy``; limits: wire-format bounds (bytes, pixels); model: model directory
+    (reported by ``info``)."""
+
+    camera_id: str = "cam0"
+    queue: int = 4
+    limits: WireLimits = field(default_factory=WireLimits)
+    model: str | None = None
+
+
+class DetectService:
+    """Serve detect/info/frames on an open zenoh session; one worker thread per pipeline.
+
+    pipelines: objects with ``detect(frame) -> geomdet.result.Detection`` (e.g. `geomdet.pipeline.Pipeline`),
+    one per worker, each used by one thread only; calibration: the camera used for frames that carry none.
+    """
+
+    def __init__(self, session: zenoh.Session, pipelines: list, config: ServiceConfig = ServiceConfig(),
+                 calibration: CameraModel | None = None):
+        if not pipelines:
+            raise ValueError("DetectService needs at least one pipeline")
+        self.session = session
+        self.config = config
+        self.keys = Keys(config.camera_id)
+        self.instance = str(session.zid())
+        self.calibration = calibration
+        self.stats = Stats()
+        self.latest = LatestFrame()
+        self._pipelines = list(pipelines)
+        self._jobs: queue.Queue = queue.Queue(maxsize=max(1, config.queue))
+        self._lock = threading.Lock()
+        self._closing = False
+        self._declared: list = []
+        self._workers: list[threading.Thread] = []
+        self._started = time.time()
+
+    def start(self) -> "DetectService":
+        """Start the workers, declare the key expressions, then the liveliness token."""
+        for i, pipe in enumerate(self._pipelines):
+            t = threading.Thread(target=self._work, args=(pipe,), name=f"geomdet-worker-{i}", daemon=True)
+            t.start()
+            self._workers.append(t)
+        s = self.session
+        shared, own = self.keys.detect, self.keys.detect_on(self.instance)
+        # complete=True: a query on the shared key goes to one instance, not to all (see docs/service.md)
+        self._declared = [s.declare_queryable(shared, lambda q: self._on_detect(q, shared), complete=True),
+                          s.declare_queryable(own, lambda q: self._on_detect(q, own), complete=True),
+                          s.declare_queryable(self.keys.info, self._on_info),
+                          s.declare_subscriber(self.keys.frames, self._on_frame),
+                          s.liveliness().declare_token(self.keys.alive(self.instance))]
+        return self
+
+    def close(self) -> None:
+        """Withdraw the token and the key expressions, answer every accepted query, stop the workers."""
+        with self._lock:
+            if self._closing:
+                return
+            self._closing = True
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as e:  # the session is already closed
+                log.debug("undeclare: %s", e)
+        for _ in self._workers:
+            self._jobs.put(None)
+        for t in self._workers:
+            t.join()
+
+    @property
+    def waiting(self) -> int:
+        """Accepted detect queries waiting for a worker."""
+        return self._jobs.qsize()
+
+    def __enter__(self) -> "DetectService":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- zenoh callbacks: quick, never raise -------------------------------------------------------------
+
+    def _on_detect(self, query: zenoh.Query, key: str) -> None:
+        self.stats.count("queries")
+        with self._lock:
+            closing = self._closing
+            if not closing:
+                try:
+                    self._jobs.put_nowait((query, key, time.perf_counter()))
+                    return
+                except queue.Full:
+                    pass
+        if closing:
+            self._reply_err(query, "shutting_down", "the service is stopping")
+        else:
+            self.stats.count("busy")
+            self._reply_err(query, "busy", f"all {len(self._workers)} workers busy and {self._jobs.maxsize} "
+                                           f"queries waiting; retry later")
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        self._reply(query, self.keys.info, json.dumps(self.info()).encode())
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        n = self.stats.count("frames")
+        try:
+            self.latest.put(decode_frame(sample.payload.to_bytes(), self.config.limits))
+        except WireError as e:
+            bad = self.stats.count("frames_rejected")
+            if bad == 1 or bad % 100 == 0:
+                log.warning("rejected frame %d on %s (%d rejected so far): %s", n, self.keys.frames, bad, e)
+
+    # -- workers ---------------------------------------------------------------------------------------
+
+    def _work(self, pipeline) -> None:
+        while (job := self._jobs.get()) is not None:
+            query, key, t_arrival = job
+            try:
+                self._answer(pipeline, query, key, t_arrival)
+            except Exception as e:  # a bug must cost one reply, never the worker
+                log.exception("unexpected failure answering a detect query")
+                self._reply_err(query, "internal", f"unexpected failure ({type(e).__name__}: {e}); "
+                                                   f"see the service log")
+            finally:
+                del query, job  # dropping the query finalizes it (zenoh ends the client's wait)
+
+    def _answer(self, pipeline, query: zenoh.Query, key: str, t_arrival: float) -> None:
+        try:
+            params = parse_params(query.parameters)
+            payload = query.payload
+            if payload is None or len(payload) == 0:
+                wf, age = self.latest.get(params.max_age)
+            else:
+                wf, age = decode_frame(payload.to_bytes(), self.config.limits), None
+            det = pipeline.detect(to_frame(wf, self.calibration))
+        except (WireError, RequestError) as e:
+            return self._reply_err(query, e.code, e.message)
+        except ValueError as e:  # FrameError and the pipeline's own checks
+            return self._reply_err(query, "bad_frame", str(e))
+        ms = (time.perf_counter() - t_arrival) * 1e3
+        body = detect_reply(det, wf, params, instance=self.instance, age_s=age, service_ms=ms)
+        if self._reply(query, key, json.dumps(body).encode()):
+            self.stats.replied(ms)
+
+    def _reply(self, query: zenoh.Query, key: str, payload: bytes) -> bool:
+        try:
+            query.reply(key, payload, encoding=JSON)
+            return True
+        except zenoh.ZError as e:
+            log.warning("could not reply on %s: %s", key, e)
+            return False
+
+    def _reply_err(self, query: zenoh.Query, code: str, message: str) -> None:
+        self.stats.error(code)
+        try:
+            query.reply_err(encode_error(code, message), encoding=JSON)
+        except zenoh.ZError as e:
+            log.warning("could not send error reply %s: %s", code, e)
+
+    def info(self) -> dict:
+        """The ``info`` reply."""
+        first = self._pipelines[0]
+        classifier = getattr(first, "classifier", None)
+        proposal = getattr(first, "config", None)
+        times = os.times()
+        age = self.latest.age()
+        return {"service": "geomdet", "version": __version__, "wire_version": WIRE_VERSION,
+                "camera_id": self.config.camera_id, "instance": self.instance, "pid": os.getpid(),
+                "device": str(getattr(first, "device", "cpu")), "model": self.config.model,
+                "classes": list(getattr(classifier, "classes", [])) if classifier is not None else [],
+                "params": proposal.to_dict() if hasattr(proposal, "to_dict") else {},
+                "workers": len(self._workers), "queue": self._jobs.maxsize, "waiting": self.waiting,
+                "max_payload_bytes": self.config.limits.max_payload_bytes,
+                "stored_camera": self.calibration.to_dict() if self.calibration is not None else None,
+                "latest_frame_age_s": None if age is None else round(age, 4),
+                "uptime_s": round(time.time() - self._started, 3),
+                "cpu_s": round(times.user + times.system, 3), "cpu_count": os.cpu_count(),
+                **self.stats.snapshot()}
+
+
+# -- command line ----------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--camera-id", default="cam0", help="key chunk: serve geomdet/<id>/... (default cam0)")
+    parser.add_argument("--model", metavar="DIR", help="trained model directory (labels.json + model.onnx); "
+                                                       "without it every object is labelled 'object'")
+    parser.add_argument("--device", default="cpu", help="Warp device for the pipeline: cpu or cuda:N")
+    parser.add_argument("--listen", nargs="*", metavar="ENDPOINT", default=None,
+                        help=f"zenoh endpoints to listen on (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--connect", nargs="*", metavar="ENDPOINT", default=[], help="zenoh endpoints to connect to")
+    parser.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (--listen/--connect override it)")
+    parser.add_argument("--multicast", action="store_true", help="enable zenoh multicast scouting (off by default)")
+    parser.add_argument("--camera", metavar="JSON", help="stored calibration (camera.json) for frames sent without one")
+    parser.add_argument("--workers", type=int, default=2, help="detect queries processed at once (default 2)")
+    parser.add_argument("--queue", type=int, default=4, help="queries that may wait for a worker (default 4)")
+    parser.add_argument("--max-payload-mb", type=float, default=32.0, help="largest accepted frame message (MiB)")
+    parser.add_argument("--replay", metavar="DIR", help="also act as a camera driver: publish the NAME-color.png / "
+                                                        "NAME-depth.png frames of DIR on geomdet/<id>/frames")
+    parser.add_argument("--replay-fps", type=float, default=5.0, help="frames per second for --replay (default 5)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s geomdet serve: %(message)s")
+    try:
+        limits = WireLimits(max_payload_bytes=int(args.max_payload_mb * 1024 * 1024))
+        config = ServiceConfig(camera_id=args.camera_id, queue=args.queue, limits=limits, model=args.model)
+        if args.workers < 1 or args.queue < 1:
+            raise ValueError("--workers and --queue must be at least 1")
+        calibration = CameraModel.load(args.camera) if args.camera else None
+        if args.replay and not args.replay_fps > 0:
+            raise ValueError("--replay-fps must be positive")
+        recorded = load_frames(args.replay) if args.replay else None
+        pipelines = build_pipelines(args.workers, args.device, args.model)
+        if args.config and not os.path.isfile(args.config):
+            raise FileNotFoundError(f"zenoh config file not found: {args.config}")
+        listen = args.listen if args.listen is not None else ([] if args.config else [DEFAULT_ENDPOINT])
+        session = open_session(listen=listen, connect=args.connect, multicast=args.multicast,
+                               config_file=args.config)
+    except (ValueError, OSError, ImportError, zenoh.ZError) as e:
+        log.error("error: %s", re.sub(r" at /\S+\.rs:\d+\.?", "", str(e)))  # drop zenoh's Rust source locations
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    service = DetectService(session, pipelines, config, calibration).start()
+    log.info("serving %s/{detect,frames,info} as instance %s on %s (peer, multicast %s); %d workers, queue %d, "
+             "device %s, model %s", f"geomdet/{config.camera_id}", service.instance, listen or args.connect,
+             "on" if args.multicast else "off", args.workers, args.queue, pipelines[0].device, args.model or "none")
+    replayer = None
+    if recorded is not None:
+        replayer = threading.Thread(target=replay, name="geomdet-replay", daemon=True,
+                                    args=(session, service.keys.frames, *recorded, args.replay_fps, stop))
+        replayer.start()
+        log.info("replaying %d frames of %s at %g fps on %s", len(recorded[1]), args.replay, args.replay_fps,
+                 service.keys.frames)
+    stop.wait()
+    log.info("stopping: withdrawing the token, answering accepted queries")
+    if replayer is not None:
+        replayer.join()
+    service.close()
+    session.close()
+    snap = service.stats.snapshot()
+    log.info("stopped after %d queries (%d errors)", snap["counters"]["queries"], snap["counters"]["errors"])
+    return 0
+
+
+def build_pipelines(n: int, device: str, model: str | None) -> list:
+    """n warmed-up pipelines on ``device`` sharing one classifier (or none), whose onnxruntime threads split the
+    CPU cores between the workers. Raises ValueError/ImportError with a message for the user."""
+    from geomdet.pipeline import Pipeline, ProposalConfig
+
+    classifier = load_classifier(model, threads=max(1, (os.cpu_count() or 1) // n)) if model else None
+    try:
+        pipelines = [Pipeline(ProposalConfig(), device=device, classifier=classifier) for _ in range(n)]
+    except Exception as e:  # Warp raises plain exceptions for unknown or unavailable devices
+        raise ValueError(f"cannot use device {device!r}: {e}") from None
+    pipelines[0].warmup()
+    return pipelines
+
+
+def load_classifier(model_dir: str, threads: int):
+    """geomdet.recognition.Classifier.load with ``threads`` onnxruntime threads, and a clear error when recognition
+    is unavailable."""
+    try:
+        from geomdet.recognition import Classifier
+    except ImportError as e:
+        raise ImportError(f"--model needs geomdet.recognition.Classifier, which is not available ({e}); "
+                          f"serve without --model to label every object 'object'") from None
+    return Classifier.load(model_dir, threads=threads)

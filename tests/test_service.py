@@ -1,0 +1,270 @@
+"""The zenoh service over real sessions on loopback: error replies, busy, shutdown, two instances, the CLI."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from geomdet.clients import DetectClient, DetectError, ServiceBusy, open_session
+from geomdet.clients import wire
+from geomdet.clients.wire import WireLimits, encode_frame
+from geomdet.frame import read_color, read_depth
+from geomdet.pipeline import Pipeline, ProposalConfig
+from geomdet.result import Detection
+from geomdet.service.server import DetectService, ServiceConfig
+
+MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
+CAMERA = json.loads((MOSD / "camera.json").read_text())
+WAIT = 20.0  # generous bound for anything that should happen "soon"; never a measured time
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return read_color(MOSD / "learn0-color.png"), read_depth(MOSD / "learn0-depth.png")
+
+
+@pytest.fixture(scope="module")
+def pipelines():
+    pipes = [Pipeline(ProposalConfig(), device="cpu") for _ in range(2)]
+    pipes[0].warmup()
+    return pipes
+
+
+@contextmanager
+def serving(pipes, camera_id="cam0", **config):
+    """A DetectService on its own session listening on a fresh loopback port; yields (service, endpoint)."""
+    endpoint = free_endpoint()
+    session = open_session(listen=[endpoint])
+    service = DetectService(session, pipes, ServiceConfig(camera_id=camera_id, **config)).start()
+    try:
+        yield service, endpoint
+    finally:
+        service.close()
+        session.close()
+
+
+@contextmanager
+def connected(*endpoints):
+    session = open_session(connect=list(endpoints))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+class Gate:
+    """A pipeline stand-in that blocks every detect until released, then returns no objects."""
+
+    def __init__(self):
+        self.entered = threading.Semaphore(0)
+        self.release = threading.Event()
+        self.device = "cpu"
+
+    def detect(self, frame):
+        self.entered.release()
+        self.release.wait(WAIT)
+        return Detection([], None, {"total": 0.0})
+
+
+def get(session, key, payload=None, timeout=WAIT, **params):
+    """(ok JSON or None, error JSON or None) of the first reply; fails the test when there is none."""
+    sel = zenoh.Selector(key, {k: str(v) for k, v in params.items()}) if params else key
+    for reply in session.get(sel, payload=payload, timeout=timeout):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes()), None
+        return None, json.loads(reply.err.payload.to_bytes())
+    pytest.fail(f"no reply on {key}")
+
+
+def rewrite(payload: bytes, edit, body: bytes | None = None) -> bytes:
+    """The message with its header JSON changed by ``edit(header)`` (and optionally another body)."""
+    _, _, _, hlen = wire.PREFIX.unpack_from(payload)
+    header = json.loads(payload[12:12 + hlen])
+    edit(header)
+    h = json.dumps(header).encode()
+    return wire.PREFIX.pack(wire.MAGIC, 1, 0, len(h)) + h + (payload[12 + hlen:] if body is None else body)
+
+
+def bad_payloads(color, depth):
+    good = encode_frame(color, depth, CAMERA)
+
+    def with_header(**fields):
+        return rewrite(good, lambda h: h["arrays"][1].update(fields))
+
+    nan_depth = depth.astype(np.float32) / 1000
+    nan_depth[100:110, 200:210] = np.nan
+    nan_msg = rewrite(encode_frame(color, np.zeros_like(nan_depth), CAMERA), lambda h: None,
+                      color.tobytes() + nan_depth.tobytes())  # the encoder itself refuses NaN
+    return {
+        "truncated": (good[: len(good) // 2], "bad_payload"),
+        "wrong shape": (with_header(shape=[480, 641]), "bad_array"),
+        "wrong dtype": (with_header(dtype="int16"), "bad_array"),
+        "absurd size": (with_header(shape=[2 ** 31, 2 ** 31]), "bad_array"),
+        "garbage": (os.urandom(5000), "bad_payload"),
+        "NaN depth": (nan_msg, "bad_depth"),
+        "camera mismatch": (rewrite(good, lambda h: h["camera"].update(width=320)), "bad_camera"),
+        "no camera": (encode_frame(color, depth, None), "no_camera"),
+        "too large": (bytes(3 * 1024 * 1024), "too_large"),
+    }
+
+
+def test_malformed_payloads_get_error_replies_and_the_next_query_succeeds(pipelines, frame):
+    color, depth = frame
+    good = encode_frame(color, depth, CAMERA, frame_id="good")
+    limits = WireLimits(max_payload_bytes=5 * 1024 * 1024 // 2)
+    with serving(pipelines[:1], limits=limits) as (svc, ep), connected(ep) as s:
+        for name, (payload, code) in bad_payloads(color, depth).items():
+            ok, err = get(s, svc.keys.detect, payload)
+            assert ok is None and err["code"] == code, name
+            assert isinstance(err["message"], str) and err["message"], name
+            ok, err = get(s, svc.keys.detect, good)
+            assert err is None and ok["frame"]["id"] == "good" and len(ok["objects"]) >= 1, name
+        for params, code in [({"min_score": "high"}, "bad_params"), ({"colour": "red"}, "bad_params"),
+                             ({"max_age": "-1"}, "bad_params"), ({"classes": ","}, "bad_params")]:
+            ok, err = get(s, svc.keys.detect, good, **params)
+            assert err["code"] == code, params
+        ok, err = get(s, svc.keys.detect, good, _anyke="")  # zenoh's own parameters are ignored
+        assert err is None
+        info, _ = get(s, svc.keys.info)
+        assert info["counters"]["errors"] == len(bad_payloads(color, depth)) + 4
+        assert info["errors_by_code"]["bad_array"] == 3
+
+
+def test_full_queue_answers_busy_at_once_and_close_answers_accepted_queries():
+    gate = Gate()
+    depth = np.full((48, 64), 800, np.uint16)
+    cam = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}
+    payload = encode_frame(None, depth, cam)
+    endpoint = free_endpoint()
+    session = open_session(listen=[endpoint])
+    service = DetectService(session, [gate], ServiceConfig(queue=1)).start()
+    replies: list = []
+    with connected(endpoint) as s:
+        def ask():
+            replies.append(get(s, service.keys.detect, payload))
+
+        first = threading.Thread(target=ask)
+        first.start()
+        assert gate.entered.acquire(timeout=WAIT)  # the only worker is now blocked in detect
+        second = threading.Thread(target=ask)
+        second.start()  # waits in the queue (capacity 1)
+        while service.waiting < 1:
+            threading.Event().wait(0.01)
+        ok, err = get(s, service.keys.detect, payload)  # answered while the worker is still blocked
+        assert ok is None and err["code"] == "busy" and "retry" in err["message"]
+        with pytest.raises(ServiceBusy):
+            DetectClient(session=s).detect(None, depth, cam)
+        closer = threading.Thread(target=service.close)
+        closer.start()  # stops accepting, then waits for the accepted queries
+        gate.release.set()
+        for t in (first, second, closer):
+            t.join(WAIT)
+        assert [err for _, err in replies] == [None, None] and all(ok["objects"] == [] for ok, _ in replies)
+        assert not list(s.liveliness().get(service.keys.alive_all, timeout=2.0))  # token withdrawn
+        assert not list(s.get(service.keys.detect, payload=payload, timeout=2.0))  # nobody serves any more
+    session.close()
+
+
+def test_two_instances_share_the_load(pipelines, frame):
+    color, depth = frame
+    payload = encode_frame(color, depth, CAMERA)
+    with serving(pipelines[:1]) as (a, ep_a), serving(pipelines[1:]) as (b, ep_b), connected(ep_a, ep_b) as s:
+        client = DetectClient(session=s)
+        assert sorted(_wait_instances(client, 2)) == sorted([a.instance, b.instance])
+        seen = [client.detect_payload(payload, timeout=WAIT).instance for _ in range(40)]
+        assert set(seen) == {a.instance, b.instance}  # zenoh picks either; 40 all to one: p = 2 * 2**-40
+        infos = {i.instance: i for i in client.infos()}
+        assert {k: v.counters["replies"] for k, v in infos.items()} == {k: seen.count(k) for k in infos}
+
+
+def _wait_instances(client, n):
+    deadline = threading.Event()
+    for _ in range(200):
+        seen = {i.instance for i in client.infos(timeout=2.0)}
+        if len(seen) >= n:
+            return seen
+        deadline.wait(0.05)
+    pytest.fail(f"fewer than {n} instances answered info")
+
+
+def test_frames_subscriber_rejects_bad_frames_and_keeps_the_last_good_one(pipelines, frame):
+    color, depth = frame
+    with serving(pipelines[:1]) as (svc, ep), connected(ep) as s:
+        ok, err = get(s, svc.keys.detect, b"")
+        assert err["code"] == "no_frame"
+        s.put(svc.keys.frames, encode_frame(color, depth, CAMERA, frame_id="first"))
+        s.put(svc.keys.frames, b"not a frame")
+        for _ in range(400):
+            if svc.stats.snapshot()["counters"]["frames"] >= 2:
+                break
+            threading.Event().wait(0.01)
+        ok, err = get(s, svc.keys.detect, b"")
+        assert err is None and ok["frame"]["id"] == "first" and ok["frame"]["age_s"] >= 0
+        info, _ = get(s, svc.keys.info)
+        assert info["counters"]["frames_rejected"] == 1 and info["latest_frame_age_s"] is not None
+
+
+def test_info_describes_the_instance(pipelines, frame):
+    color, depth = frame
+    with serving(pipelines[:1], camera_id="kitchen") as (svc, ep), connected(ep) as s:
+        get(s, "geomdet/kitchen/detect", encode_frame(color, depth, CAMERA))
+        info, _ = get(s, "geomdet/kitchen/info")
+    assert info["camera_id"] == "kitchen" and info["instance"] == svc.instance and info["device"] == "cpu"
+    assert info["version"] and info["wire_version"] == wire.VERSION and info["model"] is None
+    assert info["classes"] == [] and info["params"]["leaf_size"] == ProposalConfig().leaf_size
+    assert info["counters"]["queries"] == 1 and info["counters"]["replies"] == 1
+    assert info["latency_ms"]["n"] == 1 and info["latency_ms"]["p50"] > 0
+    assert info["cpu_s"] > 0 and info["workers"] == 1
+
+
+def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
+    color, depth = frame
+    endpoint = free_endpoint()
+    proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "serve", "--listen", endpoint, "--camera-id",
+                             "sub", "--workers", "1", "--camera", str(MOSD / "camera.json")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        with DetectClient("sub", connect=[endpoint]) as client:
+            client.wait_for_service(timeout=120)
+            result = client.detect(color, depth, None, timeout=WAIT)  # the stored calibration is used
+            assert result.objects and result.instance
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=60) == 0
+            assert not list(client.session.liveliness().get(client.keys.alive_all, timeout=2.0))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        out = proc.communicate()[0]
+    assert "stopped after" in out, out
+
+
+def test_geomdet_serve_reports_a_missing_model(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "serve", "--listen", free_endpoint(),
+                           "--model", str(tmp_path / "nope")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "nope" in proc.stderr, proc.stderr
+
+
+def test_detect_error_carries_the_service_message(pipelines, frame):
+    color, depth = frame
+    with serving(pipelines[:1]) as (svc, ep), DetectClient(connect=[ep]) as client:
+        client.wait_for_service(WAIT)
+        with pytest.raises(DetectError) as e:
+            client.detect(color, depth, None)
+    assert e.value.code == "no_camera" and "stored calibration" in e.value.message
