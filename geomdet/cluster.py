@@ -79,6 +79,20 @@ def components_to_clusters(root: np.ndarray, min_voxels: int = 50, max_voxels: i
     return sorted(ok, key=lambda g: (-len(g), int(g[0])))
 
 
+def grow_labels(voxels: VoxelCloud, label: np.ndarray, group: np.ndarray, origin, dense, steps: int,
+                device: str) -> np.ndarray:
+    """Grow labels (-1 = none) into unlabelled voxels of the same group (-1 = outside), one cell per step, each
+    voxel taking its nearest labelled neighbour's label."""
+    wp_group = wp.array(np.ascontiguousarray(group, dtype=np.int32), dtype=wp.int32, device=device)
+    a = wp.array(np.ascontiguousarray(label, dtype=np.int32), dtype=wp.int32, device=device)
+    b = wp.empty_like(a)
+    for _ in range(steps):
+        wp.launch(kc.grow_labels, dim=len(voxels), inputs=[voxels.wp_grid, voxels.wp_centroids, wp_group, origin, dense,
+                                                           1, a], outputs=[b], device=device)
+        a, b = b, a
+    return a.numpy().copy()
+
+
 def grow_objects(voxels: VoxelCloud, objects: list[np.ndarray], candidates: np.ndarray, steps: int = 2,
                  device: str = "cpu") -> list[np.ndarray]:
     """Grow each object (voxel index arrays) into the candidate voxels it touches, one cell per step, each
@@ -94,12 +108,5 @@ def grow_objects(voxels: VoxelCloud, objects: list[np.ndarray], candidates: np.n
     if grid is None or not candidates.any():
         return objects
     origin, dense = grid
-    cluster = wp.array(np.where(region, 0, -1).astype(np.int32), dtype=wp.int32, device=device)
-    a = wp.array(label, dtype=wp.int32, device=device)
-    b = wp.empty_like(a)
-    for _ in range(steps):
-        wp.launch(kc.grow_labels, dim=n, inputs=[voxels.wp_grid, voxels.wp_centroids, cluster, origin, dense, 1, a],
-                  outputs=[b], device=device)
-        a, b = b, a
-    grown = a.numpy()
+    grown = grow_labels(voxels, label, np.where(region, 0, -1), origin, dense, steps, device)
     return [np.flatnonzero(grown == k) for k in range(len(objects))]

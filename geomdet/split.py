@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .cluster import components_to_clusters, dense_grid, half_neighbourhood
+from .cluster import components_to_clusters, dense_grid, grow_labels, half_neighbourhood
 from .kernels import components as kc
 from .kernels import split as ks
 from .voxels import VoxelCloud
@@ -23,7 +23,7 @@ def _components(voxels: VoxelCloud, mask: np.ndarray, origin, dense, tolerance: 
     wp_mask = wp.array(mask.astype(np.int32), dtype=wp.int32, device=device)
     parent = wp.empty(n, dtype=wp.int32, device=device)
     wp.launch(kc.init_parents, dim=n, inputs=[wp_mask], outputs=[parent], device=device)
-    wp.launch(ks.link_pieces, dim=n,
+    wp.launch(kc.link_neighbours_dense, dim=n,
               inputs=[voxels.wp_grid, voxels.wp_centroids, wp_mask, origin, dense,
                       wp.array(half_neighbourhood(reach), dtype=wp.vec3i, device=device), float(tolerance)],
               outputs=[parent], device=device)
@@ -83,14 +83,7 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
     label = _components(voxels, keep & ~cut, origin, dense, tolerance, device).copy()
     ids, counts = np.unique(label[label >= 0], return_counts=True)
     label[np.isin(label, ids[counts < min_piece])] = -1
-    wp_cluster = wp.array(root.astype(np.int32), dtype=wp.int32, device=device)
-    a = wp.array(label, dtype=wp.int32, device=device)
-    b = wp.empty_like(a)
-    for _ in range(grow_steps):
-        wp.launch(kc.grow_labels, dim=n, inputs=[voxels.wp_grid, voxels.wp_centroids, wp_cluster, origin, dense, 1, a],
-                  outputs=[b], device=device)
-        a, b = b, a
-    label = a.numpy().copy()
+    label = grow_labels(voxels, label, root, origin, dense, grow_steps, device)
     lost = np.flatnonzero(keep & (label < 0))
     if len(lost):
         # voxels no piece reached join the largest piece of their cluster, or keep the cluster if none survived

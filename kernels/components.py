@@ -77,31 +77,28 @@ def scatter_dense(grid: wp.array(dtype=wp.vec3i), keep: wp.array(dtype=wp.int32)
         dense[g[0], g[1], g[2]] = i
 
 
-@wp.kernel
-def link_neighbours_dense(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
-                          keep: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32),
-                          offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
-    """link_neighbours on a dense grid of the kept voxels' bounding box instead of the hash table."""
-    i = wp.tid()
-    if keep[i] == 0:
-        return
-    g = grid[i] - origin
-    c = centroids[i]
-    for k in range(offsets.shape[0]):
-        n = g + offsets[k]
-        if n[0] >= 0 and n[1] >= 0 and n[2] >= 0 and n[0] < dense.shape[0] and n[1] < dense.shape[1] and (
-                n[2] < dense.shape[2]):
-            j = dense[n[0], n[1], n[2]]
-            if j >= 0 and wp.length(centroids[j] - c) <= tolerance:
-                union(parent, i, j)
-
-
 @wp.func
 def dense_at(dense: wp.array3d(dtype=wp.int32), n: wp.vec3i):
     """Voxel index in dense cell n, -1 outside the grid or empty."""
     if n[0] < 0 or n[1] < 0 or n[2] < 0 or n[0] >= dense.shape[0] or n[1] >= dense.shape[1] or n[2] >= dense.shape[2]:
         return -1
     return dense[n[0], n[1], n[2]]
+
+
+@wp.kernel
+def link_neighbours_dense(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
+                          keep: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32),
+                          offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
+    """link_neighbours on a dense grid (over the kept voxels' bounding box) instead of the hash table."""
+    i = wp.tid()
+    if keep[i] == 0:
+        return
+    g = grid[i] - origin
+    c = centroids[i]
+    for k in range(offsets.shape[0]):
+        j = dense_at(dense, g + offsets[k])
+        if j >= 0 and keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
+            union(parent, i, j)
 
 
 @wp.kernel

@@ -6,7 +6,7 @@ camera than its own tangent plane: ((mean of neighbours) - centroid) . normal > 
 """
 import warp as wp
 
-from .components import dense_at, union
+from .components import dense_at
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
@@ -52,22 +52,6 @@ def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.v
     normals[i] = normal
     if wp.dot(mean, normal) > threshold:
         crease[i] = 1
-
-
-@wp.kernel
-def link_pieces(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), piece: wp.array(dtype=wp.int32),
-                origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), offsets: wp.array(dtype=wp.vec3i),
-                tolerance: float, parent: wp.array(dtype=wp.int32)):
-    """Union kept, non-crease voxels (piece[i] != 0) with such neighbours within tolerance (metres)."""
-    i = wp.tid()
-    if piece[i] == 0:
-        return
-    g = grid[i] - origin
-    c = centroids[i]
-    for k in range(offsets.shape[0]):
-        j = dense_at(dense, g + offsets[k])
-        if j >= 0 and piece[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
-            union(parent, i, j)
 
 
 @wp.kernel
