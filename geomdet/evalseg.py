@@ -31,6 +31,8 @@ def add_arguments(p):
     p.add_argument("--camera", help="camera.json (default: in --frames or its parent)")
     p.add_argument("--config", help="JSON file of ProposalConfig overrides")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N")
+    p.add_argument("--no-baseline", action="store_true",
+                   help="skip the second run with the paper's plain clustering (split off)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -194,7 +196,20 @@ def find_upwards(folder: Path, name: str) -> Path | None:
     return None
 
 
+def print_summary(title: str, summary: dict) -> None:
+    print(title)
+    print(f"{'category':10s} {'frames':>6s} {'P':>6s} {'R':>6s} {'F':>6s} {'F>=.75':>7s} {'objects':>7s} "
+          f"{'found':>6s} {'FP':>4s} {'dup':>4s} {'cen.med cm':>10s} {'ms':>6s}")
+    for g, s in summary.items():
+        cen = f"{s['centroid_median_cm']:10.2f}" if s["centroid_median_cm"] is not None else f"{'-':>10s}"
+        print(f"{g:10s} {s['frames']:6d} {s['P']:6.3f} {s['R']:6.3f} {s['F']:6.3f} {s['F75']:7.3f} "
+              f"{s['objects']:7d} {s['found']:6d} {s['false_positives']:4d} {s['duplicates']:4d} {cen} "
+              f"{s['median_ms']:6.1f}")
+
+
 def run(args) -> int:
+    from dataclasses import replace
+
     from .camera import CameraError, CameraModel
     from .detect import load_config
     from .frame import FrameError
@@ -206,21 +221,23 @@ def run(args) -> int:
         cam_path = Path(args.camera) if args.camera else find_upwards(frames, "camera.json")
         if cam_path is None:
             raise ValueError(f"no camera.json in {frames} or its parent; pass --camera")
-        pipe = Pipeline(load_config(args.config), device=args.device)
-        pipe.warmup()
-        result = evaluate(pipe, frames, gt, CameraModel.load(cam_path), find_upwards(gt, "gt_objects.csv"),
-                          progress=not args.json)
+        camera = CameraModel.load(cam_path)
+        cfg = load_config(args.config)
+        runs = {"geomdet": cfg}
+        if cfg.split and not args.no_baseline:
+            runs["paper clustering (split off)"] = replace(cfg, split=False)
+        results = {}
+        for name, c in runs.items():
+            pipe = Pipeline(c, device=args.device)
+            pipe.warmup()
+            results[name] = evaluate(pipe, frames, gt, camera, find_upwards(gt, "gt_objects.csv"),
+                                     progress=not args.json)["summary"]
     except (CameraError, FrameError, ValueError, OSError) as e:
         print(f"geomdet eval-seg: error: {e}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(result["summary"]))
+        print(json.dumps(results["geomdet"] if len(results) == 1 else results))
         return 0
-    print(f"{'category':10s} {'frames':>6s} {'P':>6s} {'R':>6s} {'F':>6s} {'F>=.75':>7s} {'objects':>7s} "
-          f"{'found':>6s} {'FP':>4s} {'dup':>4s} {'cen.med cm':>10s} {'ms':>6s}")
-    for g, s in result["summary"].items():
-        cen = f"{s['centroid_median_cm']:10.2f}" if s["centroid_median_cm"] is not None else f"{'-':>10s}"
-        print(f"{g:10s} {s['frames']:6d} {s['P']:6.3f} {s['R']:6.3f} {s['F']:6.3f} {s['F75']:7.3f} "
-              f"{s['objects']:7d} {s['found']:6d} {s['false_positives']:4d} {s['duplicates']:4d} {cen} "
-              f"{s['median_ms']:6.1f}")
+    for name, summary in results.items():
+        print_summary(f"{name}:", summary)
     return 0

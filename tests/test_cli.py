@@ -95,6 +95,7 @@ def test_bench_json_reports_both_pipelines():
 
 def test_eval_seg_on_bundled_samples(samples):
     r = json.loads(geomdet("eval-seg", "--frames", samples, "--json").stdout)
-    s = r["overall"]
-    assert s["frames"] == 7 and s["false_positives"] == 0 and 0.5 < s["F"] <= 1.0
-    assert s["centroid_median_cm"] < 1.5
+    ours, paper = r["geomdet"]["overall"], r["paper clustering (split off)"]["overall"]
+    assert ours["frames"] == paper["frames"] == 7 and ours["false_positives"] == 0 and 0.5 < ours["F"] <= 1.0
+    assert ours["centroid_median_cm"] < 1.5
+    assert r["geomdet"]["stacked"]["F"] > paper["stacked"]["F"]  # learn20: two stacked boxes, split apart
