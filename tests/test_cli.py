@@ -98,4 +98,4 @@ def test_eval_seg_on_bundled_samples(samples):
     ours, paper = r["geomdet"]["overall"], r["paper clustering (split off)"]["overall"]
     assert ours["frames"] == paper["frames"] == 7 and ours["false_positives"] == 0 and 0.5 < ours["F"] <= 1.0
     assert ours["centroid_median_cm"] < 1.5
-    assert r["geomdet"]["stacked"]["F"] > paper["stacked"]["F"]  # learn20: two stacked boxes, split apart
+    assert r["geomdet"]["stacked"]["F"] > r["paper clustering (split off)"]["stacked"]["F"]  # learn20: a box on a box
