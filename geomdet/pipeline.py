@@ -228,13 +228,18 @@ class Pipeline:
         inner = support.footprint.grown(-cfg.table_margin / 3)
         objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
         t = lap("cluster", t)
-        if cfg.split and objects_pts:
+        splittable = [c for c in objects_pts if len(c) >= 2 * cfg.min_cluster_size]  # room for two objects
+        if cfg.split and splittable:
             candidates = np.full(len(pts), -1, dtype=np.int32)
-            for c in objects_pts:
+            for c in splittable:
                 candidates[c] = root[c]
+            whole = [c for c in objects_pts if len(c) < 2 * cfg.min_cluster_size]
             root = split_clusters(voxels, candidates, cfg.cluster_tolerance, crease_depth=cfg.crease_depth,
                                   min_piece=cfg.min_cluster_size, device=self.device)
             objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
+            for c in whole:
+                objects_pts.append(c)
+                extents.append(table_extent(pts[c], fit)[0])
             t = lap("split", t)
         if not objects_pts:
             t = lap("objects", t)
