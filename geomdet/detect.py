@@ -18,8 +18,9 @@ def add_arguments(p):
     p.add_argument("--frames", help="folder of NAME-color.png / NAME-depth.png pairs (use with --out)")
     p.add_argument("--out", help="output folder for --frames: NAME.json and NAME-labels.png")
     p.add_argument("--camera", required=True, help="camera.json (see DESIGN.md)")
-    p.add_argument("--model", help="classifier folder (ONNX + labels.json); 'default' for the shipped model; "
-                                   "without it every object is labelled 'object'")
+    p.add_argument("--model", default="default",
+                   help="classifier folder (ONNX + labels.json); 'default' (the default) for the shipped model, "
+                        "'none' for geometry only (every object labelled 'object')")
     p.add_argument("--config", help="JSON file of ProposalConfig parameters overriding the paper's defaults")
     p.add_argument("--json", help="write the result here instead of printing it")
     p.add_argument("--labels", help="write the instance-label PNG (uint16, depth grid, k = objects[k-1])")
@@ -41,8 +42,8 @@ def load_config(path: str | None):
 
 
 def load_classifier(model: str | None):
-    """The classifier for --model (None: no classifier)."""
-    if model is None:
+    """The classifier for --model (None or 'none': no classifier)."""
+    if model is None or model == "none":
         return None
     from .recognition import Classifier, default_model_dir
 

@@ -136,8 +136,9 @@ def preload(device: str = "cpu") -> None:
 class Pipeline:
     """Geometric proposals (and, with a classifier, recognition) for RGB-D frames.
 
-    classifier: an object with ``classify(color, crops) -> [(label, score, known)]`` and an optional ``border``
-    attribute (e.g. geomdet.recognition.Classifier); without one every object is labelled ``object``.
+    classifier: an object with ``classify(color, crops, extents) -> [(label, score, known)]`` (crops: colour-image
+    boxes; extents: table-frame sizes in metres) and an optional ``border`` attribute (e.g.
+    geomdet.recognition.Classifier); without one every object is labelled ``object``.
     """
 
     def __init__(self, config: ProposalConfig | None = None, device: str = "cpu", classifier=None):
@@ -260,8 +261,8 @@ class Pipeline:
                                           n_points=int(stats.counts[k]), n_voxels=len(c)))
         t = lap("objects", t)
         if self.classifier is not None and frame.color is not None:
-            for obj, (label, score, known) in zip(objects, self.classifier.classify(frame.color,
-                                                                                     [o.crop for o in objects])):
+            names = self.classifier.classify(frame.color, [o.crop for o in objects], extents=[o.extent for o in objects])
+            for obj, (label, score, known) in zip(objects, names):
                 obj.label, obj.score, obj.known = label, float(score), bool(known)
             t = lap("classify", t)
         timing["total"] = (time.perf_counter() - t_start) * 1e3

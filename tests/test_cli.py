@@ -24,7 +24,7 @@ def test_detect_one_frame_writes_contract(samples, tmp_path):
     out = tmp_path / "r.json"
     geomdet("detect", "--color", samples / "learn0-color.png", "--depth", samples / "learn0-depth.png",
             "--camera", samples / "camera.json", "--json", out, "--labels", tmp_path / "l.png",
-            "--overlay", tmp_path / "o.png")
+            "--overlay", tmp_path / "o.png", "--model", "none")
     r = json.loads(out.read_text())
     assert len(r["objects"]) == 2 and set(r["plane"]) == {"normal", "d"} and r["timing_ms"]["total"] > 0
     for o in r["objects"]:
@@ -42,10 +42,13 @@ def test_detect_one_frame_writes_contract(samples, tmp_path):
     assert [o.to_dict()["position"] for o in det.objects] == [o["position"] for o in r["objects"]]
 
 
-def test_detect_prints_json_to_stdout(samples):
+def test_detect_prints_json_to_stdout_with_the_shipped_model(samples):
+    """mOSD's cereal boxes are none of the model's classes: they must come back unknown, not as a class."""
     p = geomdet("detect", "--color", samples / "learn5-color.png", "--depth", samples / "learn5-depth.png",
                 "--camera", samples / "camera.json")
-    assert len(json.loads(p.stdout)["objects"]) == 2
+    objects = json.loads(p.stdout)["objects"]
+    assert len(objects) == 2
+    assert all(o["label"] == "unknown" and o["known"] is False for o in objects)
 
 
 def test_detect_frames_folder(samples, tmp_path):
