@@ -1,0 +1,156 @@
+"""Inference: one onnxruntime session per model, all crops of a frame in one batch, open-set rejection.
+
+Imports only numpy, OpenCV and onnxruntime (no JAX), so the pipeline and the service stay light.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import modelfile
+from .modelfile import UNKNOWN, ModelDirError, ModelInfo, OpenSetRule
+from .preprocess import batch
+
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default"
+
+
+def default_model_dir() -> Path:
+    """The shipped default model (``geomdet/models/default``: model.onnx + labels.json)."""
+    return DEFAULT_MODEL
+
+
+def table_extent(extent) -> tuple[float, float, float]:
+    """(width, depth, height) metres -> (larger horizontal side, smaller horizontal side, height): the form the
+    open-set extent ranges are kept in, independent of the object's rotation about the table normal."""
+    w, d, h = (float(x) for x in extent)
+    return (max(w, d), min(w, d), h)
+
+
+def size_fit(classes, rule: OpenSetRule, extent) -> np.ndarray:
+    """Which classes an object of this table-frame extent (metres) could be: its (longer side, shorter side,
+    height) within the class's training range widened by ``rule.extent_margin``. Classes without a recorded
+    range always fit."""
+    e = table_extent(extent)
+    m = rule.extent_margin
+    fit = np.ones(len(classes), bool)
+    for c, name in enumerate(classes):
+        if name in rule.extents:
+            lo, hi = rule.extents[name]
+            fit[c] = all(lo[j] - m <= e[j] <= hi[j] + m for j in range(3))
+    return fit
+
+
+def gate(classes, rule: OpenSetRule, probs: np.ndarray, extents=None) -> np.ndarray:
+    """Class probabilities restricted to the classes each object's size fits, renormalised (an all-zero row:
+    no class fits). Rows without an extent (None, or no extents at all) are returned unchanged."""
+    probs = np.asarray(probs, np.float64)
+    if extents is None:
+        return probs
+    out = probs.copy()
+    for i, ext in enumerate(extents):
+        if ext is None:
+            continue
+        p = np.where(size_fit(classes, rule, ext), probs[i], 0.0)
+        total = p.sum()
+        out[i] = p / total if total > 0 else 0.0
+    return out
+
+
+def decide(classes, rule: OpenSetRule, probs: np.ndarray, cosine: np.ndarray | None = None,
+           extents=None) -> list[tuple[str, float, bool]]:
+    """(label, score, known) per crop. With extents (metres, None entries allowed) the probabilities are first
+    restricted to the size-compatible classes (``gate``); no such class -> unknown. Then the top class is known
+    only if its probability >= ``rule.min_prob`` and its prototype cosine >= ``rule.min_cosine``."""
+    gated = gate(classes, rule, probs, extents)
+    out = []
+    for i, p in enumerate(gated):
+        k = int(np.argmax(p))
+        score = float(p[k])
+        known = score > 0 and score >= rule.min_prob
+        if known and cosine is not None:
+            known = float(cosine[i, k]) >= rule.min_cosine
+        out.append((classes[k], score, True) if known else (UNKNOWN, score, False))
+    return out
+
+
+class Classifier:
+    """A trained model directory, ready to classify crops.
+
+    Attributes: ``classes`` (list of names), ``border`` (crop border ratio the model was trained with),
+    ``input_size`` (pixels), ``info`` (the parsed labels.json), ``threads`` (onnxruntime intra-op threads).
+    """
+
+    def __init__(self, info: ModelInfo, session, threads: int):
+        self.info = info
+        self.session = session
+        self.threads = threads
+        self.classes = list(info.classes)
+        self.border = info.border
+        self.input_size = info.input_size
+        self._outputs = [o.name for o in session.get_outputs()]
+        self._has_cosine = "cosine" in self._outputs
+
+    @classmethod
+    def load(cls, model_dir: str | Path | None = None, threads: int | None = None) -> "Classifier":
+        """Open a model directory (default: the shipped model). threads: onnxruntime intra-op threads
+        (default: min(2, CPU count)). Raises ModelDirError naming what is missing or corrupt."""
+        import onnxruntime as ort
+
+        info, onnx_path = modelfile.read(model_dir if model_dir is not None else default_model_dir())
+        threads = threads if threads is not None else min(2, os.cpu_count() or 1)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = max(1, int(threads))
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            session = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types for unreadable graphs
+            raise ModelDirError(f"{onnx_path} is not a loadable ONNX model: {e}") from e
+        inp = session.get_inputs()
+        outs = {o.name: o for o in session.get_outputs()}
+        if len(inp) != 1 or inp[0].name != "image" or "probs" not in outs:
+            raise ModelDirError(f"{onnx_path}: expected input 'image' and output 'probs' (a geomdet graph)")
+        shape = inp[0].shape
+        if len(shape) != 4 or shape[1] != info.input_size or shape[2] != info.input_size or shape[3] != 3:
+            raise ModelDirError(f"{onnx_path}: input shape {shape} does not match labels.json input_size "
+                                f"{info.input_size}")
+        n_out = outs["probs"].shape[-1]
+        if isinstance(n_out, int) and n_out != len(info.classes):
+            raise ModelDirError(f"{onnx_path} has {n_out} outputs but labels.json lists {len(info.classes)} classes")
+        return cls(info, session, int(threads))
+
+    def scores(self, images: np.ndarray) -> dict[str, np.ndarray]:
+        """Run the graph on float32 (N, S, S, 3) raw RGB crops: {"probs", "features"[, "cosine"]}."""
+        if len(images) == 0:
+            n = len(self.classes)
+            return {"probs": np.zeros((0, n), np.float32), "cosine": np.zeros((0, n), np.float32)}
+        res = self.session.run(self._outputs, {"image": np.ascontiguousarray(images, dtype=np.float32)})
+        return dict(zip(self._outputs, res))
+
+    def decide(self, probs: np.ndarray, cosine: np.ndarray | None = None,
+               extents=None) -> list[tuple[str, float, bool]]:
+        """Apply this model's open-set rule (see ``decide``)."""
+        return decide(self.classes, self.info.open_set, probs, cosine, extents)
+
+    def classify(self, color: np.ndarray, crops, extents=None) -> list[tuple[str, float, bool]]:
+        """Classify pixel boxes [u0, v0, u1, v1] (u1, v1 exclusive) of an HxWx3 uint8 RGB image in one batch.
+
+        extents: optional per-crop object size (width, depth, height) in metres in the table frame (the
+        pipeline's ``DetectedObject.extent``); enables the size check of the open-set rule.
+        Returns (label, score, known) per crop; rejected or empty crops come back ("unknown", score, False).
+        """
+        color = np.asarray(color)
+        if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
+            raise ValueError(f"colour image must be HxWx3 uint8 RGB, got {color.dtype} {color.shape}")
+        crops = list(crops)
+        if extents is not None and len(extents) != len(crops):
+            raise ValueError(f"got {len(extents)} extents for {len(crops)} crops")
+        if not crops:
+            return []
+        images, valid = batch(color, crops, self.input_size)
+        res = self.scores(images[valid])
+        decided = iter(self.decide(res["probs"], res.get("cosine"),
+                                   [extents[i] for i in np.flatnonzero(valid)] if extents is not None else None))
+        return [next(decided) if v else (UNKNOWN, 0.0, False) for v in valid]
