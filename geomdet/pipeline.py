@@ -229,18 +229,22 @@ class Pipeline:
         inner = support.footprint.grown(-cfg.table_margin / 3)
         objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
         t = lap("cluster", t)
-        splittable = [c for c in objects_pts if len(c) >= 2 * cfg.min_cluster_size]  # room for two objects
-        if cfg.split and splittable:
+        if cfg.split and objects_pts:
             candidates = np.full(len(pts), -1, dtype=np.int32)
-            for c in splittable:
-                candidates[c] = root[c]
-            whole = [c for c in objects_pts if len(c) < 2 * cfg.min_cluster_size]
-            root = split_clusters(voxels, candidates, cfg.cluster_tolerance, crease_depth=cfg.crease_depth,
-                                  min_piece=cfg.min_cluster_size, device=self.device)
-            objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
-            for c in whole:
-                objects_pts.append(c)
-                extents.append(table_extent(pts[c], fit)[0])
+            for c in objects_pts:
+                if len(c) >= 2 * cfg.min_cluster_size:  # room for two objects
+                    candidates[c] = root[c]
+            pieces = split_clusters(voxels, candidates, cfg.cluster_tolerance, crease_depth=cfg.crease_depth,
+                                    min_piece=cfg.min_cluster_size, device=self.device)
+            kept, kept_extents, cut = [], [], np.full(len(pts), -1, dtype=np.int32)
+            for c, e in zip(objects_pts, extents):
+                if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:
+                    kept.append(c)  # not split: the filters' verdict stands
+                    kept_extents.append(e)
+                else:
+                    cut[c] = pieces[c]
+            more, more_extents = self._objects_among(voxels, cut, fit, table, inner)
+            objects_pts, extents = kept + more, kept_extents + more_extents
             t = lap("split", t)
         if not objects_pts:
             t = lap("objects", t)
