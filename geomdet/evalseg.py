@@ -146,7 +146,6 @@ def category(name: str) -> str:
 
 def evaluate(pipe, frames_dir: Path, gt_dir: Path, camera, gt_csv: Path | None, progress: bool = True) -> dict:
     """Run the pipeline over a folder and score it; returns per-frame and aggregated metrics."""
-    import cv2
     from tqdm import tqdm
 
     from .frame import find_frames, load_png_pair
