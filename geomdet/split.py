@@ -67,10 +67,9 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
         return root
     origin, dense = grid
     crease = wp.empty(n, dtype=wp.int32, device=device)
-    normals = wp.empty(n, dtype=wp.vec3, device=device)
     wp.launch(ks.crease_voxels, dim=n,
               inputs=[voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(normal_reach),
-                      int(min_neighbours), float(crease_depth)], outputs=[crease, normals], device=device)
+                      int(min_neighbours), float(crease_depth)], outputs=[crease], device=device)
     for _ in range(crease_dilation):
         grown = wp.empty_like(crease)
         wp.launch(ks.dilate, dim=n, inputs=[voxels.wp_grid, crease, origin, dense], outputs=[grown], device=device)

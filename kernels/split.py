@@ -14,12 +14,11 @@ wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 @wp.kernel
 def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
                   origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int, min_neighbours: int,
-                  threshold: float, crease: wp.array(dtype=wp.int32), normals: wp.array(dtype=wp.vec3)):
-    """Normal (toward the camera, from the covariance of kept neighbours within `reach` cells) and crease flag of
-    each kept voxel."""
+                  threshold: float, crease: wp.array(dtype=wp.int32)):
+    """Crease flag of each kept voxel, judged against its normal (toward the camera, from the covariance of
+    kept neighbours within `reach` cells)."""
     i = wp.tid()
     crease[i] = 0
-    normals[i] = wp.vec3(0.0, 0.0, 0.0)
     if keep[i] == 0:
         return
     g = grid[i] - origin
@@ -49,7 +48,6 @@ def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.v
     normal = wp.vec3(q[0, k], q[1, k], q[2, k])
     if wp.dot(normal, c) > 0.0:
         normal = -normal
-    normals[i] = normal
     if wp.dot(mean, normal) > threshold:
         crease[i] = 1
 
