@@ -8,6 +8,7 @@ import numpy as np
 import warp as wp
 
 from .kernels import components as kc
+from .rows import columns
 from .voxels import VoxelCloud
 
 
@@ -18,32 +19,34 @@ def half_neighbourhood(reach: int) -> np.ndarray:
     return np.asarray(offs, dtype=np.int32)
 
 
-def dense_grid(voxels: VoxelCloud, wp_keep: wp.array, keep: np.ndarray, max_cells: int,
-               device: str) -> tuple[wp.vec3i, wp.array] | None:
+def dense_grid(voxels: VoxelCloud, keep: np.ndarray, max_cells: int = 1 << 23,
+               device: str = "cpu") -> tuple[wp.vec3i, wp.array] | None:
     """Dense int32 grid over the kept voxels' bounding box (cell = voxel index, -1 = empty) and its origin cell;
-    None when the box has more than max_cells cells."""
-    kept = voxels.grid[keep.astype(bool)]
-    if len(kept) == 0:
+    None when the box has more than max_cells cells. The stages after the plane share one such grid over
+    every voxel they may touch; each kernel still checks its own mask."""
+    kept = columns(np.compress(keep, voxels.grid, axis=0))
+    if kept.shape[1] == 0:
         return None
-    lo = kept.min(axis=0)
-    shape = kept.max(axis=0) - lo + 1
+    lo = kept.min(axis=1)
+    shape = kept.max(axis=1) - lo + 1
     if int(np.prod(shape.astype(np.int64))) > max_cells:
         return None
     origin = wp.vec3i(*lo.tolist())
     dense = wp.full(tuple(int(x) for x in shape), -1, dtype=wp.int32, device=device)
+    wp_keep = wp.array(np.ascontiguousarray(keep, dtype=np.int32), dtype=wp.int32, device=device)
     wp.launch(kc.scatter_dense, dim=len(voxels), inputs=[voxels.wp_grid, wp_keep, origin], outputs=[dense],
               device=device)
     return origin, dense
 
 
 def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = 0.02, device: str = "cpu",
-                   max_dense_cells: int = 1 << 23) -> np.ndarray:
+                   max_dense_cells: int = 1 << 23, grid: tuple | None = None) -> np.ndarray:
     """Component label per voxel (-1 for voxels not kept): kept voxels whose centroids lie within `tolerance`
     metres (and whose cells are within ceil(tolerance / leaf) cells) are connected. Labels are the smallest
     voxel index of each component, so they do not depend on thread order.
 
-    Neighbours are looked up in a dense grid over the kept voxels' bounding box when it has at most
-    max_dense_cells cells, else in the voxel hash table."""
+    Neighbours are looked up in `grid` (a `dense_grid` holding at least the kept voxels) or one built over the
+    kept voxels' bounding box when it has at most max_dense_cells cells, else in the voxel hash table."""
     n = len(voxels)
     if n == 0:
         return np.zeros(0, dtype=np.int32)
@@ -53,7 +56,8 @@ def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = 0.02
     parent = wp.empty(n, dtype=wp.int32, device=device)
     root = wp.empty(n, dtype=wp.int32, device=device)
     wp.launch(kc.init_parents, dim=n, inputs=[wp_keep], outputs=[parent], device=device)
-    grid = dense_grid(voxels, wp_keep, keep, max_dense_cells, device)
+    if grid is None:
+        grid = dense_grid(voxels, keep, max_dense_cells, device)
     if grid is not None:
         origin, dense = grid
         wp.launch(kc.link_neighbours_dense, dim=n,
@@ -72,9 +76,12 @@ def components_to_clusters(root: np.ndarray, min_voxels: int = 50, max_voxels: i
     kept = np.flatnonzero(root >= 0)
     if len(kept) == 0:
         return []
-    labels, inverse, counts = np.unique(root[kept], return_inverse=True, return_counts=True)
-    order = np.argsort(inverse, kind="stable")
-    groups = np.split(kept[order], np.cumsum(counts)[:-1])
+    label = np.take(root, kept)
+    order = np.argsort(label, kind="stable")
+    label = label[order]
+    starts = np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
+    counts = np.diff(np.r_[starts, len(label)])
+    groups = np.split(kept[order], starts[1:])
     ok = [g for g, c in zip(groups, counts) if c >= min_voxels and (max_voxels is None or c <= max_voxels)]
     return sorted(ok, key=lambda g: (-len(g), int(g[0])))
 
@@ -94,17 +101,17 @@ def grow_labels(voxels: VoxelCloud, label: np.ndarray, group: np.ndarray, origin
 
 
 def grow_objects(voxels: VoxelCloud, objects: list[np.ndarray], candidates: np.ndarray, steps: int = 2,
-                 device: str = "cpu") -> list[np.ndarray]:
+                 device: str = "cpu", grid: tuple | None = None) -> list[np.ndarray]:
     """Grow each object (voxel index arrays) into the candidate voxels it touches, one cell per step, each
     candidate joining its nearest object. Used for the object's base, the band just above the table that
-    the plane's inlier distance cuts off."""
+    the plane's inlier distance cuts off. `grid`: a `dense_grid` holding the objects and candidates."""
     n = len(voxels)
     label = np.full(n, -1, dtype=np.int32)
     for k, o in enumerate(objects):
         label[o] = k
     region = (label >= 0) | candidates
-    wp_region = wp.array(region.astype(np.int32), dtype=wp.int32, device=device)
-    grid = dense_grid(voxels, wp_region, region, 1 << 23, device)
+    if grid is None and candidates.any():
+        grid = dense_grid(voxels, region, device=device)
     if grid is None or not candidates.any():
         return objects
     origin, dense = grid

@@ -9,6 +9,7 @@ import warp as wp
 from .camera import CameraModel
 from .kernels import objects as ko
 from .plane import PlaneFit, plane_basis
+from .rows import column_mean, take
 from .voxels import VoxelCloud
 
 
@@ -75,7 +76,7 @@ def _pixel_region(voxels: VoxelCloud, members: np.ndarray, camera: CameraModel, 
     centroid projection grown by the projected cell diagonal."""
     if len(members) == 0:
         return 0, 0, 0, 0
-    c = voxels.centroids[members].astype(np.float64)
+    c = take(voxels.centroids, members).astype(np.float64)
     z = np.maximum(c[:, 2], 1e-6)
     di = camera.depth
     u = di.fx * c[:, 0] / z + di.cx
@@ -111,14 +112,13 @@ def table_extent(points: np.ndarray, plane: PlaneFit) -> tuple[np.ndarray, float
     axes of the points' feet on the plane, height = the highest point above the plane. Also the cluster's
     thickness (metres, +-2 sigma along its least principal axis) and |cos| of the angle between that axis and
     the table normal: a thin cluster parallel to the table is a fragment of it, not an object."""
-    p = points.astype(np.float64)
-    h = p @ plane.normal + plane.d
-    q = p - p.mean(axis=0)
-    vals, axes = np.linalg.eigh(q.T @ q / max(len(q), 1))
+    q = (points - column_mean(points)).T
+    h = plane.normal @ q + (plane.normal @ column_mean(points) + plane.d)
+    vals, axes = np.linalg.eigh(q @ q.T / max(q.shape[1], 1))
     thickness = 4.0 * float(np.sqrt(max(vals[0], 0.0)))
     alignment = float(abs(axes[:, 0] @ plane.normal))
-    uv = q @ plane_basis(plane.normal).T
-    _, vecs = np.linalg.eigh(uv.T @ uv)
-    uv = uv @ vecs[:, ::-1]
-    span = uv.max(axis=0) - uv.min(axis=0)
+    uv = plane_basis(plane.normal) @ q
+    _, vecs = np.linalg.eigh(uv @ uv.T)
+    uv = vecs[:, ::-1].T @ uv
+    span = uv.max(axis=1) - uv.min(axis=1)
     return np.array([span[0], span[1], max(float(h.max()), 0.0)]), thickness, alignment

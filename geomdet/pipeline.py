@@ -7,13 +7,17 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import warp as wp
 
-from .cluster import cluster_voxels, components_to_clusters, grow_objects
+from .cluster import cluster_voxels, components_to_clusters, dense_grid, grow_objects
 from .frame import Frame
 from .objects import grow_box, object_pixels, pixel_box, table_extent
 from .plane import find_support
 from .result import DetectedObject, Detection, Plane
+from .rows import columns, take
 from .split import split_clusters
 from .voxels import VoxelHasher
+
+
+BASE_STEPS = 2  # cells an object grows down into its base (geomdet.cluster.grow_objects)
 
 
 @dataclass(frozen=True)
@@ -158,7 +162,7 @@ class Pipeline:
         cfg = self.config
         objects, extents = [], []
         for c in components_to_clusters(root, cfg.min_cluster_size, cfg.max_cluster_size):
-            cp = voxels.centroids[c]
+            cp = take(voxels.centroids, c)
             extent, thickness, alignment = table_extent(cp, fit)
             thin = thickness < cfg.min_thickness
             at_edge = thin and inner.contains(cp).mean() < 0.5
@@ -205,12 +209,12 @@ class Pipeline:
             in_ws = np.all((pts >= lo) & (pts <= hi), axis=1)
         ws_idx = np.flatnonzero(in_ws)
         low = max(cfg.min_height, cfg.distance_threshold)
-        support, qualified = find_support(pts[ws_idx], voxels.counts[ws_idx], low, cfg.max_height, cfg.leaf_size,
-                               max_planes=cfg.max_planes, min_plane_points=cfg.min_plane_points,
-                               min_density=cfg.min_plane_density, min_area=cfg.min_plane_area,
-                               min_support=cfg.min_cluster_size, seed=cfg.seed,
-                               distance_threshold=cfg.distance_threshold, num_hypotheses=cfg.num_hypotheses,
-                               num_scored=cfg.num_scored, device=self.device)
+        support, qualified = find_support(
+            take(pts, ws_idx), np.take(voxels.counts, ws_idx), low, cfg.max_height, cfg.leaf_size,
+            max_planes=cfg.max_planes, min_plane_points=cfg.min_plane_points, min_density=cfg.min_plane_density,
+            min_area=cfg.min_plane_area, min_support=cfg.min_cluster_size, seed=cfg.seed,
+            distance_threshold=cfg.distance_threshold, num_hypotheses=cfg.num_hypotheses,
+            num_scored=cfg.num_scored, device=self.device)
         t = lap("plane", t)
         if support is None:
             warnings.append("no supporting plane found")
@@ -221,10 +225,17 @@ class Pipeline:
             warnings.append("nothing stands on the plane")
             return empty(plane)
         inliers = np.zeros(len(pts), dtype=bool)
-        inliers[ws_idx[fit.inliers]] = True
+        inliers[np.compress(fit.inliers, ws_idx)] = True
         h = fit.height(pts)
         keep = in_ws & ~inliers & (h > low) & (h <= cfg.max_height)
-        root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device)
+        base = in_ws & ~keep & (h > cfg.base_height) & (h <= low) if cfg.base_height < low else None
+        if base is not None and keep.any():  # bases only grow BASE_STEPS cells from objects above the cut
+            cells = columns(np.compress(keep, voxels.grid, axis=0))
+            g = voxels.grid.T
+            base &= np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
+                           (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
+        grid = dense_grid(voxels, keep if base is None else keep | base, device=self.device)
+        root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device, grid=grid)
         table = support.footprint.grown(cfg.table_margin)
         inner = support.footprint.grown(-cfg.table_margin / 3)
         objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
@@ -235,7 +246,7 @@ class Pipeline:
                 if len(c) >= 2 * cfg.min_cluster_size:  # room for two objects
                     candidates[c] = root[c]
             pieces = split_clusters(voxels, candidates, cfg.cluster_tolerance, crease_depth=cfg.crease_depth,
-                                    min_piece=cfg.min_cluster_size, device=self.device)
+                                    min_piece=cfg.min_cluster_size, device=self.device, grid=grid)
             kept, kept_extents, cut = [], [], np.full(len(pts), -1, dtype=np.int32)
             for c, e in zip(objects_pts, extents):
                 if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:
@@ -249,9 +260,8 @@ class Pipeline:
         if not objects_pts:
             t = lap("objects", t)
             return empty(plane)
-        if cfg.base_height < low:
-            base = in_ws & ~keep & (h > cfg.base_height) & (h <= low)
-            objects_pts = grow_objects(voxels, objects_pts, base, 2, self.device)
+        if base is not None:
+            objects_pts = grow_objects(voxels, objects_pts, base, BASE_STEPS, self.device, grid=grid)
         stats = object_pixels(frame.depth, frame.camera, voxels, objects_pts, cfg.min_depth, cfg.max_depth,
                               self.device)
         cw, ch = frame.camera.color.width, frame.camera.color.height

@@ -25,6 +25,7 @@ import numpy as np
 import warp as wp
 
 from .kernels import ransac as kr
+from .rows import column_mean, select, take
 
 
 @dataclass(frozen=True)
@@ -42,9 +43,8 @@ class PlaneFit:
 
 def fit_plane_lstsq(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares plane through (N, 3) points: unit normal and offset (metres)."""
-    p = np.asarray(points, dtype=np.float64)
-    c = p.mean(axis=0)
-    q = p - c
+    c = column_mean(points)
+    q = points - c
     _, vecs = np.linalg.eigh(q.T @ q)
     n = vecs[:, 0]
     return n, float(-n @ c)
@@ -68,7 +68,7 @@ def segment_plane(points: np.ndarray, distance_threshold: float = 0.015, num_hyp
     if len(pts) < 3:
         return None
     rng = np.random.default_rng(seed)
-    sample = pts[rng.integers(0, len(pts), size=min(len(pts), num_scored))] if len(pts) > num_scored else pts
+    sample = take(pts, rng.integers(0, len(pts), size=num_scored)) if len(pts) > num_scored else pts
     wp_sample = wp.array(sample, dtype=wp.vec3, device=device)
     planes = wp.empty(num_hypotheses, dtype=wp.vec4, device=device)
     scores = wp.empty(num_hypotheses, dtype=wp.int32, device=device)
@@ -86,7 +86,7 @@ def segment_plane(points: np.ndarray, distance_threshold: float = 0.015, num_hyp
     for _ in range(refine_iterations):
         if inliers.sum() < 3:
             break
-        normal, d = fit_plane_lstsq(pts[inliers])
+        normal, d = fit_plane_lstsq(select(pts, inliers))
         inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
     normal, d = toward_camera(normal, d)
     return PlaneFit(normal=normal, d=d, inliers=inliers)
@@ -94,10 +94,11 @@ def segment_plane(points: np.ndarray, distance_threshold: float = 0.015, num_hyp
 
 def plane_basis(normal: np.ndarray) -> np.ndarray:
     """(2, 3) orthonormal in-plane axes for a unit normal."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(normal, a)
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(normal, e1)])
+    x, y, z = (float(c) for c in normal)
+    e1 = np.array([0.0, z, -y]) if abs(x) < 0.9 else np.array([-z, 0.0, x])  # normal x (1,0,0) or x (0,1,0)
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([y * e1[2] - z * e1[1], z * e1[0] - x * e1[2], x * e1[1] - y * e1[0]])
+    return np.stack([e1, e2])
 
 
 @dataclass(frozen=True)
@@ -125,11 +126,9 @@ class Footprint:
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Whether each point's foot (its projection onto the plane) falls on the footprint."""
-        ij = np.floor((points @ self.basis.T - self.origin) / self.cell).astype(np.int64)
-        ok = (ij >= 0).all(axis=1) & (ij[:, 0] < self.grid.shape[0]) & (ij[:, 1] < self.grid.shape[1])
-        out = np.zeros(len(points), dtype=bool)
-        out[ok] = self.grid[ij[ok, 0], ij[ok, 1]]
-        return out
+        i, j = np.floor((self.basis @ np.asarray(points).T - self.origin[:, None]) / self.cell).astype(np.int64)
+        ok = (i >= 0) & (j >= 0) & (i < self.grid.shape[0]) & (j < self.grid.shape[1])
+        return self.grid[np.where(ok, i, 0), np.where(ok, j, 0)] & ok
 
 
 @dataclass(frozen=True)
@@ -162,17 +161,17 @@ def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
 
     basis = plane_basis(fit.normal)
     idx = np.flatnonzero(fit.inliers | bridge) if bridge is not None else np.flatnonzero(fit.inliers)
-    uv = points[idx] @ basis.T
-    origin = uv.min(axis=0) - 2 * cell
-    ij = ((uv - origin) / cell).astype(np.int32)
-    grid = np.zeros(ij.max(axis=0) + 3, dtype=np.uint8)
-    grid[ij[:, 0], ij[:, 1]] = 1
+    uv = basis @ take(points, idx).T
+    origin = uv.min(axis=1) - 2 * cell
+    i, j = ((uv - origin[:, None]) / cell).astype(np.int32)
+    grid = np.zeros((i.max() + 3, j.max() + 3), dtype=np.uint8)
+    grid[i, j] = 1
     _, labels = cv2.connectedComponents(grid, connectivity=8)
-    lab = labels[ij[:, 0], ij[:, 1]]
+    lab = labels[i, j]
     own = fit.inliers[idx]
-    best = int(np.argmax(np.bincount(lab[own]))) if own.any() else 1
+    best = int(np.argmax(np.bincount(np.compress(own, lab)))) if own.any() else 1
     keep = np.zeros(len(points), dtype=bool)
-    keep[idx[own & (lab == best)]] = True
+    keep[np.compress(own & (lab == best), idx)] = True
     patch = (labels == best).astype(np.uint8)
     cv2.fillConvexPoly(patch, cv2.convexHull(cv2.findNonZero(patch)), 1)
     return PlaneFit(fit.normal, fit.d, keep), Footprint(basis, origin, cell, patch.astype(bool))
@@ -189,9 +188,11 @@ def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height:
     h = fit.height(points)
     band = (h > min_height) & (h <= max_height) & ~fit.inliers
     on_top = np.zeros(len(points), dtype=bool)
-    on_top[band] = footprint.contains(points[band])
+    in_band = np.flatnonzero(band)
+    on_top[in_band] = footprint.contains(take(points, in_band))
     base = on_top & (h <= min_height + BASE_BAND)
-    return SupportCandidate(fit, footprint, int(pixels[fit.inliers].sum()), density, on_top, float(area), base)
+    return SupportCandidate(fit, footprint, int(np.compress(fit.inliers, pixels).sum()), density, on_top,
+                            float(area), base)
 
 
 def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
@@ -209,11 +210,11 @@ def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_
         idx = np.flatnonzero(remaining)
         if len(idx) < min_plane_points:
             break
-        fit = segment_plane(points[idx], seed=seed + k, **ransac)
+        fit = segment_plane(take(points, idx), seed=seed + k, **ransac)
         if fit is None or fit.inliers.sum() < min_plane_points:
             break
         full = np.zeros(len(points), dtype=bool)
-        full[idx[fit.inliers]] = True
+        full[np.compress(fit.inliers, idx)] = True
         bridge = ~remaining & (np.abs(fit.height(points)) <= threshold)
         c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, footprint_cell,
                       leaf, bridge)
@@ -230,7 +231,7 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, min_densit
     real = [c for c in found
             if c.density >= min_density and c.area >= min_area and c.fit.inliers.sum() >= min_points]
     def stands_on(c, o):
-        share = o.on_top[c.fit.inliers].mean()
+        share = np.compress(c.fit.inliers, o.on_top).mean()
         return share > (0.5 if abs(o.fit.normal @ c.fit.normal) > 0.9 else 0.8)
 
     free = [c for c in real if not any(o is not c and stands_on(c, o) and not stands_on(o, c) for o in real)]
@@ -240,7 +241,7 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, min_densit
         near = np.zeros(len(idx), dtype=bool)
         for o in real:
             if o is not c and o.support >= min_support and not stands_on(o, c):
-                near |= np.abs(o.fit.height(points[idx])) <= BASE_BAND
+                near |= np.abs(o.fit.height(take(points, idx))) <= BASE_BAND
         return int((~near).sum())
 
     supported = [c for c in free if c.support >= min_support and bases(c) >= max(min_support // 5, 0.02 * c.support)]

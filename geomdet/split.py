@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .cluster import components_to_clusters, dense_grid, grow_labels, half_neighbourhood
+from .cluster import dense_grid, grow_labels, half_neighbourhood
 from .kernels import components as kc
 from .kernels import split as ks
 from .voxels import VoxelCloud
@@ -35,34 +35,36 @@ def _components(voxels: VoxelCloud, mask: np.ndarray, origin, dense, tolerance: 
 def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: float) -> np.ndarray:
     """Crease components wider than max_width metres (+-2 sigma across their length): concave surfaces such as
     a bowl's inside, not junctions between objects."""
+    members = np.flatnonzero(crease_label >= 0)
+    ids, label = np.unique(np.take(crease_label, members), return_inverse=True)
+    p = np.take(voxels.centroids, members, axis=0).astype(np.float64)
+    n = np.bincount(label, minlength=len(ids)).astype(np.float64)
+    mean = np.stack([np.bincount(label, p[:, a], len(ids)) for a in range(3)], 1) / n[:, None]
+    second = np.stack([np.bincount(label, p[:, a] * p[:, b], len(ids)) for a in range(3) for b in range(3)], 1)
+    cov = second.reshape(-1, 3, 3) / n[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    width = 4.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, 1], 0.0))
     wide = np.zeros(len(voxels), dtype=bool)
-    for members in components_to_clusters(crease_label, 1):
-        if len(members) < 8:
-            continue
-        q = voxels.centroids[members].astype(np.float64)
-        q -= q.mean(axis=0)
-        width = 4.0 * np.sqrt(max(np.linalg.eigvalsh(q.T @ q / len(q))[1], 0.0))
-        if width > max_width:
-            wide[members] = True
+    wide[members] = ((n >= 8) & (width > max_width))[label]
     return wide
 
 
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02, normal_reach: int = 2,
                    min_neighbours: int = 8, crease_depth: float = 0.002, crease_dilation: int = 1,
                    max_crease_width: float = 0.1, min_piece: int = 40, grow_steps: int = 4,
-                   device: str = "cpu", max_dense_cells: int = 1 << 23) -> np.ndarray:
+                   device: str = "cpu", max_dense_cells: int = 1 << 23, grid: tuple | None = None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within normal_reach cells) sit more than crease_depth metres in
     front of their tangent plane, grown by crease_dilation cells to close gaps. Creases wider than
     max_crease_width metres are concave surfaces and do not cut. Pieces under min_piece voxels are dissolved
     into their neighbours; crease voxels no piece reaches in grow_steps cells join their cluster's largest
-    piece."""
+    piece. `grid`: a `dense_grid` holding at least the clusters' voxels (else one is built)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
         return root
     wp_keep = wp.array(keep.astype(np.int32), dtype=wp.int32, device=device)
-    grid = dense_grid(voxels, wp_keep, keep, max_dense_cells, device)
+    if grid is None:
+        grid = dense_grid(voxels, keep, max_dense_cells, device)
     if grid is None:
         return root
     origin, dense = grid
@@ -80,16 +82,17 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
     cut &= ~_surface_creases(voxels, _components(voxels, cut, origin, dense, 1.5 * voxels.leaf, device),
                              max_crease_width)
     label = _components(voxels, keep & ~cut, origin, dense, tolerance, device).copy()
-    ids, counts = np.unique(label[label >= 0], return_counts=True)
-    label[np.isin(label, ids[counts < min_piece])] = -1
+    small = np.bincount(np.compress(label >= 0, label), minlength=n) < min_piece
+    label[(label >= 0) & small[np.maximum(label, 0)]] = -1
     label = grow_labels(voxels, label, root, origin, dense, grow_steps, device)
     lost = np.flatnonzero(keep & (label < 0))
     if len(lost):
         # voxels no piece reached join the largest piece of their cluster, or keep the cluster if none survived
         placed = np.flatnonzero(keep & (label >= 0))
-        pairs, sizes = np.unique(np.stack([root[placed], label[placed]], 1), axis=0, return_counts=True)
+        pairs, sizes = np.unique(np.take(root, placed).astype(np.int64) * n + np.take(label, placed),
+                                 return_counts=True)
         largest = {}
-        for (cluster, piece), size in zip(pairs.tolist(), sizes.tolist()):
+        for cluster, piece, size in zip((pairs // n).tolist(), (pairs % n).tolist(), sizes.tolist()):
             if size > largest.get(cluster, (0, -1))[0]:
                 largest[cluster] = (size, piece)
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]

@@ -13,10 +13,14 @@ wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
 @wp.func
 def find_root(parent: wp.array(dtype=wp.int32), x: int):
-    """Root of x's tree."""
+    """Root of x's tree, halving the path on the way (any ancestor is a valid parent, so racing threads agree)."""
     r = x
-    while parent[r] != r:
-        r = parent[r]
+    p = parent[r]
+    while p != r:
+        g = parent[p]
+        parent[r] = g
+        r = p
+        p = g
     return r
 
 

@@ -30,7 +30,7 @@ def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.v
         for dy in range(-reach, reach + 1):
             for dz in range(-reach, reach + 1):
                 j = dense_at(dense, g + wp.vec3i(dx, dy, dz))
-                if j >= 0 and j != i:
+                if j >= 0 and j != i and keep[j] != 0:
                     d = centroids[j] - c
                     s += d
                     cov += wp.outer(d, d)
