@@ -118,6 +118,77 @@ def _table_top_hits(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.nd
     return top
 
 
+@dataclass(frozen=True)
+class _EnvGeometry:
+    """What the environment's triangles allow to be computed analytically. rects: the surfaces (floor, wall)
+    that are filled axis-aligned rectangles, as (axis, lo (3,), hi (3,), triangle); box: (lo, hi) holding every
+    other triangle but the table top's (None: there are none), so rays that miss it need no casting; planes:
+    surface index -> (unit normal (3,), offset) of the surfaces whose triangles all lie in the plane n . p = d."""
+
+    rects: tuple
+    box: tuple | None
+    planes: dict
+
+
+def _environment_geometry(scene: Scene) -> _EnvGeometry:
+    v, f, surf = scene.env_vertices.astype(np.float64), scene.env_triangles, scene.env_surface
+    top = surf[TOP_TRIANGLE]
+    rects, rest, planes = [], [], {}
+    for s in np.unique(surf):
+        tris = np.flatnonzero(surf == s)
+        tri = v[f[tris]]
+        pts = tri.reshape(-1, 3)
+        n = scene.env_normal[tris[0]].astype(np.float64)
+        d = float(n @ pts[0])
+        if np.abs(pts @ n - d).max() <= 1e-6 and np.abs(np.abs(scene.env_normal[tris] @ n) - 1).max() <= 1e-5:
+            planes[int(s)] = (n, d)
+        if s == top:
+            continue
+        lo, hi = pts.min(0), pts.max(0)
+        ext = hi - lo
+        flat = np.flatnonzero(ext <= 1e-9 * max(1.0, float(ext.max())))
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+        if len(flat) == 1 and abs(area - np.prod(np.delete(ext, flat[0]))) <= 1e-6 * area:
+            rects.append((int(flat[0]), lo.astype(np.float32), hi.astype(np.float32), int(tris[0])))
+        else:
+            rest.append(pts)
+    box = None
+    if rest:
+        pts = np.concatenate(rest)
+        box = (pts.min(0).astype(np.float32) - 1e-4, pts.max(0).astype(np.float32) + 1e-4)
+    return _EnvGeometry(tuple(rects), box, planes)
+
+
+def _environment_hits(split: _EnvGeometry, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Closest hits (t, triangle; inf and -1 for none) of rays (N, 3) from ``origin`` with the environment's
+    rectangles, and the rays (mask) that enter the box of its other triangles, which must be cast."""
+    n = len(dirs)
+    t = np.full(n, np.inf, np.float32)
+    prim = np.full(n, -1, np.int32)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for axis, lo, hi, tri in split.rects:
+            ta = (lo[axis] - origin[axis]) / dirs[:, axis]
+            ok = (ta > 0) & (ta < t)
+            for b in {0, 1, 2} - {axis}:
+                x = dirs[:, b] * ta
+                x += origin[b]
+                ok &= (x >= lo[b]) & (x <= hi[b])
+            t[ok] = ta[ok]
+            prim[ok] = tri
+        cast = np.zeros(n, bool)
+        if split.box is not None:
+            t_in = np.zeros(n, np.float32)
+            t_out = np.full(n, np.inf, np.float32)
+            for k in range(3):
+                inv = np.float32(1) / dirs[:, k]
+                a = (split.box[0][k] - origin[k]) * inv
+                b = (split.box[1][k] - origin[k]) * inv
+                np.fmax(t_in, np.fmin(a, b), out=t_in)
+                np.fmin(t_out, np.fmax(a, b), out=t_out)
+            cast = (t_in <= t_out) & (t_in < t)
+    return t, prim, cast
+
+
 def _transform(v: np.ndarray, M: np.ndarray) -> np.ndarray:
     """Rows of v (N, 3) mapped by M (K, 3) as v @ M.T, or by M (K, 4) as affine, -> (N, K) float32; through
     cv2.transform, many times faster than numpy's matmul for tall, thin arrays."""
@@ -151,6 +222,7 @@ class Renderer:
         self._rays: dict[Intrinsics, tuple[np.ndarray, np.ndarray]] = {}
         self._registered: dict[str, Model] = {}
         self._scene: Scene | None = None
+        self._env: _EnvGeometry | None = None
 
     @staticmethod
     def key(model: Model) -> str:
@@ -166,6 +238,7 @@ class Renderer:
             if self._registered.get(key) is not obj.model:
                 self.caster.add_mesh(key, obj.model.vertices, obj.model.triangles)
                 self._registered[key] = obj.model
+        self._env = _environment_geometry(scene)
         self._scene = scene
 
     def rays(self, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
@@ -194,6 +267,9 @@ class Renderer:
         top = _table_top_hits(scene, c, dirs, t)
         prim[top] = TOP_TRIANGLE
         rest = np.flatnonzero(~top)
+        t_rest, prim_rest, cast = _environment_hits(self._env, c, dirs[rest])
+        t[rest], prim[rest] = t_rest, prim_rest
+        rest = rest[cast]
         jobs = [RayJob(ENV_KEY, c, dirs[rest])]
         spans = []
         for obj in scene.objects:
@@ -277,20 +353,32 @@ class Renderer:
         return out
 
     def albedo(self, scene: Scene, view: View) -> np.ndarray:
-        """Linear RGB albedo (H*W, 3) of each pixel's surface (dark grey where nothing was hit)."""
+        """Linear RGB albedo (H*W, 3) of each pixel's surface (dark grey where nothing was hit). Planar
+        environment surfaces are textured through their pixel-to-texel homography, the others per hit point."""
         n = len(view.t)
-        srgb = np.full((n, 3), 60, np.uint8)
-        env = np.flatnonzero(view.inst == 0)
-        surf = scene.env_surface[view.prim[env]]
-        for s in np.flatnonzero(np.bincount(surf, minlength=len(scene.surfaces))):
-            sel = env[surf == s]
-            sfc = scene.surfaces[s]
-            tex = self.textures.get(*sfc.texture)
-            uv = _transform(view.points(sel), sfc.uv)
-            h, w = tex.shape[:2]
-            rows = remap_rows(tex, uv[:, 0] * w - 0.5, uv[:, 1] * h - 0.5, wrap=True)
+        h, w = view.shape
+        srgb = np.full((h, w, 3), 60, np.uint8)
+        flat = srgb.reshape(n, 3)
+        n_env = len(scene.env_surface)
+        surface = np.append(scene.env_surface, -1)[np.where(view.inst == 0, view.prim, n_env)].reshape(h, w)
+        for s, sfc in enumerate(scene.surfaces):
+            mask = surface == s
+            x0, y0, bw, bh = cv2.boundingRect(mask.view(np.uint8))
+            if bw == 0:
+                continue
             gain = np.asarray(sfc.tint, np.float64) ** (1 / 2.2)  # a linear-space tint, applied to sRGB values
-            srgb[sel] = cv2.multiply(rows.reshape(-1, 1, 3), (*gain, 0.0)).reshape(-1, 3)
+            tint = np.clip(np.rint(np.arange(256)[:, None] * gain), 0, 255).astype(np.uint8)
+            tex = cv2.LUT(self.textures.get(*sfc.texture), tint.reshape(256, 1, 3))
+            th, tw = tex.shape[:2]
+            if s in self._env.planes:
+                roi = np.s_[y0:y0 + bh, x0:x0 + bw]
+                mx, my = _plane_texels(view, *self._env.planes[s], sfc.uv, (tw, th), (x0, y0, bw, bh), mask[roi])
+                sample = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+                cv2.copyTo(sample, mask.view(np.uint8)[roi], srgb[roi])  # in place: srgb[roi] is a view
+            else:
+                sel = np.flatnonzero(mask)
+                uv = _transform(view.points(sel), sfc.uv)
+                flat[sel] = remap_rows(tex, uv[:, 0] * tw - 0.5, uv[:, 1] * th - 0.5, wrap=True)
         fx = view.intrinsics.fx
         for obj in scene.objects:
             sel = np.flatnonzero(view.inst == obj.id)
@@ -303,9 +391,39 @@ class Renderer:
             texels_per_pixel = m.texel_density * float(np.median(view.t[sel])) / fx
             level = int(np.clip(math.floor(math.log2(max(texels_per_pixel, 1.0))), 0, len(m.textures) - 1))
             tex = m.textures[level]
-            h, w = tex.shape[:2]
-            srgb[sel] = remap_rows(tex, uv[:, 0] * w - 0.5, (1.0 - uv[:, 1]) * h - 0.5, wrap=False)
-        return cv2.LUT(srgb.reshape(-1, 1, 3), _SRGB_TO_LINEAR).reshape(n, 3)
+            th, tw = tex.shape[:2]
+            flat[sel] = remap_rows(tex, uv[:, 0] * tw - 0.5, (1.0 - uv[:, 1]) * th - 0.5, wrap=False)
+        return cv2.LUT(srgb, _SRGB_TO_LINEAR).reshape(n, 3)
+
+
+def _plane_texels(view: View, normal: np.ndarray, offset: float, uv: np.ndarray, tex_size: tuple[int, int],
+                  rect: tuple[int, int, int, int], mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Texel coordinates (x, y maps, float32, rect-sized) where the rays of the pixels in ``rect`` (x0, y0, w, h)
+    meet the plane normal . p = offset, textured by ``uv`` (2, 4: world point -> uv) with a tex_size (w, h)
+    texture. A plane's texture coordinates are a homography of the pixel coordinates. The maps are shifted by
+    whole tiles to start near the texture's origin at the first pixel of ``mask`` (rect-sized)."""
+    intr = view.intrinsics
+    R, c = view.pose[:3, :3], view.pose[:3, 3]
+    x0, y0, bw, bh = rect
+    tw, th = tex_size
+    pixel_to_dir = R @ np.array([[1 / intr.fx, 0, (x0 - intr.cx) / intr.fx],
+                                 [0, 1 / intr.fy, (y0 - intr.cy) / intr.fy], [0, 0, 1]])
+    m3, m = uv[:, :3], uv[:, 3]
+    H = np.vstack([np.outer(m3 @ c + m, normal) + (offset - normal @ c) * m3, normal]) @ pixel_to_dir
+    H = np.array([[tw, 0, -0.5], [0, th, -0.5], [0, 0, 1]]) @ H
+    j, i = divmod(int(np.argmax(mask)), bw)
+    q = H @ [i, j, 1.0]
+    H[0] -= math.floor(q[0] / q[2] / tw) * tw * H[2]
+    H[1] -= math.floor(q[1] / q[2] / th) * th * H[2]
+    H = H.astype(np.float32)
+    u = np.arange(bw, dtype=np.float32)
+    v = np.arange(bh, dtype=np.float32)[:, None]
+    den = H[2, 0] * u + (H[2, 1] * v + H[2, 2])
+    mx = H[0, 0] * u + (H[0, 1] * v + H[0, 2])
+    mx /= den
+    my = H[1, 0] * u + (H[1, 1] * v + H[1, 2])
+    my /= den
+    return mx, my
 
 
 def shadow_lookup(points: np.ndarray, light: View, bias: np.ndarray) -> np.ndarray:
@@ -424,9 +542,10 @@ def color_sensor(albedo: np.ndarray, light: np.ndarray, light_color: np.ndarray,
     h, w = light.shape
     gain = rng.uniform(*cfg.exposure) * (1 + rng.uniform(-cfg.white_balance, cfg.white_balance, 3)) * light_color
     if cfg.vignetting > 0:
-        yy, xx = np.ogrid[0:h, 0:w]
-        r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
-        light = light * (1 - cfg.vignetting * r2).astype(np.float32)
+        k = cfg.vignetting / ((w / 2) ** 2 + (h / 2) ** 2)  # 1 - k r^2 = row term + column term
+        rows = (0.5 - k * (np.arange(h) - h / 2) ** 2).astype(np.float32)
+        cols = (0.5 - k * (np.arange(w) - w / 2) ** 2).astype(np.float32)
+        light = light * (rows[:, None] + cols)
     img = _transform(albedo.reshape(-1, 3), np.diag(gain * 4095)).reshape(h, w, 3)
     img *= light[..., None]
     if cfg.shot_noise > 0 or cfg.read_noise > 0:
@@ -437,7 +556,7 @@ def color_sensor(albedo: np.ndarray, light: np.ndarray, light_color: np.ndarray,
     np.clip(img, 0, 4095, out=img)
     gamma = rng.uniform(*cfg.gamma)
     lut = np.round(255 * (np.arange(4096) / 4095.0) ** (1 / gamma)).astype(np.uint8)
-    out = lut[img.astype(np.uint16)]
+    out = np.take(lut, img.astype(np.uint16))
     sigma = rng.uniform(*cfg.blur)
     if sigma > 0:
         out = cv2.GaussianBlur(out, (0, 0), sigma)
