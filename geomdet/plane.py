@@ -12,10 +12,13 @@ by this rule (see `choose_support`):
    footprint if the two are parallel, over 80 % if not) is the face of an object on it, like the top of a
    box or of a stack, and is dropped, unless the other also stands on it (a small table against a wall);
 3. of the rest, those with objects standing on them qualify: at least ``min_support`` voxels over the
-   footprint in the height band, and a fifth as many (and >= 3 % of them) at its bottom (within 2 cm: the
-   bases of objects resting on it; points of other candidates that have objects on them and do not stand on this one do not count, so
-   a wall does not qualify by the table in front of it). The nearest to the camera (smallest distance d) wins: the table lies between the camera and the floor.
-   With no qualifying candidate, the largest plane is reported and nothing detected.
+   footprint in the height band (its load), and at the bottom of the band (within 2 cm: the bases of objects
+   resting on it) a fifth as many and at least 2 % of the load. Points on other candidates that have objects
+   on them and do not stand on this one count in neither, so a wall does not qualify by the table in front
+   of it. A candidate parallel to a qualifying one and nearer the camera (a table above the floor) needs only
+   the fifth: steep views hide the bases of tall or round objects.
+4. The nearest qualifying candidate to the camera (smallest distance d) wins: the table lies between the camera
+   and the floor. With none, the largest plane is reported and nothing detected.
 """
 from __future__ import annotations
 
@@ -236,15 +239,23 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, min_densit
 
     free = [c for c in real if not any(o is not c and stands_on(c, o) and not stands_on(o, c) for o in real)]
 
-    def bases(c):
-        idx = np.flatnonzero(c.base)
+    def own(c):
+        """c's supported voxels and bases, less those on other candidates that have objects on them and do not
+        stand on c (the surface of a wall behind a table is not the table's load)."""
+        idx = np.flatnonzero(c.on_top)
         near = np.zeros(len(idx), dtype=bool)
         for o in real:
             if o is not c and o.support >= min_support and not stands_on(o, c):
                 near |= np.abs(o.fit.height(take(points, idx))) <= BASE_BAND
-        return int((~near).sum())
+        return int((~near).sum()), int((~near & c.base[idx]).sum())
 
-    supported = [c for c in free if c.support >= min_support and bases(c) >= max(min_support // 5, 0.02 * c.support)]
+    measured = {id(c): own(c) for c in free if c.support >= min_support}
+    candidates = [c for c in free if id(c) in measured]
+    supported = [c for c in candidates if measured[id(c)][1] >= max(min_support // 5, 0.02 * measured[id(c)][0])]
+    # a plane parallel to a supported one and between it and the camera (a table above the floor) needs only
+    # the absolute number of bases: steep views hide most of the bases of tall or round objects
+    supported += [c for c in candidates if all(c is not o for o in supported) and measured[id(c)][1] >= min_support // 5
+                  and any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d for o in supported)]
     if supported:
         return min(supported, key=lambda c: c.fit.d), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
