@@ -10,6 +10,7 @@ import colorsys
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,41 +72,61 @@ def parse_obj(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np
                                     np.ndarray | None, np.ndarray | None, str | None]:
     """Read a Wavefront OBJ: vertices (V, 3), triangles (F, 3), uvs (T, 2) and their per-corner indices (F, 3),
     normals (N, 3) and their per-corner indices (F, 3), and the material library name. Polygons are fanned."""
-    lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines()
-    v = [ln[2:] for ln in lines if ln.startswith("v ")]
-    vt = [ln[3:] for ln in lines if ln.startswith("vt ")]
-    vn = [ln[3:] for ln in lines if ln.startswith("vn ")]
-    f = [ln[2:] for ln in lines if ln.startswith("f ")]
-    mtllib = next((ln.split(maxsplit=1)[1].strip() for ln in lines if ln.startswith("mtllib ")), None)
-    if not v or not f:
+    text = Path(path).read_text(encoding="utf-8", errors="replace")
+    (v, nv), (vt, nvt), (vn, nvn), (f, nf) = (_obj_records(text, key) for key in ("v", "vt", "vn", "f"))
+    mtllib = next((m.strip() for m in re.findall(r"^mtllib ([^\r\n]*)", text, re.M)), None)
+    if not nv or not nf:
         raise SynthError(f"{path}: no vertices or faces")
-    verts = _floats(v, 3)
-    uvs = _floats(vt, 2) if vt else None
-    normals = _floats(vn, 3) if vn else None
-    corners = _face_corners(f)
-    faces = _obj_index(corners[:, :, 0], len(verts))
-    face_uv = _obj_index(corners[:, :, 1], len(vt)) if vt and (corners[:, :, 1] != 0).all() else None
-    face_n = _obj_index(corners[:, :, 2], len(vn)) if vn and (corners[:, :, 2] != 0).all() else None
+    verts = _floats(v, nv, 3)
+    uvs = _floats(vt, nvt, 2) if nvt else None
+    normals = _floats(vn, nvn, 3) if nvn else None
+    corners = _face_corners(f, nf)
+    faces = _obj_index(corners[:, :, 0], nv)
+    face_uv = _obj_index(corners[:, :, 1], nvt) if nvt and (corners[:, :, 1] != 0).all() else None
+    face_n = _obj_index(corners[:, :, 2], nvn) if nvn and (corners[:, :, 2] != 0).all() else None
     return verts, faces, uvs, face_uv, normals, face_n, mtllib
 
 
-def _floats(rows: list[str], k: int) -> np.ndarray:
-    """The first k numbers of each row (fast path when every row has exactly k)."""
-    flat = np.array(" ".join(rows).split(), dtype=np.float64)
-    if flat.size == k * len(rows):
+def _obj_records(text: str, key: str) -> tuple[str, int]:
+    """The contents of an OBJ's ``key ...`` lines, one a line (the key removed), and how many there are. Fast
+    when those lines are consecutive, as OBJ writers emit them."""
+    head = key + " "
+    first = 0 if text.startswith(head) else text.find("\n" + head) + 1
+    if first == 0 and not text.startswith(head):
+        return "", 0
+    end = text.find("\n", text.rfind("\n" + head) + 1)
+    block = text[first:end if end >= 0 else len(text)]
+    n = block.count("\n" + head) + 1
+    if block.count("\n") + 1 == n:
+        return block[len(head):].replace("\n" + head, "\n"), n
+    rows = re.findall(rf"^{key} ([^\r\n]*)", text, re.M)
+    return "\n".join(rows), len(rows)
+
+
+def _floats(rows: str, n: int, k: int) -> np.ndarray:
+    """The first k numbers of each of the n lines of ``rows`` (fast path when every line has exactly k)."""
+    flat = _numbers(rows, np.float64)
+    if flat.size == k * n:
         return flat.reshape(-1, k)
-    return np.array([r.split()[:k] for r in rows], dtype=np.float64)
+    return np.array([r.split()[:k] for r in rows.split("\n")], dtype=np.float64)
 
 
-def _face_corners(rows: list[str]) -> np.ndarray:
-    """(F, 3, 3) 1-based (v, vt, vn) indices of triangles, 0 where absent; polygons are fanned."""
-    flat = " ".join(rows)
-    if flat.count("/") == 6 * len(rows) and "//" not in flat:
-        idx = np.array(flat.replace("/", " ").split(), dtype=np.int64)
-        if idx.size == 9 * len(rows):
+def _numbers(text: str, dtype) -> np.ndarray:
+    """The whitespace-separated numbers of ``text`` up to the first that does not parse (C speed)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # numpy's note that it stopped early
+        return np.fromstring(text, dtype=dtype, sep=" ")
+
+
+def _face_corners(rows: str, n: int) -> np.ndarray:
+    """(F, 3, 3) 1-based (v, vt, vn) indices of the triangles of n face lines, 0 where absent; polygons are
+    fanned."""
+    if rows.count("/") == 6 * n and "//" not in rows:
+        idx = _numbers(rows.replace("/", " "), np.int64)
+        if idx.size == 9 * n:
             return idx.reshape(-1, 3, 3)
     tris = []
-    for row in rows:
+    for row in rows.split("\n"):
         cs = [(c.split("/") + ["", ""])[:3] for c in row.split()]
         cs = [[int(x) if x else 0 for x in c] for c in cs]
         tris += [(cs[0], cs[k], cs[k + 1]) for k in range(1, len(cs) - 1)]
@@ -355,9 +376,9 @@ def periodic_noise(rng: np.random.Generator, size: int, scale: tuple[float, floa
     """Tileable smooth noise (size, size), zero mean, unit std; ``scale`` = feature size (pixels) along u, v."""
     white = rng.standard_normal((size, size))
     fy = np.fft.fftfreq(size)[:, None]
-    fx = np.fft.fftfreq(size)[None, :]
-    spec = np.fft.fft2(white) * np.exp(-((fx * scale[0]) ** 2 + (fy * scale[1]) ** 2) * 2 * np.pi ** 2)
-    out = np.real(np.fft.ifft2(spec))
+    fx = np.fft.rfftfreq(size)[None, :]
+    spec = np.fft.rfft2(white) * np.exp(-((fx * scale[0]) ** 2 + (fy * scale[1]) ** 2) * 2 * np.pi ** 2)
+    out = np.fft.irfft2(spec, s=(size, size))
     return ((out - out.mean()) / (out.std() + 1e-12)).astype(np.float32)
 
 

@@ -91,9 +91,8 @@ class View:
 
     def points(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
         """World points (M, 3) of the pixels ``idx`` (hits only: misses have t = inf)."""
-        p = self.dirs[idx]
-        p = p.copy() if isinstance(idx, slice) else p
-        p *= self.t[idx, None]
+        p = self.dirs[idx].copy() if isinstance(idx, slice) else np.take(self.dirs, idx, axis=0)
+        p *= (self.t[idx] if isinstance(idx, slice) else np.take(self.t, idx))[:, None]
         p += self.pose[:3, 3].astype(np.float32)
         return p
 
@@ -333,7 +332,7 @@ class Renderer:
         """World unit normals (M, 3) at the hit pixels ``idx``, facing the camera (objects: interpolated corner
         normals if ``smooth``, else face normals; environment: outward face normals)."""
         inst = view.inst[idx]
-        out = scene.env_normal[np.where(inst == 0, view.prim[idx], 0)]
+        out = np.take(scene.env_normal, np.where(inst == 0, view.prim[idx], 0), axis=0)
         for obj in scene.objects:
             sel = np.flatnonzero(inst == obj.id)
             if len(sel) == 0:
@@ -441,8 +440,11 @@ def shadow_lookup(points: np.ndarray, light: View, bias: np.ndarray) -> np.ndarr
     v = np.clip(v, 0, intr.height + 1)
     u0, v0 = u.astype(np.int32), v.astype(np.int32)
     fu, fv = u - u0, v - v0
-    top = (dist <= depth[v0, u0]) * (1 - fu) + (dist <= depth[v0, u0 + 1]) * fu
-    bottom = (dist <= depth[v0 + 1, u0]) * (1 - fu) + (dist <= depth[v0 + 1, u0 + 1]) * fu
+    flat = depth.ravel()
+    k = v0 * depth.shape[1] + u0
+    lit = [dist <= np.take(flat, k + off) for off in (0, 1, depth.shape[1], depth.shape[1] + 1)]
+    top = np.where(lit[0], 1 - fu, 0) + np.where(lit[1], fu, 0)
+    bottom = np.where(lit[2], 1 - fu, 0) + np.where(lit[3], fu, 0)
     return top * (1 - fv) + bottom * fv
 
 
