@@ -222,7 +222,8 @@ def generate(synth: Synthesizer, out: Path, count: int, seed: int, frames_per_sc
              label: str | None = None, prefix: str = "scene", progress: bool = True, workers: int = 1) -> float:
     """Render ``count`` frames (``frames_per_scene`` along each scene's camera path; one object of class
     ``label`` per scene if given) into ``out``; returns frames/s. ``workers`` > 1 renders interleaved scenes in
-    that many processes (the frames are the same: every scene and frame has its own random stream)."""
+    that many processes, this one included (the frames are the same: every scene and frame has its own random
+    stream)."""
     import multiprocessing as mp
 
     from tqdm import tqdm
@@ -243,22 +244,30 @@ def generate(synth: Synthesizer, out: Path, count: int, seed: int, frames_per_sc
             queue = ctx.Queue()
             procs = [ctx.Process(target=_worker, args=(synth, out, range(k, n_scenes, workers), count, seed,
                                                        frames_per_scene, label, prefix, queue), daemon=True)
-                     for k in range(workers)]
+                     for k in range(1, workers)]
             for p in procs:
                 p.start()
-            running, error = workers, None
-            while running:
-                msg = queue.get()
-                if msg is None:
-                    running -= 1
-                elif isinstance(msg, str):
-                    error = error or msg
-                else:
-                    bar.update(msg)
+            state = {"running": len(procs), "error": None}
+
+            def drain(n: int, block: bool = False) -> None:
+                """Count this process's frames and take the workers' messages (frames, errors, finished)."""
+                bar.update(n)
+                while state["running"] and (block or not queue.empty()):
+                    msg = queue.get()
+                    if msg is None:
+                        state["running"] -= 1
+                    elif isinstance(msg, str):
+                        state["error"] = state["error"] or msg
+                    else:
+                        bar.update(msg)
+
+            _render_scenes(synth, out, range(0, n_scenes, workers), count, seed, frames_per_scene, label, prefix,
+                           drain)
+            drain(0, block=True)
             for p in procs:
                 p.join()
-            if error:
-                raise SynthError(f"a worker failed: {error}")
+            if state["error"]:
+                raise SynthError(f"a worker failed: {state['error']}")
     return count / (time.perf_counter() - start)
 
 

@@ -265,3 +265,57 @@ def test_clear_errors_for_bad_input(library, tmp_path, capsys):
     assert "unicorn" in capsys.readouterr().err
     assert library.label_of("008_pudding_box") == "jello" and library.label_of("003_cracker_box") == "unknown"
     assert rig_camera(default_camera(), 0.03).depth_to_color[0, 3] == pytest.approx(-0.03)
+
+
+def test_analytic_environment_matches_casting_it(library):
+    from geomdet.kernels.raycast import RayJob
+    from geomdet.synth_sensor import ENV_KEY
+
+    synth = Synthesizer(library, scene=SceneConfig(objects=(0, 0)), view=ViewConfig(distance=(0.6, 1.2)))
+    r = synth.renderer
+    for seed in range(4):
+        scene = synth.scene(seed, 0)
+        pose = synth.poses(scene, 1)[0]
+        v = r.view(scene, pose, synth.camera.depth)  # table top, floor and wall analytic; only rays near the table cast
+        cast = r.caster.cast([RayJob(ENV_KEY, pose[:3, 3].astype(np.float32), v.dirs)])[0]
+        assert (v.prim[~cast.hit] == -1).all() and (v.inst[cast.hit] == 0).mean() > 0.9999
+        both = cast.hit & (v.prim >= 0)
+        surface = scene.env_surface
+        assert (surface[v.prim[both]] == surface[cast.prim[both]]).mean() > 0.999
+        assert np.abs(v.t[both] - cast.t[both]).max() < 1e-4 * cast.t[both].max()
+
+
+def test_planar_textures_match_per_point_sampling(library):
+    from geomdet.synth_sensor import _plane_texels, _transform
+
+    synth = Synthesizer(library, scene=SceneConfig(objects=(2, 3)))
+    r = synth.renderer
+    scene = synth.scene(1, 0)
+    pose = synth.poses(scene, 1)[0]
+    v = r.view(scene, pose, synth.camera.color)
+    surface = np.append(scene.env_surface, -1)[np.where(v.inst == 0, v.prim, -1)].reshape(v.shape)
+    planes = r._env.planes
+    assert {0, 3, 4} <= set(planes)  # table top, floor, wall
+    for s in planes:
+        mask = surface == s
+        if not mask.any():
+            continue
+        x0, y0, bw, bh = cv2.boundingRect(mask.view(np.uint8))
+        roi = np.s_[y0:y0 + bh, x0:x0 + bw]
+        sfc = scene.surfaces[s]
+        mx, my = _plane_texels(v, *planes[s], sfc.uv, (512, 256), (x0, y0, bw, bh), mask[roi])
+        uv = _transform(v.points(np.flatnonzero(mask)), sfc.uv)  # per hit point, as for the other surfaces
+        for m, ref, size in ((mx, uv[:, 0] * 512 - 0.5, 512), (my, uv[:, 1] * 256 - 0.5, 256)):
+            d = np.abs((m[mask[roi]] - ref + size / 2) % size - size / 2)  # the maps may be shifted by whole tiles
+            assert np.percentile(d, 99.9) < 0.01 and d.max() < 0.05
+
+
+def test_workers_write_the_same_files(library, tmp_path):
+    args = ["synth", "scenes", "--meshes", str(YCB), "--count", "2", "--seed", "9", "--objects", "2-3",
+            "--texture-size", "256", "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "one")]) == 0
+    assert main(args + ["--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+    files = sorted(p.name for p in (tmp_path / "one").iterdir())
+    assert files == sorted(p.name for p in (tmp_path / "two").iterdir()) and len(files) == 9
+    for name in files:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
