@@ -228,18 +228,24 @@ class Pipeline:
         inliers[np.compress(fit.inliers, ws_idx)] = True
         h = fit.height(pts)
         keep = in_ws & ~inliers & (h > low) & (h <= cfg.max_height)
-        base = in_ws & ~keep & (h > cfg.base_height) & (h <= low) if cfg.base_height < low else None
-        if base is not None and keep.any():  # bases only grow BASE_STEPS cells from objects above the cut
-            cells = columns(np.compress(keep, voxels.grid, axis=0))
-            g = voxels.grid.T
-            base &= np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
-                           (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
-        grid = dense_grid(voxels, keep if base is None else keep | base, device=self.device)
-        root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device, grid=grid)
+        root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device)
         table = support.footprint.grown(cfg.table_margin)
         inner = support.footprint.grown(-cfg.table_margin / 3)
         objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
         t = lap("cluster", t)
+        objects_mask = np.zeros(len(pts), dtype=bool)
+        for c in objects_pts:
+            objects_mask[c] = True
+        base = in_ws & ~keep & (h > cfg.base_height) & (h <= low) if cfg.base_height < low else None
+        if base is not None and objects_pts:  # bases only grow BASE_STEPS cells from the objects
+            cells = columns(np.compress(objects_mask, voxels.grid, axis=0))
+            g = voxels.grid.T
+            base &= np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
+                           (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
+        # one dense grid over the objects and their bases serves splitting and base growth
+        grid = dense_grid(voxels, objects_mask if base is None else objects_mask | base, device=self.device)
+        if grid is None and objects_pts:
+            warnings.append("objects span too large a box for the dense grid: not split, bases not regrown")
         if cfg.split and objects_pts:
             candidates = np.full(len(pts), -1, dtype=np.int32)
             for c in objects_pts:

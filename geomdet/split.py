@@ -74,7 +74,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
                       int(min_neighbours), float(crease_depth)], outputs=[crease], device=device)
     for _ in range(crease_dilation):
         grown = wp.empty_like(crease)
-        wp.launch(ks.dilate, dim=n, inputs=[voxels.wp_grid, crease, origin, dense], outputs=[grown], device=device)
+        wp.launch(ks.dilate, dim=n, inputs=[voxels.wp_grid, wp_keep, crease, origin, dense], outputs=[grown],
+                  device=device)
         crease = grown
     cut = keep & (crease.numpy() != 0)
     if not cut.any():

@@ -53,12 +53,13 @@ def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.v
 
 
 @wp.kernel
-def dilate(grid: wp.array(dtype=wp.vec3i), mask_in: wp.array(dtype=wp.int32), origin: wp.vec3i,
-           dense: wp.array3d(dtype=wp.int32), mask_out: wp.array(dtype=wp.int32)):
-    """mask_out[i] = 1 where voxel i or one of its 26 neighbours is set in mask_in (closes gaps in a crease)."""
+def dilate(grid: wp.array(dtype=wp.vec3i), keep: wp.array(dtype=wp.int32), mask_in: wp.array(dtype=wp.int32),
+           origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), mask_out: wp.array(dtype=wp.int32)):
+    """mask_out[i] = 1 where kept voxel i or one of its 26 neighbours is set in mask_in (closes gaps in a
+    crease)."""
     i = wp.tid()
     mask_out[i] = mask_in[i]
-    if mask_in[i] != 0:
+    if mask_in[i] != 0 or keep[i] == 0:
         return
     g = grid[i] - origin
     for dx in range(-1, 2):
