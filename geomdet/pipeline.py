@@ -228,8 +228,10 @@ class Pipeline:
         inliers[np.compress(fit.inliers, ws_idx)] = True
         h = fit.height(pts)
         keep = in_ws & ~inliers & (h > low) & (h <= cfg.max_height)
-        root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device)
         table = support.footprint.grown(cfg.table_margin)
+        near = np.flatnonzero(keep)  # what stands far off the table (walls, shelves) cannot be on it: not clustered
+        keep[near] = support.footprint.grown(3 * cfg.table_margin).contains(take(pts, near))
+        root = cluster_voxels(voxels, keep, cfg.cluster_tolerance, self.device)
         inner = support.footprint.grown(-cfg.table_margin / 3)
         objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
         t = lap("cluster", t)
