@@ -79,7 +79,8 @@ class ProposalConfig:
     """fraction of a cluster's voxels whose foot must lie on the table: the convex hull of the plane's visible
     inliers grown by table_margin."""
     table_margin: float = 0.1
-    """margin (metres) around the visible table; objects at its edge hide the table under and behind them."""
+    """margin (metres) around the visible table; objects at its edge hide the table under and behind them.
+    Voxels more than three margins off the visible table are not clustered at all."""
     split: bool = True
     """split clusters of touching or stacked objects at concave creases (beyond the paper, which merges them;
     geomdet.split). On mOSD it lifts the overlap F-measure from 0.86 to 0.91."""
