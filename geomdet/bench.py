@@ -17,7 +17,7 @@ import numpy as np
 from .camera import CameraModel
 from .frame import Frame, find_frames, load_png_pair
 
-STAGES = ("voxels", "plane", "cluster", "split", "objects", "classify", "total")
+STAGES = ("voxels", "plane", "cluster", "split", "merge", "objects", "classify", "total")
 MATCHED = ("voxels", "plane", "cluster")  # the stages Open3D's pipeline also runs
 
 
@@ -102,7 +102,7 @@ def run(args) -> int:
     for f in frames:
         pipe.detect(f)
     ours = {s: [] for s in STAGES}
-    theirs = {s: [] for s in STAGES if s not in ("split", "objects", "classify")}
+    theirs = {s: [] for s in STAGES if s not in ("split", "merge", "objects", "classify")}
     counts_ours, counts_o3d, matched = [], [], []
     for _ in tqdm(range(args.repeat), desc="bench", unit="pass", file=sys.stderr, disable=args.json):
         for f in frames:

@@ -10,6 +10,7 @@ import warp as wp
 from .cluster import cluster_voxels, components_to_clusters, dense_grid, grow_objects
 from .frame import Frame
 from .objects import grow_box, object_pixels, pixel_box, table_extent
+from .occlusion import merge_occluded
 from .plane import find_support
 from .result import DetectedObject, Detection, Plane
 from .rows import columns, take
@@ -86,6 +87,9 @@ class ProposalConfig:
     geomdet.split). On mOSD it lifts the overlap F-measure from 0.86 to 0.91."""
     crease_depth: float = 0.002
     """a voxel whose neighbours sit this far (metres) in front of its tangent plane lies in a crease."""
+    merge_occluded: bool = True
+    """rejoin the two parts of an object that a nearer object hides the middle of (beyond the paper;
+    geomdet.occlusion): tops at the same height, nearest voxels 2-20 cm apart, the gap hidden all along."""
     border: float = 0.4
     """crop border: the image box grows by this fraction of its size (paper: 40 %)."""
     seed: int = 0
@@ -266,6 +270,16 @@ class Pipeline:
             more, more_extents = self._objects_among(voxels, cut, fit, table, inner)
             objects_pts, extents = kept + more, kept_extents + more_extents
             t = lap("split", t)
+        if cfg.merge_occluded and len(objects_pts) > 1:
+            groups = merge_occluded(objects_pts, [e[2] for e in extents], pts, frame.depth, frame.camera.depth,
+                                    cfg.cluster_tolerance)
+            if len(groups) < len(objects_pts):
+                merged = [np.concatenate([objects_pts[k] for k in g]) if len(g) > 1 else objects_pts[g[0]]
+                          for g in groups]
+                extents = [table_extent(take(pts, m), fit)[0] if len(g) > 1 else extents[g[0]]
+                           for m, g in zip(merged, groups)]
+                objects_pts = merged
+            t = lap("merge", t)
         if not objects_pts:
             t = lap("objects", t)
             return empty(plane)

@@ -135,6 +135,35 @@ def test_floor_larger_than_table_is_not_the_support(pipeline):
     assert_boxes_found(det, scene.boxes, eye, target)
 
 
+OCCLUDED = [((-0.2, 0.1, 0.0), (0.2, 0.16, 0.07)),  # a long low box ...
+            ((-0.04, -0.06, 0.0), (0.04, 0.0, 0.25))]  # ... whose middle a tall narrow box in front hides
+
+
+@pytest.mark.parametrize("merge", [True, False])
+def test_object_cut_in_two_by_an_occluder_is_one_object(merge):
+    """Seen low over a tall box, a long box behind it shows as two parts; they are rejoined (beyond the paper),
+    while with merge_occluded off the parts stay separate, which shows the scene does cut it."""
+    eye, target = (0.0, -0.9, 0.25), (0.0, 0.1, 0.03)
+    depth = render(Scene(boxes=OCCLUDED), eye, target, KINECT, noise_m=0.0015)
+    det = Pipeline(ProposalConfig(merge_occluded=merge)).detect(camera_frame(depth))
+    R, c = look_at(eye, target)
+    behind = [o for o in det.objects if (np.asarray(o.position) @ R.T + c)[1] > 0.05]
+    if merge:
+        assert_boxes_found(det, OCCLUDED, eye, target)
+        assert behind[0].extent[0] > 0.35  # spans the long box's 40 cm
+    else:
+        assert len(behind) == 2
+
+
+def test_separate_objects_behind_an_occluder_with_a_visible_gap_stay_apart(pipeline):
+    """Two equal boxes behind a tall one, the table visible between them: no rejoining."""
+    boxes = [((-0.15, 0.1, 0.0), (-0.05, 0.16, 0.07)), ((0.05, 0.1, 0.0), (0.15, 0.16, 0.07)),
+             ((-0.02, -0.06, 0.0), (0.02, 0.0, 0.25))]
+    eye, target = (0.0, -0.9, 0.25), (0.0, 0.1, 0.03)
+    det = pipeline.detect(camera_frame(render(Scene(boxes=boxes), eye, target, KINECT, noise_m=0.0015)))
+    assert_boxes_found(det, boxes, eye, target)
+
+
 def test_wall_behind_table_gives_no_false_objects(pipeline):
     scene = Scene(boxes=BOXES[:2], wall_y=0.45)
     eye = (0.0, -0.8, 0.55)
