@@ -180,6 +180,29 @@ class Pipeline:
             extents.append(extent)
         return objects, extents
 
+    def _bases_and_grid(self, voxels, objects: list[np.ndarray], base: np.ndarray | None):
+        """The base voxels the objects can grow into (within BASE_STEPS cells of their box) and one dense grid
+        over objects and bases, shared by splitting and base growth (None if too large or nothing there)."""
+        mask = np.zeros(len(voxels), dtype=bool)
+        for c in objects:
+            mask[c] = True
+        if base is not None and objects:
+            cells = columns(np.compress(mask, voxels.grid, axis=0))
+            g = voxels.grid.T
+            base = base & np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
+                                 (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
+        return base, dense_grid(voxels, mask if base is None else mask | base, device=self.device)
+
+    def _merge_occluded(self, voxels, objects: list[np.ndarray], extents: list, fit, frame: Frame):
+        """Objects and extents with the parts of occluded objects rejoined (geomdet.occlusion)."""
+        groups = merge_occluded(objects, [e[2] for e in extents], voxels.centroids, frame.depth, frame.camera.depth,
+                                self.config.cluster_tolerance)
+        if len(groups) == len(objects):
+            return objects, extents
+        merged = [np.concatenate([objects[k] for k in g]) for g in groups]
+        return merged, [table_extent(take(voxels.centroids, m), fit)[0] if len(g) > 1 else extents[g[0]]
+                        for m, g in zip(merged, groups)]
+
     def detect_batch(self, frames: list[Frame]) -> list[Detection]:
         """Detect in several frames."""
         return [self.detect(f) for f in frames]
@@ -240,17 +263,8 @@ class Pipeline:
         inner = support.footprint.grown(-cfg.table_margin / 3)
         objects_pts, extents = self._objects_among(voxels, root, fit, table, inner)
         t = lap("cluster", t)
-        objects_mask = np.zeros(len(pts), dtype=bool)
-        for c in objects_pts:
-            objects_mask[c] = True
         base = in_ws & ~keep & (h > cfg.base_height) & (h <= low) if cfg.base_height < low else None
-        if base is not None and objects_pts:  # bases only grow BASE_STEPS cells from the objects
-            cells = columns(np.compress(objects_mask, voxels.grid, axis=0))
-            g = voxels.grid.T
-            base &= np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
-                           (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
-        # one dense grid over the objects and their bases serves splitting and base growth
-        grid = dense_grid(voxels, objects_mask if base is None else objects_mask | base, device=self.device)
+        base, grid = self._bases_and_grid(voxels, objects_pts, base)
         if grid is None and objects_pts:
             warnings.append("objects span too large a box for the dense grid: not split, bases not regrown")
         if cfg.split and objects_pts:
@@ -271,14 +285,7 @@ class Pipeline:
             objects_pts, extents = kept + more, kept_extents + more_extents
             t = lap("split", t)
         if cfg.merge_occluded and len(objects_pts) > 1:
-            groups = merge_occluded(objects_pts, [e[2] for e in extents], pts, frame.depth, frame.camera.depth,
-                                    cfg.cluster_tolerance)
-            if len(groups) < len(objects_pts):
-                merged = [np.concatenate([objects_pts[k] for k in g]) if len(g) > 1 else objects_pts[g[0]]
-                          for g in groups]
-                extents = [table_extent(take(pts, m), fit)[0] if len(g) > 1 else extents[g[0]]
-                           for m, g in zip(merged, groups)]
-                objects_pts = merged
+            objects_pts, extents = self._merge_occluded(voxels, objects_pts, extents, fit, frame)
             t = lap("merge", t)
         if not objects_pts:
             t = lap("objects", t)
