@@ -1,11 +1,12 @@
-"""Stage 6c (beyond the paper): rejoin the parts of an object that a nearer object cuts in two.
+"""Stage 6c (beyond the paper): rejoin the parts of one object that the sensor sees as two.
 
-Seen behind another object, one object can fall into two clusters, one on each side of the occluder. Two
-clusters are rejoined when their nearest voxels are less than ``max_gap`` metres apart, their tops stand at
-the same height above the table (within ``height_tolerance``), and the straight gap between those nearest
-voxels is hidden all along: at every point of it the depth image sees something nearer the camera (or has
-no depth, as at an occluder's edges), so the sensor cannot tell the two apart. A gap the camera sees through
-(the table, or what lies behind) is real.
+An object hidden in the middle by a nearer one, or whose sides return no depth (a thin rim, a dark or shiny
+band), falls into two clusters. Two clusters are rejoined when their nearest voxels are less than ``max_gap``
+metres apart, their tops stand at the same height above the table (within ``height_tolerance``), and the
+straight gap between those nearest voxels is never seen through: at every point of it the depth image sees
+a third, nearer object (an occluder), the two clusters' own surface, or nothing (no depth), and never the
+table, anything behind the gap, or one of the two clusters standing in front of it (then the gap is merely
+out of sight, and two objects one behind the other stay apart).
 """
 from __future__ import annotations
 
@@ -22,33 +23,42 @@ def nearest_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     return a[i], b[j], float(np.sqrt(max(d2[i, j], 0.0)))
 
 
-def gap_hidden(a: np.ndarray, b: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, margin: float = 0.01,
-               step: float = 0.005) -> bool:
-    """Whether the segment between points a and b (metres, depth frame), ends excluded, lies behind what the
-    depth image (metres) sees along it: each point at least `margin` metres farther than the observed depth at
-    its pixel or on invalid depth (sensors lose depth at an occluder's edges), and most of it behind something.
-    A segment leaving the image counts as seen."""
+def gap_unseen(a: np.ndarray, b: np.ndarray, pair: tuple[int, int], depth: np.ndarray, owner: np.ndarray,
+               stride: int, intrinsics: Intrinsics, normal: np.ndarray, d: float, margin: float = 0.01,
+               table_height: float = 0.015, step: float = 0.005) -> bool:
+    """Whether the segment between points a and b (metres, depth frame; ends excluded) of the objects `pair`
+    is nowhere seen through in the depth image (metres), by the rule in this module's docstring. `owner`:
+    object index (-1 none) of each pixel of the `stride` grid (owner[v // stride, u // stride]), where the
+    samples are read; a surface within
+    `table_height` of the table plane n.p + d = 0 is the table. At least one sample must have depth; a
+    segment leaving the image counts as seen through."""
     n = max(int(np.ceil(np.linalg.norm(b - a) / step)), 2)
     t = np.linspace(0.0, 1.0, n + 1)[1:-1, None]
     p = a + t * (b - a)
     uv = np.floor(intrinsics.project(p) + 0.5).astype(np.int64)
     h, w = depth.shape
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h) & (p[:, 2] > 0)
-    if not inside.all():
+    if not ((uv >= 0).all() and (uv[:, 0] < w).all() and (uv[:, 1] < h).all() and (p[:, 2] > 0).all()):
         return False
-    z = depth[uv[:, 1], uv[:, 0]]
+    uv -= uv % stride
+    z = depth[uv[:, 1], uv[:, 0]].astype(np.float64)
+    who = owner[uv[:, 1] // stride, uv[:, 0] // stride]
     valid = np.isfinite(z) & (z > 0)
-    behind = valid & (z < p[:, 2] - margin)
-    return bool(np.all(behind | ~valid) and behind.mean() >= 0.5)
+    seen = intrinsics.deproject(uv, np.where(valid, z, 1.0))
+    through = (z > p[:, 2] + margin) | (seen @ normal + d < table_height)
+    in_front = (z < p[:, 2] - margin) & ((who == pair[0]) | (who == pair[1]))
+    return bool(valid.any() and not (valid & (through | in_front)).any())
 
 
 def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: np.ndarray, depth: np.ndarray,
-                   intrinsics: Intrinsics, min_gap: float, max_gap: float = 0.2,
-                   height_tolerance: float = 0.015) -> list[list[int]]:
+                   pixel_slot: np.ndarray, slot_voxel: np.ndarray, stride: int, intrinsics: Intrinsics,
+                   normal: np.ndarray, d: float,
+                   min_gap: float, max_gap: float = 0.2, height_tolerance: float = 0.015,
+                   table_height: float = 0.015) -> list[list[int]]:
     """Groups of object indices to rejoin (each group sorted, singletons included) among `objects` (voxel
-    index arrays into `centroids`, metres) with their top `heights` above the table (metres), by the rule in
-    this module's docstring. Pairs nearer than `min_gap` (the cluster tolerance) are touching objects that
-    splitting separated on purpose, and stay apart."""
+    index arrays into `centroids`, metres) with their top `heights` above the table n.p + d = 0 (metres), by
+    the rule in this module's docstring. `pixel_slot`, `slot_voxel`: the voxel hash's pixel -> slot -> voxel
+    maps (geomdet.voxels.VoxelCloud; pixels on the `stride` grid are hashed). Pairs nearer than `min_gap` (the cluster tolerance) are touching objects that splitting separated
+    on purpose, and stay apart."""
     parent = list(range(len(objects)))
 
     def root(k):
@@ -56,6 +66,11 @@ def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: n
             k = parent[k]
         return k
 
+    voxel_object = np.full(len(centroids) + 1, -1, dtype=np.int32)  # index -1 (no voxel) maps to -1
+    for k, o in enumerate(objects):
+        voxel_object[o] = k
+    slot_object = np.append(voxel_object[slot_voxel], -1)  # slot -1 (pixel not hashed) maps to -1
+    owner = None
     points = [take(centroids, o).astype(np.float64) for o in objects]
     lo = [p.min(axis=0) for p in points]
     hi = [p.max(axis=0) for p in points]
@@ -66,7 +81,11 @@ def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: n
             if np.any(lo[i] - hi[j] > max_gap) or np.any(lo[j] - hi[i] > max_gap):
                 continue
             a, b, gap = nearest_pair(points[i], points[j])
-            if min_gap < gap <= max_gap and gap_hidden(a, b, depth, intrinsics):
+            if not min_gap < gap <= max_gap:
+                continue
+            if owner is None:
+                owner = slot_object[pixel_slot[::stride, ::stride]]
+            if gap_unseen(a, b, (i, j), depth, owner, stride, intrinsics, normal, d, table_height=table_height):
                 parent[max(root(i), root(j))] = min(root(i), root(j))
     groups: dict[int, list[int]] = {}
     for k in range(len(objects)):

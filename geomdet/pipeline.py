@@ -88,8 +88,9 @@ class ProposalConfig:
     crease_depth: float = 0.002
     """a voxel whose neighbours sit this far (metres) in front of its tangent plane lies in a crease."""
     merge_occluded: bool = True
-    """rejoin the two parts of an object that a nearer object hides the middle of (beyond the paper;
-    geomdet.occlusion): tops at the same height, nearest voxels 2-20 cm apart, the gap hidden all along."""
+    """rejoin the two parts of an object that the sensor sees as two, behind an occluder or across a band
+    without depth (beyond the paper; geomdet.occlusion): tops at the same height, nearest voxels 2-20 cm
+    apart, the gap between them nowhere seen through."""
     border: float = 0.4
     """crop border: the image box grows by this fraction of its size (paper: 40 %)."""
     seed: int = 0
@@ -195,8 +196,10 @@ class Pipeline:
 
     def _merge_occluded(self, voxels, objects: list[np.ndarray], extents: list, fit, frame: Frame):
         """Objects and extents with the parts of occluded objects rejoined (geomdet.occlusion)."""
-        groups = merge_occluded(objects, [e[2] for e in extents], voxels.centroids, frame.depth, frame.camera.depth,
-                                self.config.cluster_tolerance)
+        cfg = self.config
+        groups = merge_occluded(objects, [e[2] for e in extents], voxels.centroids, frame.depth, voxels.pixel_slot,
+                                voxels.slot_voxel, cfg.pixel_stride, frame.camera.depth, fit.normal, fit.d, cfg.cluster_tolerance,
+                                table_height=max(cfg.min_height, cfg.distance_threshold))
         if len(groups) == len(objects):
             return objects, extents
         merged = [np.concatenate([objects[k] for k in g]) for g in groups]

@@ -164,6 +164,50 @@ def test_separate_objects_behind_an_occluder_with_a_visible_gap_stay_apart(pipel
     assert_boxes_found(det, boxes, eye, target)
 
 
+def test_object_split_by_a_band_without_depth_is_one_object(pipeline):
+    """A long box whose middle returns no depth (a dark or shiny band) is one object, not two."""
+    box = ((-0.2, 0.0, 0.0), (0.2, 0.08, 0.07))
+    eye, target = (0.0, -0.7, 0.5), (0.0, 0.0, 0.0)
+    depth = render(Scene(boxes=[box]), eye, target, KINECT, noise_m=0.0015)
+    on_box = depth < render(Scene(), eye, target, KINECT) - 0.005
+    p = world_to_camera(np.zeros((1, 3)), eye, target)  # the box's middle (x = 0)
+    col = KINECT.fx * p[0, 0] / p[0, 2] + KINECT.cx
+    band = np.abs(np.arange(KINECT.width) - col)[None, :] < 12  # ~4 cm of the box at 0.85 m
+    depth[on_box & band] = 0.0
+    split = Pipeline(ProposalConfig(merge_occluded=False)).detect(camera_frame(depth))
+    assert len(split.objects) == 2, "the band should cut the box in two for this test to mean anything"
+    assert_boxes_found(pipeline.detect(camera_frame(depth)), [box], eye, target)
+
+
+def test_objects_one_behind_the_other_stay_apart(pipeline):
+    """Two equal boxes, one behind the other, seen low: they stay two objects."""
+    boxes = [((-0.1, -0.05, 0.0), (0.1, 0.0, 0.08)), ((-0.1, 0.05, 0.0), (0.1, 0.1, 0.08))]
+    eye, target = (0.0, -0.8, 0.25), (0.0, 0.05, 0.04)
+    det = pipeline.detect(camera_frame(render(Scene(boxes=boxes), eye, target, KINECT, noise_m=0.0015)))
+    assert_boxes_found(det, boxes, eye, target)
+
+
+@pytest.mark.parametrize("seen, owner, rejoined", [
+    (1.2, -1, False),   # the gap is seen through: something lies behind it
+    (0.9, 2, True),     # a third object in front hides it
+    (0.9, 0, False),    # one of the two stands in front of it: merely out of sight
+    (0.0, -1, False),   # no depth anywhere: no evidence
+    (1.0, -1, False),   # at the gap's depth, but that surface is the table
+])
+def test_gap_rule(seen, owner, rejoined):
+    """geomdet.occlusion.gap_unseen on a drawn depth image: a 10 cm gap at 1 m, across the image's middle row."""
+    from geomdet.occlusion import gap_unseen
+
+    a, b = np.array([-0.05, 0.0, 1.0]), np.array([0.05, 0.0, 1.0])
+    depth = np.full((KINECT.height, KINECT.width), seen, np.float32)
+    who = np.full((KINECT.height // 2, KINECT.width // 2), owner, np.int32)
+    normal, d = np.array([0.0, 0.0, -1.0]), 1.0 if seen == 1.0 else 2.0  # the table at 1 m or at 2 m
+    assert gap_unseen(a, b, (0, 1), depth, who, 2, KINECT, normal, d) is rejoined
+    if rejoined:  # depth missing along most of it still leaves the occluder's evidence
+        depth[:, :315] = 0.0
+        assert gap_unseen(a, b, (0, 1), depth, who, 2, KINECT, normal, d)
+
+
 def test_wall_behind_table_gives_no_false_objects(pipeline):
     scene = Scene(boxes=BOXES[:2], wall_y=0.45)
     eye = (0.0, -0.8, 0.55)
