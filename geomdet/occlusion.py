@@ -11,16 +11,18 @@ out of sight, and two objects one behind the other stay apart).
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .camera import Intrinsics
 from .rows import take
 
 
-def nearest_pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """The nearest points of two (N, 3) point sets (metres) and their distance."""
-    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
-    i, j = np.unravel_index(int(np.argmin(d2)), d2.shape)
-    return a[i], b[j], float(np.sqrt(max(d2[i, j], 0.0)))
+def nearest_pair(tree_a, b: np.ndarray, max_distance: float) -> tuple[int, int, float]:
+    """Indices of the nearest points of two point sets (metres; the first as a cKDTree) and their distance;
+    (-1, -1, inf) when none are within max_distance."""
+    dist, idx = tree_a.query(b, k=1, distance_upper_bound=max_distance)
+    j = int(np.argmin(dist))
+    return (int(idx[j]), j, float(dist[j])) if np.isfinite(dist[j]) else (-1, -1, np.inf)
 
 
 def gap_unseen(a: np.ndarray, b: np.ndarray, pair: tuple[int, int], depth: np.ndarray, owner: np.ndarray,
@@ -72,6 +74,7 @@ def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: n
     slot_object = np.append(voxel_object[slot_voxel], -1)  # slot -1 (pixel not hashed) maps to -1
     owner = None
     points = [take(centroids, o).astype(np.float64) for o in objects]
+    trees = [None] * len(objects)
     lo = [p.min(axis=0) for p in points]
     hi = [p.max(axis=0) for p in points]
     for i in range(len(objects)):
@@ -80,9 +83,12 @@ def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: n
                 continue
             if np.any(lo[i] - hi[j] > max_gap) or np.any(lo[j] - hi[i] > max_gap):
                 continue
-            a, b, gap = nearest_pair(points[i], points[j])
+            if trees[i] is None:
+                trees[i] = cKDTree(points[i])
+            ia, ib, gap = nearest_pair(trees[i], points[j], max_gap)
             if not min_gap < gap <= max_gap:
                 continue
+            a, b = points[i][ia], points[j][ib]
             if owner is None:
                 owner = slot_object[pixel_slot[::stride, ::stride]]
             if gap_unseen(a, b, (i, j), depth, owner, stride, intrinsics, normal, d, table_height=table_height):
