@@ -13,10 +13,10 @@ by this rule (see `choose_support`):
    box or of a stack, and is dropped, unless the other also stands on it (a small table against a wall);
 3. of the rest, those with objects standing on them qualify: at least ``min_support`` voxels over the
    footprint in the height band (its load), and at the bottom of the band (within 2 cm: the bases of objects
-   resting on it) a fifth as many and at least 2 % of the load. Points on other candidates that have objects
-   on them and do not stand on this one count in neither, so a wall does not qualify by the table in front
-   of it. A candidate parallel to a qualifying one and nearer the camera (a table above the floor) needs only
-   the fifth: steep views hide the bases of tall or round objects.
+   resting on it) a fifth as many and at least 2 % of the load. Bases on other candidates that have objects
+   on them and do not stand on this one do not count, so a wall does not qualify by the table in front of
+   it. A candidate parallel to a qualifying one and nearer the camera by more than the height band (a
+   table above the floor) needs only the fifth: steep views hide the bases of tall or round objects.
 4. The nearest qualifying candidate to the camera (smallest distance d) wins: the table lies between the camera
    and the floor. With none, the largest plane is reported and nothing detected.
 """
@@ -223,14 +223,14 @@ def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_
                       leaf, bridge)
         found.append(c)
         remaining &= ~full
-    return choose_support(found, points, min_density, min_area, min_support, min_plane_points)
+    return choose_support(found, points, min_density, min_area, min_support, min_plane_points, max_height)
 
 
 def choose_support(found: list[SupportCandidate], points: np.ndarray, min_density: float = 0.15,
-                   min_area: float = 0.06, min_support: int = 50,
-                   min_points: int = 300) -> tuple[SupportCandidate | None, bool]:
+                   min_area: float = 0.06, min_support: int = 50, min_points: int = 300,
+                   max_height: float = 0.5) -> tuple[SupportCandidate | None, bool]:
     """Apply the support rule to measured candidates: (the support, True), or (the largest real plane or None,
-    False) when no candidate has objects on it."""
+    False) when no candidate has objects on it. max_height: the top of the height band (metres)."""
     real = [c for c in found
             if c.density >= min_density and c.area >= min_area and c.fit.inliers.sum() >= min_points]
     def stands_on(c, o):
@@ -239,23 +239,25 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, min_densit
 
     free = [c for c in real if not any(o is not c and stands_on(c, o) and not stands_on(o, c) for o in real)]
 
-    def own(c):
-        """c's supported voxels and bases, less those on other candidates that have objects on them and do not
-        stand on c (the surface of a wall behind a table is not the table's load)."""
-        idx = np.flatnonzero(c.on_top)
+    def bases(c):
+        """c's bases, less those on other candidates that have objects on them and do not stand on c (the foot
+        of a wall behind a table is not the table's)."""
+        idx = np.flatnonzero(c.base)
         near = np.zeros(len(idx), dtype=bool)
         for o in real:
             if o is not c and o.support >= min_support and not stands_on(o, c):
                 near |= np.abs(o.fit.height(take(points, idx))) <= BASE_BAND
-        return int((~near).sum()), int((~near & c.base[idx]).sum())
+        return int((~near).sum())
 
-    measured = {id(c): own(c) for c in free if c.support >= min_support}
-    candidates = [c for c in free if id(c) in measured]
-    supported = [c for c in candidates if measured[id(c)][1] >= max(min_support // 5, 0.02 * measured[id(c)][0])]
-    # a plane parallel to a supported one and between it and the camera (a table above the floor) needs only
-    # the absolute number of bases: steep views hide most of the bases of tall or round objects
-    supported += [c for c in candidates if all(c is not o for o in supported) and measured[id(c)][1] >= min_support // 5
-                  and any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d for o in supported)]
+    counted = {id(c): bases(c) for c in free if c.support >= min_support}
+    candidates = [c for c in free if id(c) in counted]
+    supported = [c for c in candidates if counted[id(c)] >= max(min_support // 5, 0.02 * c.support)]
+    # a plane parallel to a supported one, between it and the camera and above its height band (a table
+    # above the floor) needs only the absolute number of bases: steep views hide the bases of tall or round
+    # objects
+    supported += [c for c in candidates if all(c is not o for o in supported) and counted[id(c)] >= min_support // 5
+                  and any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d - max_height
+                          for o in supported)]
     if supported:
         return min(supported, key=lambda c: c.fit.d), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
