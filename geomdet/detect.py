@@ -19,8 +19,9 @@ def add_arguments(p):
     p.add_argument("--out", help="output folder for --frames: NAME.json and NAME-labels.png")
     p.add_argument("--camera", required=True, help="camera.json (see DESIGN.md)")
     p.add_argument("--model", default="default",
-                   help="classifier folder (ONNX + labels.json); 'default' (the default) for the shipped model, "
-                        "'none' for geometry only (every object labelled 'object')")
+                   help="classifier folder (ONNX + labels.json), or the name of a shipped model: 'default' (the "
+                        "default; the small CNN) or 'effnet' (EfficientNet-Lite0); 'none' for geometry only (every "
+                        "object labelled 'object')")
     p.add_argument("--config", help="JSON file of ProposalConfig parameters overriding the paper's defaults")
     p.add_argument("--json", help="write the result here instead of printing it")
     p.add_argument("--labels", help="write the instance-label PNG (uint16, depth grid, k = objects[k-1])")
@@ -47,7 +48,7 @@ def load_classifier(model: str | None):
         return None
     from .recognition import Classifier, default_model_dir
 
-    return Classifier.load(default_model_dir() if model == "default" else model)
+    return Classifier.load(default_model_dir() if model == "default" else model)  # also resolves shipped names
 
 
 def write_labels(path: str | Path, det: Detection) -> None:

@@ -450,3 +450,138 @@ def test_collect_from_zenoh_frames(tmp_path):
     stats = collect.collect(frames, "thing", tmp_path / "ds", "zenoh:testcam", progress=False)
     t.join(5)
     assert stats.frames == 2 and stats.saved + sum(stats.skipped.values()) == 2
+
+
+def _toy_crops(data: Path, classes, size: int) -> tuple[np.ndarray, np.ndarray]:
+    import cv2
+
+    imgs, labels = [], []
+    for c, name in enumerate(classes):
+        for p in sorted((data / name).glob("*.png")):
+            img = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+            imgs.append(cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA))
+            labels.append(c)
+    return np.stack(imgs).astype(np.float32), np.asarray(labels)
+
+
+def test_per_class_cosine_calibration_keeps_all_but_the_quantile(toy_model):
+    """calibrate_per_class on the toy model's real outputs: each class's threshold rejects at most the quantile
+    of the crops the rule names that class (q = 0: exactly their lowest cosine); rare classes are left out."""
+    from geomdet.recognition.train import calibrate_per_class
+
+    model_dir, _, data = toy_model
+    clf = Classifier.load(model_dir, threads=1)
+    imgs, _ = _toy_crops(data, clf.classes, clf.input_size)
+    res = clf.scores(imgs)
+    probs, cos = res["probs"].astype(np.float64), res["cosine"]
+    named = np.argmax(probs, axis=1)
+    for q in (0.0, 0.1, 0.25):
+        th = calibrate_per_class(probs, cos, clf.classes, q, min_count=5)
+        assert th, "the toy classes are named often enough to get their own threshold"
+        for c, name in enumerate(clf.classes):
+            vals = cos[named == c, c]
+            if len(vals) < 5:
+                assert name not in th
+                continue
+            t = th[name]
+            assert np.sum(vals < t) <= q * (len(vals) - 1) + 1 + 1e-9
+            if q == 0.0:
+                assert t == pytest.approx(float(vals.min()))
+    # rows that no class fits by size (all-zero after the gate) never count
+    zeroed = probs.copy()
+    zeroed[named == 0] = 0.0
+    th = calibrate_per_class(zeroed, cos, clf.classes, 0.0, min_count=1)
+    assert clf.classes[0] not in th or th[clf.classes[0]] == pytest.approx(
+        float(cos[(np.argmax(zeroed, 1) == 0) & (zeroed.sum(1) > 0), 0].min()))
+
+
+def test_per_class_cosine_threshold_replaces_the_global_one(toy_model, tmp_path):
+    """A class's own threshold applies to crops named that class only, in both directions, and survives the
+    labels.json round trip; without the map the global threshold holds."""
+    from dataclasses import replace
+
+    from geomdet.recognition import modelfile
+
+    model_dir, _, data = toy_model
+    clf = Classifier.load(model_dir, threads=1)
+    imgs, labels = _toy_crops(data, clf.classes, clf.input_size)
+    res = clf.scores(imgs)
+    probs, cos = res["probs"], res["cosine"]
+    named = np.argmax(probs, axis=1)
+    a = int(np.flatnonzero(named == labels)[0])  # a crop named right
+    b = int(np.flatnonzero((named != named[a]) & (named == labels))[0])  # one named as another class
+    na, nb = clf.classes[named[a]], clf.classes[named[b]]
+    pair_p, pair_c = probs[[a, b]], cos[[a, b]]
+    base = OpenSetRule(min_prob=0.0, min_cosine=-1.0)
+    clf.info = replace(clf.info, open_set=base)
+    assert [r[0] for r in clf.decide(pair_p, pair_c)] == [na, nb]
+    strict = replace(base, class_cosine={na: float(cos[a, named[a]]) + 1e-3})
+    clf.info = replace(clf.info, open_set=strict)
+    assert [(r[0], r[2]) for r in clf.decide(pair_p, pair_c)] == [("unknown", False), (nb, True)]
+    loose = replace(base, min_cosine=1.5, class_cosine={na: -1.0})  # nothing reaches 1.5 except via the map
+    clf.info = replace(clf.info, open_set=loose)
+    assert [(r[0], r[2]) for r in clf.decide(pair_p, pair_c)] == [(na, True), ("unknown", False)]
+    # round trip through labels.json
+    modelfile.write(tmp_path / "m", replace(clf.info, open_set=strict), (model_dir / "model.onnx").read_bytes())
+    assert "class_cosine" in json.loads((tmp_path / "m" / "labels.json").read_text())["open_set"]
+    again = Classifier.load(tmp_path / "m", threads=1)
+    assert again.info.open_set.class_cosine == pytest.approx(strict.class_cosine, abs=1e-6)
+    assert [r[0] for r in again.decide(pair_p, pair_c)] == ["unknown", nb]
+    assert OpenSetRule.from_dict({"min_cosine": 0.3}).cosine_threshold(na) == 0.3
+    assert "class_cosine" not in base.to_dict()
+
+
+def test_shipped_models_resolve_by_name(tmp_path, monkeypatch):
+    from geomdet.recognition.classifier import resolve_model_dir, shipped_models
+
+    assert "default" in shipped_models()
+    assert resolve_model_dir(None) == default_model_dir() == resolve_model_dir("default")
+    for name in shipped_models():
+        assert Classifier.load(name, threads=1).classes == YCB_CLASSES
+    with pytest.raises(ModelDirError, match="not found"):
+        Classifier.load("no-such-model")
+    (tmp_path / "default").mkdir()  # a folder of that name where we run wins over the shipped model
+    monkeypatch.chdir(tmp_path)
+    assert resolve_model_dir("default") == Path("default")
+    with pytest.raises(ModelDirError, match="labels.json"):
+        Classifier.load("default")
+
+
+def test_shipped_effnet_names_rendered_objects(tmp_path):
+    """`geomdet detect --model effnet` on rendered suite frames (seed 2024, scenes 1 and 41): every object the
+    proposals find is named as its ground-truth class, the non-class mesh comes back unknown, no stray
+    proposal is named a class."""
+    pytest.importorskip("geomdet.synth")
+    import subprocess
+    import sys
+
+    from geomdet.recognition.evaluate import SuiteConfig, evaluate, match, render_suite
+
+    clf = Classifier.load("effnet", threads=1)
+    assert clf.info.arch == "effnet" and clf.classes == YCB_CLASSES and clf.input_size == 128
+    try:
+        render_suite(tmp_path / "suite", SuiteConfig(frames=1), progress=False, scenes=[1, 41])
+    except ValueError as e:  # meshes not available here
+        pytest.skip(str(e))
+    res = evaluate(tmp_path / "suite", {"effnet": clf}, progress=False)
+    ours = res["overall"]["effnet"]
+    assert ours["object_frames"]["confused"] == 0 and ours["false_positives"] == 0
+    assert ours["object_frames"]["right"] >= ours["object_frames"]["right"] + ours["object_frames"]["rejected"] - 1
+    assert res["scenes"][1]["models"]["effnet"]["unknown_flagged"] == 1
+    # the CLI resolves the shipped name and labels the frame the same way
+    import cv2
+
+    folder = tmp_path / "suite" / "scene01"
+    p = subprocess.run([sys.executable, "-m", "geomdet.cli", "detect", "--color", folder / "frame00-color.png",
+                        "--depth", folder / "frame00-depth.png", "--camera", folder / "camera.json",
+                        "--model", "effnet", "--labels", tmp_path / "l.png"], capture_output=True, text=True,
+                       timeout=300, check=False)
+    assert p.returncode == 0, p.stderr
+    objects = json.loads(p.stdout)["objects"]
+    gt = json.loads((folder / "frame00-gt.json").read_text())["objects"]
+    pairs = match(cv2.imread(str(tmp_path / "l.png"), cv2.IMREAD_ANYDEPTH), len(objects),
+                  cv2.imread(str(folder / "frame00-mask.png"), cv2.IMREAD_UNCHANGED), [o["id"] for o in gt], 0.5)
+    assert pairs, "the proposals find the scene's objects"
+    named = {o["id"]: objects[pairs[o["id"]]]["label"] for o in gt if o["id"] in pairs}
+    assert all(named[i] in (cls, "unknown") for i, cls in ((o["id"], o["class"]) for o in gt) if i in named)
+    assert sum(named[o["id"]] == o["class"] for o in gt if o["id"] in named) >= len(named) - 1

@@ -21,6 +21,23 @@ def default_model_dir() -> Path:
     return DEFAULT_MODEL
 
 
+def shipped_models() -> list[str]:
+    """Names of the model directories shipped in ``geomdet/models`` (``default``, ``effnet``, ...)."""
+    root = DEFAULT_MODEL.parent
+    return sorted(p.name for p in root.iterdir() if (p / modelfile.LABELS_FILE).is_file()) if root.is_dir() else []
+
+
+def resolve_model_dir(model: str | Path | None) -> Path:
+    """A model directory path, or the name of a shipped model (``default``, ``effnet``; see ``shipped_models``)
+    when no directory of that name exists; None -> the default model."""
+    if model is None:
+        return DEFAULT_MODEL
+    p = Path(model)
+    if not p.exists() and isinstance(model, str) and model in shipped_models():
+        return DEFAULT_MODEL.parent / model
+    return p
+
+
 def table_extent(extent) -> tuple[float, float, float]:
     """(width, depth, height) metres -> (larger horizontal side, smaller horizontal side, height): the form the
     open-set extent ranges are kept in, independent of the object's rotation about the table normal."""
@@ -62,7 +79,8 @@ def decide(classes, rule: OpenSetRule, probs: np.ndarray, cosine: np.ndarray | N
            extents=None) -> list[tuple[str, float, bool]]:
     """(label, score, known) per crop. With extents (metres, None entries allowed) the probabilities are first
     restricted to the size-compatible classes (``gate``); no such class -> unknown. Then the top class is known
-    only if its probability >= ``rule.min_prob`` and its prototype cosine >= ``rule.min_cosine``."""
+    only if its probability >= ``rule.min_prob`` and its prototype cosine >= the class's threshold
+    (``rule.cosine_threshold``: ``class_cosine[name]`` where given, else ``min_cosine``)."""
     gated = gate(classes, rule, probs, extents)
     out = []
     for i, p in enumerate(gated):
@@ -70,7 +88,7 @@ def decide(classes, rule: OpenSetRule, probs: np.ndarray, cosine: np.ndarray | N
         score = float(p[k])
         known = score > 0 and score >= rule.min_prob
         if known and cosine is not None:
-            known = float(cosine[i, k]) >= rule.min_cosine
+            known = float(cosine[i, k]) >= rule.cosine_threshold(classes[k])
         out.append((classes[k], score, True) if known else (UNKNOWN, score, False))
     return out
 
@@ -94,11 +112,12 @@ class Classifier:
 
     @classmethod
     def load(cls, model_dir: str | Path | None = None, threads: int | None = None) -> "Classifier":
-        """Open a model directory (default: the shipped model). threads: onnxruntime intra-op threads
+        """Open a model directory (default: the shipped model; a shipped model's name such as ``"effnet"`` works
+        too, see ``resolve_model_dir``). threads: onnxruntime intra-op threads
         (default: min(2, CPU count)). Raises ModelDirError naming what is missing or corrupt."""
         import onnxruntime as ort
 
-        info, onnx_path = modelfile.read(model_dir if model_dir is not None else default_model_dir())
+        info, onnx_path = modelfile.read(resolve_model_dir(model_dir))
         threads = threads if threads is not None else min(2, os.cpu_count() or 1)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = max(1, int(threads))

@@ -14,7 +14,8 @@ labels.json::
 ``open_set`` (see ``classifier.decide``): when the caller passes the object's table-frame extent (metres), the
 probabilities are first restricted to the classes whose ``extents`` range, widened by ``extent_margin`` metres,
 holds it; then a crop is known when its top probability >= min_prob and its embedding's cosine similarity to that
-class's prototype >= min_cosine. Otherwise it is ``unknown``.
+class's prototype >= min_cosine (or that class's entry in the optional ``class_cosine`` map). Otherwise it is
+``unknown``.
 """
 from __future__ import annotations
 
@@ -36,25 +37,36 @@ class ModelDirError(ValueError):
 @dataclass(frozen=True)
 class OpenSetRule:
     """Unknown-object rejection (see module docstring). min_prob, min_cosine: dimensionless; extent_margin:
-    metres; extents: class -> ((longer side, shorter side, height) min, (...) max) in metres."""
+    metres; extents: class -> ((longer side, shorter side, height) min, (...) max) in metres; class_cosine:
+    optional class -> cosine threshold that replaces ``min_cosine`` for that class (a class whose held-out crops
+    sit tightly around their prototype gets a tighter threshold than the global one)."""
 
     min_prob: float = 0.5
     min_cosine: float = -1.0
     extent_margin: float = 0.01
     extents: dict = field(default_factory=dict)
+    class_cosine: dict = field(default_factory=dict)
+
+    def cosine_threshold(self, name: str) -> float:
+        """The cosine a crop named ``name`` must reach to be known."""
+        return float(self.class_cosine.get(name, self.min_cosine))
 
     def to_dict(self) -> dict:
-        return {"min_prob": float(self.min_prob), "min_cosine": float(self.min_cosine),
-                "extent_margin": float(self.extent_margin),
-                "extents": {k: [[round(float(x), 5) for x in lo], [round(float(x), 5) for x in hi]]
-                            for k, (lo, hi) in self.extents.items()}}
+        out = {"min_prob": float(self.min_prob), "min_cosine": float(self.min_cosine),
+               "extent_margin": float(self.extent_margin),
+               "extents": {k: [[round(float(x), 5) for x in lo], [round(float(x), 5) for x in hi]]
+                           for k, (lo, hi) in self.extents.items()}}
+        if self.class_cosine:
+            out["class_cosine"] = {k: round(float(v), 6) for k, v in self.class_cosine.items()}
+        return out
 
     @classmethod
     def from_dict(cls, d: dict) -> "OpenSetRule":
         ext = {str(k): (tuple(float(x) for x in v[0]), tuple(float(x) for x in v[1]))
                for k, v in (d.get("extents") or {}).items()}
+        cc = {str(k): float(v) for k, v in (d.get("class_cosine") or {}).items()}
         return cls(float(d.get("min_prob", 0.5)), float(d.get("min_cosine", -1.0)),
-                   float(d.get("extent_margin", 0.01)), ext)
+                   float(d.get("extent_margin", 0.01)), ext, cc)
 
 
 @dataclass(frozen=True)
