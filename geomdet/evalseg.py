@@ -32,7 +32,7 @@ def add_arguments(p):
     p.add_argument("--config", help="JSON file of ProposalConfig overrides")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N")
     p.add_argument("--no-baseline", action="store_true",
-                   help="skip the second run with the paper's plain clustering (split off)")
+                   help="skip the second run with the paper's plain clustering (split and merge off)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -223,8 +223,8 @@ def run(args) -> int:
         camera = CameraModel.load(cam_path)
         cfg = load_config(args.config)
         runs = {"geomdet": cfg}
-        if cfg.split and not args.no_baseline:
-            runs["paper clustering (split off)"] = replace(cfg, split=False)
+        if (cfg.split or cfg.merge_occluded) and not args.no_baseline:
+            runs["paper clustering (split and merge off)"] = replace(cfg, split=False, merge_occluded=False)
         results = {}
         for name, c in runs.items():
             pipe = Pipeline(c, device=args.device)

@@ -98,7 +98,7 @@ def test_bench_json_reports_both_pipelines():
 
 def test_eval_seg_on_bundled_samples(samples):
     r = json.loads(geomdet("eval-seg", "--frames", samples, "--json").stdout)
-    ours, paper = r["geomdet"]["overall"], r["paper clustering (split off)"]["overall"]
+    ours, paper = r["geomdet"]["overall"], r["paper clustering (split and merge off)"]["overall"]
     assert ours["frames"] == paper["frames"] == 7 and ours["false_positives"] == 0 and 0.5 < ours["F"] <= 1.0
     assert ours["centroid_median_cm"] < 1.5
-    assert r["geomdet"]["stacked"]["F"] > r["paper clustering (split off)"]["stacked"]["F"]  # learn20: a box on a box
+    assert r["geomdet"]["stacked"]["F"] > r["paper clustering (split and merge off)"]["stacked"]["F"]  # learn20: a box on a box
