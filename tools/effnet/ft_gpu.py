@@ -22,7 +22,7 @@ print("train", len(tr), "val", len(va), "ho", len(ho), flush=True)
 b = np.load(f"{PACK}/backbone.npz")
 bb = {}
 for k in b.files:
-    n, kk = k.split("/"); bb.setdefault(n, {})[kk] = jnp.asarray(b[k])
+    n, kk = k.split("/"); bb.setdefault(n, {})[kk] = jnp.asarray(b[k], jnp.float32)  # packs may store float16
 C = len(classes)
 bl = models.lite0_backbone_layers(); hl = models.effnet_head_layers(C)
 layers = bl + hl
