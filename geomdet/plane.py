@@ -16,7 +16,7 @@ by this rule (see `choose_support`):
    resting on it) a fifth as many and at least 2 % of the load. Bases on other candidates that have objects
    on them and do not stand on this one do not count, so a wall does not qualify by the table in front of
    it. A candidate parallel to a qualifying one and nearer the camera by more than the height band (a
-   table above the floor) needs only the fifth: steep views hide the bases of tall or round objects.
+   table above the floor) needs no bases: steep views hide the bases of tall or round objects.
 4. The nearest qualifying candidate to the camera (smallest distance d) wins: the table lies between the camera
    and the floor. With none, the largest plane is reported and nothing detected.
 """
@@ -253,9 +253,9 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, min_densit
     candidates = [c for c in free if id(c) in counted]
     supported = [c for c in candidates if counted[id(c)] >= max(min_support // 5, 0.02 * c.support)]
     # a plane parallel to a supported one, between it and the camera and above its height band (a table
-    # above the floor) needs only the absolute number of bases: steep views hide the bases of tall or round
-    # objects
-    supported += [c for c in candidates if all(c is not o for o in supported) and counted[id(c)] >= min_support // 5
+    # above the floor) needs no bases: steep views hide the bases of tall or round objects, and a wall's
+    # confusion of fronts with bases cannot arise between parallel planes
+    supported += [c for c in candidates if all(c is not o for o in supported)
                   and any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d - max_height
                           for o in supported)]
     if supported:

@@ -122,34 +122,39 @@ def test_plane_degenerate_inputs():
     assert segment_plane(line) is None
 
 
-def table_above_floor(bases_per_object: int) -> np.ndarray:
+def table_above_floor(objects: int, bases_per_object: int, table_at: float = 1.2) -> np.ndarray:
     """Camera looking straight down (+z): a floor at 2.0 m with four table legs (0.45 m, bases on the floor), a
-    table top at 1.2 m, and on it four tall cylinders (r 4 cm, 25 cm) whose sides are sampled every 1 cm but of
-    whose bottom 3.5 cm only `bases_per_object` points are seen (steep views hide them)."""
+    table top at `table_at` metres, and on it `objects` tall cylinders (r 4 cm, 25 cm) whose sides are sampled
+    every 1 cm but of whose bottom 3.5 cm only `bases_per_object` points are seen (steep views hide them)."""
     g = np.arange(-1.0, 1.0, 0.01)
     x, y = np.meshgrid(g, g[30:-30])
     top = (np.abs(x) <= 0.4) & (np.abs(y) <= 0.3)
-    pts = [np.stack([x[~top], y[~top], np.full((~top).sum(), 2.0)], 1), np.stack([x[top], y[top], np.full(top.sum(), 1.2)], 1)]
+    pts = [np.stack([x[~top], y[~top], np.full((~top).sum(), 2.0)], 1),
+           np.stack([x[top], y[top], np.full(top.sum(), table_at)], 1)]
     ring = np.linspace(0, 2 * np.pi, 26)[:-1]
     for lx, ly in [(-0.6, -0.45), (0.6, -0.45), (-0.6, 0.45), (0.6, 0.45)]:  # legs: 3 cm posts on the floor
         for h in np.arange(0.0, 0.45, 0.01):
             pts.append(np.stack([lx + 0.03 * np.cos(ring), ly + 0.03 * np.sin(ring), np.full(25, 2.0 - h)], 1))
-    for cx, cy in [(-0.2, -0.15), (0.2, -0.15), (-0.2, 0.15), (0.2, 0.15)]:
+    for cx, cy in [(-0.2, -0.15), (0.2, -0.15), (-0.2, 0.15), (0.2, 0.15)][:objects]:
         for h in np.arange(0.035, 0.25, 0.01):
-            pts.append(np.stack([cx + 0.04 * np.cos(ring), cy + 0.04 * np.sin(ring), np.full(25, 1.2 - h)], 1))
+            pts.append(np.stack([cx + 0.04 * np.cos(ring), cy + 0.04 * np.sin(ring), np.full(25, table_at - h)], 1))
         a = ring[:bases_per_object]
-        pts.append(np.stack([cx + 0.04 * np.cos(a), cy + 0.04 * np.sin(a), np.full(len(a), 1.2 - 0.02)], 1))
+        pts.append(np.stack([cx + 0.04 * np.cos(a), cy + 0.04 * np.sin(a), np.full(len(a), table_at - 0.02)], 1))
     return np.concatenate(pts).astype(np.float32)
 
 
-@pytest.mark.parametrize("bases", [8, 1])
-def test_table_above_floor_needs_only_a_few_bases(bases):
-    """A table parallel to a supported floor and nearer the camera wins with few visible bases (here 32 base
-    points under ~2200 load points, below 2 %), but not with none to speak of (4 < min_support / 5)."""
-    pts = table_above_floor(bases)
+@pytest.mark.parametrize("objects, bases, table_at, support_at", [
+    (4, 8, 1.2, 1.2),  # 32 base points under ~2200 load points: below the 2 % a plane alone needs
+    (4, 0, 1.2, 1.2),  # no base seen at all
+    (0, 0, 1.2, 2.0),  # nothing on the table: the floor, with the legs on it
+])
+def test_table_above_floor_needs_no_bases(objects, bases, table_at, support_at):
+    """A table parallel to a supported floor, nearer the camera by more than the height band, wins as soon as
+    objects stand over it, however few of their bases are seen."""
+    pts = table_above_floor(objects, bases, table_at)
     support, qualified = find_support(pts, np.ones(len(pts), np.int32), 0.015, 0.5, 0.01, max_planes=4)
     assert qualified
-    assert support.fit.d == pytest.approx(1.2 if bases == 8 else 2.0, abs=0.005)
+    assert support.fit.d == pytest.approx(support_at, abs=0.005)
     assert support.fit.normal @ [0, 0, -1] > 0.999
 
 
