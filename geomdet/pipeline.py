@@ -25,7 +25,8 @@ BASE_STEPS = 2  # cells an object grows down into its base (geomdet.cluster.grow
 class ProposalConfig:
     """Parameters of the geometric proposals. Defaults follow the paper and its code (geom_rcnn, PCL-based):
     1 cm voxel leaf, RANSAC plane at 1-2 cm, Euclidean clusters at 2 cm tolerance with at least 50 points,
-    crops grown by a 40 % border."""
+    crops grown by a 40 % border. Two stages beyond the paper are on by default (``split``,
+    ``merge_occluded``); turning both off gives the paper's pipeline."""
 
     leaf_size: float = 0.01
     """voxel grid leaf (metres); the paper's code downsamples at 1 cm."""
