@@ -17,7 +17,7 @@ from .camera import Intrinsics
 from .rows import take
 
 
-def nearest_pair(tree_a, b: np.ndarray, max_distance: float) -> tuple[int, int, float]:
+def nearest_pair(tree_a: cKDTree, b: np.ndarray, max_distance: float) -> tuple[int, int, float]:
     """Indices of the nearest points of two point sets (metres; the first as a cKDTree) and their distance;
     (-1, -1, inf) when none are within max_distance."""
     dist, idx = tree_a.query(b, k=1, distance_upper_bound=max_distance)
@@ -31,9 +31,8 @@ def gap_unseen(a: np.ndarray, b: np.ndarray, pair: tuple[int, int], depth: np.nd
     """Whether the segment between points a and b (metres, depth frame; ends excluded) of the objects `pair`
     is nowhere seen through in the depth image (metres), by the rule in this module's docstring. `owner`:
     object index (-1 none) of each pixel of the `stride` grid (owner[v // stride, u // stride]), where the
-    samples are read; a surface within
-    `table_height` of the table plane n.p + d = 0 is the table. At least one sample must have depth; a
-    segment leaving the image counts as seen through."""
+    samples are read; a surface within `table_height` of the table plane n.p + d = 0 is the table. At least
+    one sample must have depth; a segment leaving the image counts as seen through."""
     n = max(int(np.ceil(np.linalg.norm(b - a) / step)), 2)
     t = np.linspace(0.0, 1.0, n + 1)[1:-1, None]
     p = a + t * (b - a)
@@ -53,14 +52,13 @@ def gap_unseen(a: np.ndarray, b: np.ndarray, pair: tuple[int, int], depth: np.nd
 
 def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: np.ndarray, depth: np.ndarray,
                    pixel_slot: np.ndarray, slot_voxel: np.ndarray, stride: int, intrinsics: Intrinsics,
-                   normal: np.ndarray, d: float,
-                   min_gap: float, max_gap: float = 0.2, height_tolerance: float = 0.015,
-                   table_height: float = 0.015) -> list[list[int]]:
+                   normal: np.ndarray, d: float, min_gap: float, max_gap: float = 0.2,
+                   height_tolerance: float = 0.015, table_height: float = 0.015) -> list[list[int]]:
     """Groups of object indices to rejoin (each group sorted, singletons included) among `objects` (voxel
     index arrays into `centroids`, metres) with their top `heights` above the table n.p + d = 0 (metres), by
     the rule in this module's docstring. `pixel_slot`, `slot_voxel`: the voxel hash's pixel -> slot -> voxel
-    maps (geomdet.voxels.VoxelCloud; pixels on the `stride` grid are hashed). Pairs nearer than `min_gap` (the cluster tolerance) are touching objects that splitting separated
-    on purpose, and stay apart."""
+    maps (geomdet.voxels.VoxelCloud; pixels on the `stride` grid are hashed). Pairs nearer than `min_gap`
+    (the cluster tolerance) are touching objects that splitting separated on purpose, and stay apart."""
     parent = list(range(len(objects)))
 
     def root(k):

@@ -198,8 +198,9 @@ class Pipeline:
     def _merge_occluded(self, voxels, objects: list[np.ndarray], extents: list, fit, frame: Frame):
         """Objects and extents with the parts of occluded objects rejoined (geomdet.occlusion)."""
         cfg = self.config
-        groups = merge_occluded(objects, [e[2] for e in extents], voxels.centroids, frame.depth, voxels.pixel_slot,
-                                voxels.slot_voxel, cfg.pixel_stride, frame.camera.depth, fit.normal, fit.d, cfg.cluster_tolerance,
+        groups = merge_occluded(objects, [e[2] for e in extents], voxels.centroids, frame.depth,
+                                voxels.pixel_slot, voxels.slot_voxel, cfg.pixel_stride, frame.camera.depth,
+                                fit.normal, fit.d, cfg.cluster_tolerance,
                                 table_height=max(cfg.min_height, cfg.distance_threshold))
         if len(groups) == len(objects):
             return objects, extents
