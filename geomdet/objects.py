@@ -112,8 +112,9 @@ def table_extent(points: np.ndarray, plane: PlaneFit) -> tuple[np.ndarray, float
     axes of the points' feet on the plane, height = the highest point above the plane. Also the cluster's
     thickness (metres, +-2 sigma along its least principal axis) and |cos| of the angle between that axis and
     the table normal: a thin cluster parallel to the table is a fragment of it, not an object."""
-    q = (points - column_mean(points)).T
-    h = plane.normal @ q + (plane.normal @ column_mean(points) + plane.d)
+    mean = column_mean(points)
+    q = (points - mean).T
+    h = plane.normal @ q + (plane.normal @ mean + plane.d)
     vals, axes = np.linalg.eigh(q @ q.T / max(q.shape[1], 1))
     thickness = 4.0 * float(np.sqrt(max(vals[0], 0.0)))
     alignment = float(abs(axes[:, 0] @ plane.normal))

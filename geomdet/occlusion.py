@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .camera import Intrinsics
-from .rows import take
+from .rows import columns, take
 
 
 def nearest_pair(tree_a: cKDTree, b: np.ndarray, max_distance: float) -> tuple[int, int, float]:
@@ -73,8 +73,8 @@ def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: n
     owner = None
     points = [take(centroids, o).astype(np.float64) for o in objects]
     trees = [None] * len(objects)
-    lo = [p.min(axis=0) for p in points]
-    hi = [p.max(axis=0) for p in points]
+    lo = [columns(p).min(axis=1) for p in points]
+    hi = [columns(p).max(axis=1) for p in points]
     for i in range(len(objects)):
         for j in range(i + 1, len(objects)):
             if abs(heights[i] - heights[j]) > height_tolerance:

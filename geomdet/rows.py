@@ -24,16 +24,6 @@ def columns(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(a).reshape(len(a), -1).T)
 
 
-def column_min(a: np.ndarray) -> np.ndarray:
-    """Minimum of each column (``a.min(axis=0)``)."""
-    return columns(a).min(axis=1)
-
-
-def column_max(a: np.ndarray) -> np.ndarray:
-    """Maximum of each column (``a.max(axis=0)``)."""
-    return columns(a).max(axis=1)
-
-
 def column_mean(a: np.ndarray) -> np.ndarray:
     """Mean of each column in float64 (``a.mean(axis=0)``)."""
     return columns(a).mean(axis=1, dtype=np.float64)
