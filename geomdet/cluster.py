@@ -10,6 +10,7 @@ import warp as wp
 from .kernels import components as kc
 from .rows import columns
 from .voxels import VoxelCloud
+from .warp_arrays import mask_to_warp, to_warp
 
 
 @lru_cache(maxsize=8)
@@ -33,7 +34,7 @@ def dense_grid(voxels: VoxelCloud, keep: np.ndarray, max_cells: int = 1 << 23,
         return None
     origin = wp.vec3i(*lo.tolist())
     dense = wp.full(tuple(int(x) for x in shape), -1, dtype=wp.int32, device=device)
-    wp_keep = wp.array(np.ascontiguousarray(keep, dtype=np.int32), dtype=wp.int32, device=device)
+    wp_keep = mask_to_warp(keep, device)
     wp.launch(kc.scatter_dense, dim=len(voxels), inputs=[voxels.wp_grid, wp_keep, origin], outputs=[dense],
               device=device)
     return origin, dense
@@ -51,8 +52,8 @@ def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = 0.02
     if n == 0:
         return np.zeros(0, dtype=np.int32)
     reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
-    offsets = wp.array(half_neighbourhood(reach), dtype=wp.vec3i, device=device)
-    wp_keep = wp.array(np.ascontiguousarray(keep, dtype=np.int32), dtype=wp.int32, device=device)
+    offsets = to_warp(half_neighbourhood(reach), wp.vec3i, device)
+    wp_keep = mask_to_warp(keep, device)
     parent = wp.empty(n, dtype=wp.int32, device=device)
     root = wp.empty(n, dtype=wp.int32, device=device)
     wp.launch(kc.init_parents, dim=n, inputs=[wp_keep], outputs=[parent], device=device)
@@ -90,8 +91,8 @@ def grow_labels(voxels: VoxelCloud, label: np.ndarray, group: np.ndarray, origin
                 device: str) -> np.ndarray:
     """Grow labels (-1 = none) into unlabelled voxels of the same group (-1 = outside), one cell per step, each
     voxel taking its nearest labelled neighbour's label."""
-    wp_group = wp.array(np.ascontiguousarray(group, dtype=np.int32), dtype=wp.int32, device=device)
-    a = wp.array(np.ascontiguousarray(label, dtype=np.int32), dtype=wp.int32, device=device)
+    wp_group = mask_to_warp(group, device)
+    a = to_warp(np.array(label, dtype=np.int32), wp.int32, device)  # a copy: the steps write to it
     b = wp.empty_like(a)
     for _ in range(steps):
         wp.launch(kc.grow_labels, dim=len(voxels), inputs=[voxels.wp_grid, voxels.wp_centroids, wp_group, origin, dense,

@@ -11,6 +11,7 @@ from .kernels import objects as ko
 from .plane import PlaneFit, plane_basis
 from .rows import column_mean, take
 from .voxels import VoxelCloud
+from .warp_arrays import to_warp
 
 
 @dataclass
@@ -36,8 +37,7 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
     for i, c in enumerate(clusters):
         voxel_object[c] = i
     h, w = depth.shape
-    d = wp.array(np.ascontiguousarray(depth, dtype=np.float32), dtype=float, device=device,
-                 copy=wp.get_device(device).is_cuda)
+    d = to_warp(np.ascontiguousarray(depth, dtype=np.float32), float, device)
     kk = max(k, 1)
     region = np.zeros((h, w), dtype=np.uint8)
     boxes = [_pixel_region(voxels, c, camera, w, h) for c in clusters]
@@ -57,9 +57,9 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
     wp.launch(ko.object_pixels, dim=max(v1 - v0, 0),
               inputs=[d, 1.0 / di.fx, 1.0 / di.fy, di.cx, di.cy, 1.0 / voxels.leaf, float(min_depth),
                       float(max_depth), voxels.wp_keys, voxels.wp_slot_voxel,
-                      wp.array(voxel_object, dtype=wp.int32, device=device),
+                      to_warp(voxel_object, wp.int32, device),
                       wp.mat33(T[:3, :3].astype(np.float32)), wp.vec3(*T[:3, 3].astype(np.float32)),
-                      ci.fx, ci.fy, ci.cx, ci.cy, wp.array(region, dtype=wp.uint8, device=device), u0, u1, v0],
+                      ci.fx, ci.fy, ci.cx, ci.cy, to_warp(region, wp.uint8, device), u0, u1, v0],
               outputs=[labels, counts, sums, bmin, bmax, box2d], device=device)
     n = counts.numpy()[:k]
     cen = sums.numpy()[:k] / (np.maximum(n, 1)[:, None] * 1.0e7)

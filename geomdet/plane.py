@@ -29,6 +29,7 @@ import warp as wp
 
 from .kernels import ransac as kr
 from .rows import column_mean, select, take
+from .warp_arrays import to_warp
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,7 @@ def segment_plane(points: np.ndarray, distance_threshold: float = 0.015, num_hyp
         return None
     rng = np.random.default_rng(seed)
     sample = take(pts, rng.integers(0, len(pts), size=num_scored)) if len(pts) > num_scored else pts
-    wp_sample = wp.array(sample, dtype=wp.vec3, device=device)
+    wp_sample = to_warp(sample, wp.vec3, device)
     planes = wp.empty(num_hypotheses, dtype=wp.vec4, device=device)
     scores = wp.empty(num_hypotheses, dtype=wp.int32, device=device)
     wp.launch(kr.plane_hypotheses, dim=num_hypotheses, inputs=[wp_sample, int(seed), float(distance_threshold)],

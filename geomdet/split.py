@@ -14,18 +14,19 @@ from .cluster import dense_grid, grow_labels, half_neighbourhood
 from .kernels import components as kc
 from .kernels import split as ks
 from .voxels import VoxelCloud
+from .warp_arrays import mask_to_warp, to_warp
 
 
 def _components(voxels: VoxelCloud, mask: np.ndarray, origin, dense, tolerance: float, device: str) -> np.ndarray:
     """Connected components (smallest member index, -1 outside mask) of the masked voxels on the dense grid."""
     n = len(voxels)
     reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
-    wp_mask = wp.array(mask.astype(np.int32), dtype=wp.int32, device=device)
+    wp_mask = mask_to_warp(mask, device)
     parent = wp.empty(n, dtype=wp.int32, device=device)
     wp.launch(kc.init_parents, dim=n, inputs=[wp_mask], outputs=[parent], device=device)
     wp.launch(kc.link_neighbours_dense, dim=n,
               inputs=[voxels.wp_grid, voxels.wp_centroids, wp_mask, origin, dense,
-                      wp.array(half_neighbourhood(reach), dtype=wp.vec3i, device=device), float(tolerance)],
+                      to_warp(half_neighbourhood(reach), wp.vec3i, device), float(tolerance)],
               outputs=[parent], device=device)
     out = wp.empty(n, dtype=wp.int32, device=device)
     wp.launch(kc.flatten_roots, dim=n, inputs=[parent, wp_mask], outputs=[out], device=device)
@@ -62,7 +63,7 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
     n = len(voxels)
     if not keep.any():
         return root
-    wp_keep = wp.array(keep.astype(np.int32), dtype=wp.int32, device=device)
+    wp_keep = mask_to_warp(keep, device)
     if grid is None:
         grid = dense_grid(voxels, keep, max_dense_cells, device)
     if grid is None:

@@ -8,6 +8,7 @@ import warp as wp
 
 from .camera import Intrinsics
 from .kernels import voxel as kv
+from .warp_arrays import to_warp
 
 
 @dataclass
@@ -81,8 +82,7 @@ class VoxelHasher:
                  max_depth: float = 4.0, stride: int = 1) -> VoxelCloud:
         """Downsample a (H, W) metres depth image to one centroid per occupied leaf-sized voxel (metres)."""
         dev = self.device
-        d = wp.array(np.ascontiguousarray(depth, dtype=np.float32), dtype=float, device=dev,
-                     copy=wp.get_device(dev).is_cuda)
+        d = to_warp(np.ascontiguousarray(depth, dtype=np.float32), float, dev)
         pixel_slot = wp.empty(d.shape, dtype=wp.int32, device=dev)
         if stride > 1:
             pixel_slot.fill_(-1)
@@ -106,7 +106,7 @@ class VoxelHasher:
         slots = wp.empty(max(2 * n, 2), dtype=wp.int32, device=dev)
         wp.launch(kv.gather_voxels, dim=self._capacity, inputs=[self._keys, self._offsets], outputs=[keys, slots],
                   device=dev)
-        order = wp.array(np.arange(max(2 * n, 2), dtype=np.int32), device=dev)
+        order = to_warp(np.arange(max(2 * n, 2), dtype=np.int32), wp.int32, dev)
         if n > 1 and self._sort:
             wp.utils.radix_sort_pairs(keys, order, n)
         centroids = wp.empty(n, dtype=wp.vec3, device=dev)
