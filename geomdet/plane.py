@@ -16,7 +16,9 @@ by this rule (see `choose_support`):
    resting on it) a fifth as many and at least 2 % of the load. Bases on other candidates that have objects
    on them and do not stand on this one do not count, so a wall does not qualify by the table in front of
    it. A candidate parallel to a qualifying one and nearer the camera by more than the height band (a
-   table above the floor) needs no bases: steep views hide the bases of tall or round objects.
+   table above the floor) needs no bases: steep views hide the bases of tall or round objects. With none
+   qualifying, a candidate with a load that is parallel to any other candidate farther by more than the height
+   band qualifies (a single ball on a table whose legs hide from view: neither shows bases).
 4. The nearest qualifying candidate to the camera (smallest distance d) wins: the table lies between the camera
    and the floor. With none, the largest plane is reported and nothing detected.
 """
@@ -259,6 +261,12 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, min_densit
     supported += [c for c in candidates if all(c is not o for o in supported)
                   and any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d - max_height
                           for o in supported)]
+    if not supported:
+        # with none qualified, a plane with a load, parallel to another plane farther by more than the height
+        # band (a table above the floor whose few objects, like a single ball, show no bases, and under which
+        # the floor's bases hide) is the support
+        supported = [c for c in candidates
+                     if any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d - max_height for o in real)]
     if supported:
         return min(supported, key=lambda c: c.fit.d), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False

@@ -122,17 +122,18 @@ def test_plane_degenerate_inputs():
     assert segment_plane(line) is None
 
 
-def table_above_floor(objects: int, bases_per_object: int, table_at: float = 1.2) -> np.ndarray:
-    """Camera looking straight down (+z): a floor at 2.0 m with four table legs (0.45 m, bases on the floor), a
-    table top at `table_at` metres, and on it `objects` tall cylinders (r 4 cm, 25 cm) whose sides are sampled
-    every 1 cm but of whose bottom 3.5 cm only `bases_per_object` points are seen (steep views hide them)."""
+def table_above_floor(objects: int, bases_per_object: int, table_at: float = 1.2, legs: bool = True) -> np.ndarray:
+    """Camera looking straight down (+z): a floor at 2.0 m with four table legs (0.45 m, bases on the floor;
+    hidden without `legs`), a table top at `table_at` metres, and on it `objects` tall cylinders (r 4 cm, 25 cm)
+    whose sides are sampled every 1 cm but of whose bottom 3.5 cm only `bases_per_object` points are seen (steep
+    views hide them)."""
     g = np.arange(-1.0, 1.0, 0.01)
     x, y = np.meshgrid(g, g[30:-30])
     top = (np.abs(x) <= 0.4) & (np.abs(y) <= 0.3)
     pts = [np.stack([x[~top], y[~top], np.full((~top).sum(), 2.0)], 1),
            np.stack([x[top], y[top], np.full(top.sum(), table_at)], 1)]
     ring = np.linspace(0, 2 * np.pi, 26)[:-1]
-    for lx, ly in [(-0.6, -0.45), (0.6, -0.45), (-0.6, 0.45), (0.6, 0.45)]:  # legs: 3 cm posts on the floor
+    for lx, ly in [(-0.6, -0.45), (0.6, -0.45), (-0.6, 0.45), (0.6, 0.45)][:4 if legs else 0]:  # 3 cm posts
         for h in np.arange(0.0, 0.45, 0.01):
             pts.append(np.stack([lx + 0.03 * np.cos(ring), ly + 0.03 * np.sin(ring), np.full(25, 2.0 - h)], 1))
     for cx, cy in [(-0.2, -0.15), (0.2, -0.15), (-0.2, 0.15), (0.2, 0.15)][:objects]:
@@ -156,6 +157,17 @@ def test_table_above_floor_needs_no_bases(objects, bases, table_at, support_at):
     assert qualified
     assert support.fit.d == pytest.approx(support_at, abs=0.005)
     assert support.fit.normal @ [0, 0, -1] > 0.999
+
+
+@pytest.mark.parametrize("objects, qualifies", [(1, True), (0, False)])
+def test_table_above_unsupported_floor(objects, qualifies):
+    """With nothing qualifying (one object showing no base, the floor's legs hidden), a loaded plane parallel to
+    a farther one by more than the height band is the support; an empty table is not."""
+    pts = table_above_floor(objects, 0, legs=False)
+    support, qualified = find_support(pts, np.ones(len(pts), np.int32), 0.015, 0.5, 0.01, max_planes=4)
+    assert qualified is qualifies
+    if qualifies:
+        assert support.fit.d == pytest.approx(1.2, abs=0.005)
 
 
 def brute_force_components(centroids, grid, keep, tolerance, reach):
