@@ -161,8 +161,8 @@ BASE_BAND = 0.02  # metres above the height band's floor where objects standing 
 def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
                   bridge: np.ndarray | None = None) -> tuple[PlaneFit, Footprint]:
     """The plane with only the inliers of its largest 8-connected patch on a grid of `cell` metres, and the
-    patch's footprint. `bridge` points (on the plane but claimed by another) connect patches without becoming
-    inliers."""
+    patch's footprint (the convex hull of its inliers' cells). `bridge` points (on the plane but claimed by
+    another) connect patches without becoming inliers or widening the footprint."""
     import cv2
 
     basis = plane_basis(fit.normal)
@@ -176,10 +176,13 @@ def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
     lab = labels[i, j]
     own = fit.inliers[idx]
     best = int(np.argmax(np.bincount(np.compress(own, lab)))) if own.any() else 1
+    mine = own & (lab == best)
     keep = np.zeros(len(points), dtype=bool)
-    keep[np.compress(own & (lab == best), idx)] = True
-    patch = (labels == best).astype(np.uint8)
-    cv2.fillConvexPoly(patch, cv2.convexHull(cv2.findNonZero(patch)), 1)
+    keep[np.compress(mine, idx)] = True
+    patch = np.zeros_like(grid)
+    patch[np.compress(mine, i), np.compress(mine, j)] = 1
+    if mine.any():
+        cv2.fillConvexPoly(patch, cv2.convexHull(cv2.findNonZero(patch)), 1)
     return PlaneFit(fit.normal, fit.d, keep), Footprint(basis, origin, cell, patch.astype(bool))
 
 

@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from geomdet import CameraModel, load_png_pair
 from geomdet.cluster import cluster_voxels, components_to_clusters
-from geomdet.plane import find_support, segment_plane
+from geomdet.plane import PlaneFit, find_support, largest_patch, segment_plane
 from geomdet.voxels import VoxelHasher, deproject
 from scenes import KINECT, Scene, look_at, render
 
@@ -120,6 +120,22 @@ def test_plane_degenerate_inputs():
     assert segment_plane(np.zeros((500, 3), np.float32)) is None  # all points coincide
     line = np.stack([np.linspace(0, 1, 500)] * 3, 1).astype(np.float32)
     assert segment_plane(line) is None
+
+
+def test_footprint_is_the_hull_of_the_inliers_not_of_the_bridge():
+    """A small face (20 x 30 cm) whose edge meets a long strip claimed by an earlier plane: the strip may connect
+    patches but must not widen the footprint (the face of a box would pass for a table)."""
+    g = np.arange(0.0, 0.2, 0.01)
+    face = np.stack(np.meshgrid(g, np.arange(0.0, 0.3, 0.01)), -1).reshape(-1, 2)
+    strip = np.stack(np.meshgrid(np.arange(-0.5, 0.7, 0.01), [-0.01, 0.0]), -1).reshape(-1, 2)
+    uv = np.concatenate([face, strip])
+    pts = np.c_[uv, np.full(len(uv), 1.0)].astype(np.float32)
+    own = np.r_[np.ones(len(face), bool), np.zeros(len(strip), bool)]
+    fit, footprint = largest_patch(pts, PlaneFit(np.array([0.0, 0.0, -1.0]), 1.0, own), 0.02, bridge=~own)
+    np.testing.assert_array_equal(fit.inliers, own)
+    area = footprint.grid.sum() * 0.02 ** 2
+    assert 0.2 * 0.3 * 0.8 < area < 0.2 * 0.3 * 1.5  # the face's hull (in 2 cm cells), not the strip's 1.2 m
+    assert footprint.contains(pts[own]).all()
 
 
 def table_above_floor(objects: int, bases_per_object: int, table_at: float = 1.2, legs: bool = True) -> np.ndarray:
