@@ -30,7 +30,7 @@ import numpy as np
 import warp as wp
 
 from .kernels import ransac as kr
-from .rows import column_mean, select, take
+from .rows import columns, select, take
 from .warp_arrays import to_warp
 
 
@@ -49,9 +49,10 @@ class PlaneFit:
 
 def fit_plane_lstsq(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares plane through (N, 3) points: unit normal and offset (metres)."""
-    c = column_mean(points)
-    q = points - c
-    _, vecs = np.linalg.eigh(q.T @ q)
+    q = columns(points).astype(np.float64)
+    c = q.mean(axis=1)
+    q -= c[:, None]
+    _, vecs = np.linalg.eigh(q @ q.T)
     n = vecs[:, 0]
     return n, float(-n @ c)
 

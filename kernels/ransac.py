@@ -37,10 +37,4 @@ def score_planes(planes: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3
     scores[h] = count
 
 
-@wp.kernel
-def plane_distances(points: wp.array(dtype=wp.vec3), plane: wp.vec4, distance: wp.array(dtype=float)):
-    """distance[i] = signed distance (metres) of point i to the plane."""
-    i = wp.tid()
-    distance[i] = wp.dot(wp.vec3(plane[0], plane[1], plane[2]), points[i]) + plane[3]
-
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
