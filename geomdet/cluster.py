@@ -8,9 +8,9 @@ import numpy as np
 import warp as wp
 
 from .kernels import components as kc
-from .rows import columns
+from .rows import columns, take
 from .voxels import VoxelCloud
-from .warp_arrays import mask_to_warp, to_warp
+from .warp_arrays import index_to_warp, mask_to_warp, to_warp
 
 
 @lru_cache(maxsize=8)
@@ -25,7 +25,8 @@ def dense_grid(voxels: VoxelCloud, keep: np.ndarray, max_cells: int = 1 << 23,
     """Dense int32 grid over the kept voxels' bounding box (cell = voxel index, -1 = empty) and its origin cell;
     None when the box has more than max_cells cells. The stages after the plane share one such grid over
     every voxel they may touch; each kernel still checks its own mask."""
-    kept = columns(np.compress(keep, voxels.grid, axis=0))
+    index = np.flatnonzero(keep)
+    kept = columns(take(voxels.grid, index))
     if kept.shape[1] == 0:
         return None
     lo = kept.min(axis=1)
@@ -34,9 +35,8 @@ def dense_grid(voxels: VoxelCloud, keep: np.ndarray, max_cells: int = 1 << 23,
         return None
     origin = wp.vec3i(*lo.tolist())
     dense = wp.full(tuple(int(x) for x in shape), -1, dtype=wp.int32, device=device)
-    wp_keep = mask_to_warp(keep, device)
-    wp.launch(kc.scatter_dense, dim=len(voxels), inputs=[voxels.wp_grid, wp_keep, origin], outputs=[dense],
-              device=device)
+    wp.launch(kc.scatter_dense, dim=len(index), inputs=[index_to_warp(index, device), voxels.wp_grid, origin],
+              outputs=[dense], device=device)
     return origin, dense
 
 
@@ -51,24 +51,31 @@ def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = 0.02
     n = len(voxels)
     if n == 0:
         return np.zeros(0, dtype=np.int32)
-    reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
-    offsets = to_warp(half_neighbourhood(reach), wp.vec3i, device)
-    wp_keep = mask_to_warp(keep, device)
-    parent = wp.empty(n, dtype=wp.int32, device=device)
-    root = wp.empty(n, dtype=wp.int32, device=device)
-    wp.launch(kc.init_parents, dim=n, inputs=[wp_keep], outputs=[parent], device=device)
     if grid is None:
         grid = dense_grid(voxels, keep, max_dense_cells, device)
-    if grid is not None:
-        origin, dense = grid
-        wp.launch(kc.link_neighbours_dense, dim=n,
-                  inputs=[voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, offsets, float(tolerance)],
-                  outputs=[parent], device=device)
+    return link_components(voxels, keep, tolerance, grid, device)
+
+
+def link_components(voxels: VoxelCloud, keep: np.ndarray, tolerance: float, grid: tuple | None,
+                    device: str) -> np.ndarray:
+    """Component label per voxel (smallest member index, -1 for voxels not kept) by union-find over the kept
+    voxels within `tolerance` metres and ceil(tolerance / leaf) cells of each other, looked up in `grid` (a
+    `dense_grid` holding them) or, when None, in the voxel hash table."""
+    n = len(voxels)
+    reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
+    if grid is None:
+        kernel = kc.link_neighbours
+        lookup = [voxels.wp_keys, voxels.wp_slot_voxel, to_warp(half_neighbourhood(reach), wp.vec3i, device)]
     else:
-        wp.launch(kc.link_neighbours, dim=n,
-                  inputs=[voxels.wp_grid, voxels.wp_centroids, wp_keep, voxels.wp_keys, voxels.wp_slot_voxel,
-                          offsets, float(tolerance)], outputs=[parent], device=device)
-    wp.launch(kc.flatten_roots, dim=n, inputs=[parent, wp_keep], outputs=[root], device=device)
+        kernel = kc.link_neighbours_dense
+        lookup = [*grid, reach]
+    index = index_to_warp(np.flatnonzero(keep), device)
+    parent = to_warp(np.arange(n, dtype=np.int32), wp.int32, device)
+    wp.launch(kernel, dim=index.shape[0],
+              inputs=[index, voxels.wp_grid, voxels.wp_centroids, mask_to_warp(keep, device), *lookup,
+                      float(tolerance)], outputs=[parent], device=device)
+    root = wp.full(n, -1, dtype=wp.int32, device=device)
+    wp.launch(kc.flatten_roots, dim=index.shape[0], inputs=[index, parent], outputs=[root], device=device)
     return root.numpy()
 
 
@@ -91,14 +98,16 @@ def grow_labels(voxels: VoxelCloud, label: np.ndarray, group: np.ndarray, origin
                 device: str) -> np.ndarray:
     """Grow labels (-1 = none) into unlabelled voxels of the same group (-1 = outside), one cell per step, each
     voxel taking its nearest labelled neighbour's label."""
+    index = np.flatnonzero((np.asarray(group) >= 0) & (np.asarray(label) < 0))
+    wp_index = index_to_warp(index, device)
     wp_group = mask_to_warp(group, device)
-    a = to_warp(np.array(label, dtype=np.int32), wp.int32, device)  # a copy: the steps write to it
-    b = wp.empty_like(a)
+    a = to_warp(np.array(label, dtype=np.int32), wp.int32, device)  # copies: the steps write to them
+    b = to_warp(np.array(label, dtype=np.int32), wp.int32, device)
     for _ in range(steps):
-        wp.launch(kc.grow_labels, dim=len(voxels), inputs=[voxels.wp_grid, voxels.wp_centroids, wp_group, origin, dense,
-                                                           1, a], outputs=[b], device=device)
+        wp.launch(kc.grow_labels, dim=len(index), inputs=[wp_index, voxels.wp_grid, voxels.wp_centroids, wp_group,
+                                                          origin, dense, 1, a], outputs=[b], device=device)
         a, b = b, a
-    return a.numpy().copy()
+    return a.numpy()
 
 
 def grow_objects(voxels: VoxelCloud, objects: list[np.ndarray], candidates: np.ndarray, steps: int = 2,

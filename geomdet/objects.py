@@ -40,7 +40,7 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
     d = to_warp(np.ascontiguousarray(depth, dtype=np.float32), float, device)
     kk = max(k, 1)
     region = np.zeros((h, w), dtype=np.uint8)
-    boxes = [_pixel_region(voxels, c, camera, w, h) for c in clusters]
+    boxes = _pixel_regions(voxels, clusters, camera, w, h).tolist()
     for bu0, bu1, bv0, bv1 in boxes:
         region[bv0:bv1, bu0:bu1] = 1
     u0, u1 = min((b[0] for b in boxes), default=0), max((b[1] for b in boxes), default=0)
@@ -70,21 +70,27 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
                         box_max=bmax.numpy()[:k].reshape(-1, 3).astype(np.float64), image_extent=ext)
 
 
-def _pixel_region(voxels: VoxelCloud, members: np.ndarray, camera: CameraModel, width: int,
-                  height: int) -> tuple[int, int, int, int]:
-    """Depth-image columns [u0, u1) and rows [v0, v1) that hold every pixel of the given voxels: each voxel's
-    centroid projection grown by the projected cell diagonal."""
-    if len(members) == 0:
-        return 0, 0, 0, 0
-    c = take(voxels.centroids, members).astype(np.float64)
+def _pixel_regions(voxels: VoxelCloud, clusters: list[np.ndarray], camera: CameraModel, width: int,
+                   height: int) -> np.ndarray:
+    """(K, 4) depth-image columns [u0, u1) and rows [v0, v1) that hold every pixel of each cluster's voxels: each
+    voxel's centroid projection grown by the projected cell diagonal ([0, 0, 0, 0] for an empty cluster)."""
+    sizes = np.array([len(c) for c in clusters], dtype=np.int64)
+    out = np.zeros((len(clusters), 4), dtype=np.int64)
+    full = np.flatnonzero(sizes)
+    if len(full) == 0:
+        return out
+    c = take(voxels.centroids, np.concatenate([clusters[k] for k in full])).astype(np.float64)
     z = np.maximum(c[:, 2], 1e-6)
     di = camera.depth
     u = di.fx * c[:, 0] / z + di.cx
     v = di.fy * c[:, 1] / z + di.cy
     margin = 1.8 * voxels.leaf * max(di.fx, di.fy) / z + 1
-    clamp = lambda x, hi: int(np.clip(x, 0, hi))
-    return (clamp(np.floor((u - margin).min()), width), clamp(np.ceil((u + margin).max()) + 1, width),
-            clamp(np.floor((v - margin).min()), height), clamp(np.ceil((v + margin).max()) + 1, height))
+    starts = np.r_[0, np.cumsum(sizes[full])[:-1]]
+    out[full, 0] = np.clip(np.floor(np.minimum.reduceat(u - margin, starts)), 0, width)
+    out[full, 1] = np.clip(np.ceil(np.maximum.reduceat(u + margin, starts)) + 1, 0, width)
+    out[full, 2] = np.clip(np.floor(np.minimum.reduceat(v - margin, starts)), 0, height)
+    out[full, 3] = np.clip(np.ceil(np.maximum.reduceat(v + margin, starts)) + 1, 0, height)
+    return out
 
 
 def pixel_box(extent: np.ndarray, width: int, height: int) -> list[int]:

@@ -10,27 +10,10 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .cluster import dense_grid, grow_labels, half_neighbourhood
-from .kernels import components as kc
+from .cluster import dense_grid, grow_labels, link_components
 from .kernels import split as ks
 from .voxels import VoxelCloud
-from .warp_arrays import mask_to_warp, to_warp
-
-
-def _components(voxels: VoxelCloud, mask: np.ndarray, origin, dense, tolerance: float, device: str) -> np.ndarray:
-    """Connected components (smallest member index, -1 outside mask) of the masked voxels on the dense grid."""
-    n = len(voxels)
-    reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
-    wp_mask = mask_to_warp(mask, device)
-    parent = wp.empty(n, dtype=wp.int32, device=device)
-    wp.launch(kc.init_parents, dim=n, inputs=[wp_mask], outputs=[parent], device=device)
-    wp.launch(kc.link_neighbours_dense, dim=n,
-              inputs=[voxels.wp_grid, voxels.wp_centroids, wp_mask, origin, dense,
-                      to_warp(half_neighbourhood(reach), wp.vec3i, device), float(tolerance)],
-              outputs=[parent], device=device)
-    out = wp.empty(n, dtype=wp.int32, device=device)
-    wp.launch(kc.flatten_roots, dim=n, inputs=[parent, wp_mask], outputs=[out], device=device)
-    return out.numpy()
+from .warp_arrays import index_to_warp, mask_to_warp
 
 
 def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: float) -> np.ndarray:
@@ -63,27 +46,28 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
     n = len(voxels)
     if not keep.any():
         return root
-    wp_keep = mask_to_warp(keep, device)
     if grid is None:
         grid = dense_grid(voxels, keep, max_dense_cells, device)
     if grid is None:
         return root
     origin, dense = grid
-    crease = wp.empty(n, dtype=wp.int32, device=device)
-    wp.launch(ks.crease_voxels, dim=n,
-              inputs=[voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(normal_reach),
+    wp_keep = mask_to_warp(keep, device)
+    index = index_to_warp(np.flatnonzero(keep), device)
+    crease = wp.zeros(n, dtype=wp.int32, device=device)
+    wp.launch(ks.crease_voxels, dim=index.shape[0],
+              inputs=[index, voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(normal_reach),
                       int(min_neighbours), float(crease_depth)], outputs=[crease], device=device)
     for _ in range(crease_dilation):
-        grown = wp.empty_like(crease)
-        wp.launch(ks.dilate, dim=n, inputs=[voxels.wp_grid, wp_keep, crease, origin, dense], outputs=[grown],
-                  device=device)
+        grown = wp.zeros(n, dtype=wp.int32, device=device)
+        wp.launch(ks.dilate, dim=index.shape[0], inputs=[index, voxels.wp_grid, crease, origin, dense],
+                  outputs=[grown], device=device)
         crease = grown
     cut = keep & (crease.numpy() != 0)
     if not cut.any():
         return root
-    cut &= ~_surface_creases(voxels, _components(voxels, cut, origin, dense, 1.5 * voxels.leaf, device),
-                             max_crease_width)
-    label = _components(voxels, keep & ~cut, origin, dense, tolerance, device).copy()
+    crease_label = link_components(voxels, cut, 1.5 * voxels.leaf, grid, device)
+    cut &= ~_surface_creases(voxels, crease_label, max_crease_width)
+    label = link_components(voxels, keep & ~cut, tolerance, grid, device)
     small = np.bincount(np.compress(label >= 0, label), minlength=n) < min_piece
     label[(label >= 0) & small[np.maximum(label, 0)]] = -1
     label = grow_labels(voxels, label, root, origin, dense, grow_steps, device)

@@ -18,6 +18,7 @@ class VoxelCloud:
     centroids: (N, 3) float32 metres, depth-camera frame; counts: (N,) pixels per voxel; grid: (N, 3) int32 cell
     coordinates (floor(p * (1 / leaf))); pixel_slot: (H, W) hash slot of each pixel (-1 if invalid) and slot_voxel
     the voxel of each slot. The ``wp_*`` fields are the same data on the Warp device for later kernels.
+    Hash table, slot and pixel buffers belong to the `VoxelHasher`: a cloud is valid until its next call.
     """
 
     centroids: np.ndarray
@@ -83,9 +84,7 @@ class VoxelHasher:
         """Downsample a (H, W) metres depth image to one centroid per occupied leaf-sized voxel (metres)."""
         dev = self.device
         d = to_warp(np.ascontiguousarray(depth, dtype=np.float32), float, dev)
-        pixel_slot = wp.empty(d.shape, dtype=wp.int32, device=dev)
-        if stride > 1:
-            pixel_slot.fill_(-1)
+        pixel_slot = self._pixel_slots(d.shape, stride)
         i = intrinsics
         while True:
             self._keys.fill_(-1)
@@ -100,15 +99,7 @@ class VoxelHasher:
             if overflow == 0 and 2 * n <= self._capacity:
                 break
             self._reserve(max(4 * n, 2 * self._capacity))
-        wp.launch(kv.mark_occupied, dim=self._capacity, inputs=[self._keys], outputs=[self._occupied], device=dev)
-        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
-        keys = wp.empty(max(2 * n, 2), dtype=wp.int64, device=dev)
-        slots = wp.empty(max(2 * n, 2), dtype=wp.int32, device=dev)
-        wp.launch(kv.gather_voxels, dim=self._capacity, inputs=[self._keys, self._offsets], outputs=[keys, slots],
-                  device=dev)
-        order = to_warp(np.arange(max(2 * n, 2), dtype=np.int32), wp.int32, dev)
-        if n > 1 and self._sort:
-            wp.utils.radix_sort_pairs(keys, order, n)
+        order, slots = self._compact(n)
         centroids = wp.empty(n, dtype=wp.vec3, device=dev)
         counts = wp.empty(n, dtype=wp.int32, device=dev)
         grid = wp.empty(n, dtype=wp.vec3i, device=dev)
@@ -120,3 +111,30 @@ class VoxelHasher:
                           grid=grid.numpy().reshape(-1, 3), leaf=float(leaf), slot_voxel=self._slot_voxel.numpy(),
                           pixel_slot=pixel_slot.numpy(), wp_centroids=centroids, wp_grid=grid, wp_keys=self._keys,
                           wp_slot_voxel=self._slot_voxel, wp_pixel_slot=pixel_slot)
+
+    def _pixel_slots(self, shape: tuple, stride: int) -> wp.array:
+        """The (H, W) pixel -> slot buffer, reused across frames of one shape and stride: hash_pixels rewrites the
+        pixels on the stride grid, the others stay -1 from the first fill."""
+        if self._shape != (shape, stride):
+            self._shape = (shape, stride)
+            self._pixel_slot = wp.empty(shape, dtype=wp.int32, device=self.device)
+            if stride > 1:
+                self._pixel_slot.fill_(-1)
+        return self._pixel_slot
+
+    def _compact(self, n: int) -> tuple[wp.array, wp.array]:
+        """The n occupied slots as a dense list in slot order, and the order voxels take them in (by key on CUDA,
+        where the slots fill in a racy order; slot order on the CPU, compacted in numpy)."""
+        dev = self.device
+        order = to_warp(np.arange(max(2 * n, 2), dtype=np.int32), wp.int32, dev)
+        if not self._sort:
+            return order, to_warp(np.flatnonzero(self._keys.numpy() != -1).astype(np.int32), wp.int32, dev)
+        wp.launch(kv.mark_occupied, dim=self._capacity, inputs=[self._keys], outputs=[self._occupied], device=dev)
+        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
+        keys = wp.empty(max(2 * n, 2), dtype=wp.int64, device=dev)
+        slots = wp.empty(max(2 * n, 2), dtype=wp.int32, device=dev)
+        wp.launch(kv.gather_voxels, dim=self._capacity, inputs=[self._keys, self._offsets], outputs=[keys, slots],
+                  device=dev)
+        if n > 1:
+            wp.utils.radix_sort_pairs(keys, order, n)
+        return order, slots

@@ -14,3 +14,8 @@ def to_warp(a: np.ndarray, dtype, device: str) -> wp.array:
 def mask_to_warp(mask: np.ndarray, device: str) -> wp.array:
     """A boolean (or integer) mask as the int32 array the kernels take (non-zero = set)."""
     return to_warp(np.ascontiguousarray(mask, dtype=np.int32), wp.int32, device)
+
+
+def index_to_warp(index: np.ndarray, device: str) -> wp.array:
+    """Integer indices (e.g. from np.flatnonzero) as the int32 array the kernels launch over."""
+    return to_warp(np.ascontiguousarray(index, dtype=np.int32), wp.int32, device)

@@ -39,20 +39,13 @@ def union(parent: wp.array(dtype=wp.int32), a: int, b: int):
 
 
 @wp.kernel
-def init_parents(keep: wp.array(dtype=wp.int32), parent: wp.array(dtype=wp.int32)):
-    """Every voxel starts as its own component (dropped voxels stay singletons and are ignored)."""
-    i = wp.tid()
-    parent[i] = i
-
-
-@wp.kernel
-def link_neighbours(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
+def link_neighbours(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i),
+                    centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
                     keys: wp.array(dtype=wp.int64), slot_voxel: wp.array(dtype=wp.int32),
                     offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
-    """Union each kept voxel with its kept neighbours (half neighbourhood: every pair is visited once)."""
-    i = wp.tid()
-    if keep[i] == 0:
-        return
+    """Union each kept voxel (listed in index; parent starts as the identity) with its kept neighbours (half
+    neighbourhood: every pair is visited once)."""
+    i = index[wp.tid()]
     g = grid[i]
     c = centroids[i]
     for k in range(offsets.shape[0]):
@@ -65,63 +58,76 @@ def link_neighbours(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp
 
 
 @wp.kernel
-def flatten_roots(parent: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32), root: wp.array(dtype=wp.int32)):
-    """root[i] = component label of kept voxel i (its smallest member's index); -1 for dropped voxels."""
-    i = wp.tid()
-    root[i] = wp.where(keep[i] != 0, find_root(parent, i), -1)
+def flatten_roots(index: wp.array(dtype=wp.int32), parent: wp.array(dtype=wp.int32), root: wp.array(dtype=wp.int32)):
+    """root[i] = component label (its smallest member's index) of each kept voxel i listed in index (root starts
+    at -1 for the dropped voxels)."""
+    i = index[wp.tid()]
+    root[i] = find_root(parent, i)
 
 
 @wp.kernel
-def scatter_dense(grid: wp.array(dtype=wp.vec3i), keep: wp.array(dtype=wp.int32), origin: wp.vec3i,
+def scatter_dense(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), origin: wp.vec3i,
                   dense: wp.array3d(dtype=wp.int32)):
-    """dense[cell - origin] = index of the kept voxel in that cell (dense starts at -1)."""
-    i = wp.tid()
-    if keep[i] != 0:
-        g = grid[i] - origin
-        dense[g[0], g[1], g[2]] = i
+    """dense[cell - origin] = index of the kept voxel in that cell, for the kept voxels listed in index (dense
+    starts at -1)."""
+    i = index[wp.tid()]
+    g = grid[i] - origin
+    dense[g[0], g[1], g[2]] = i
 
 
 @wp.func
-def dense_at(dense: wp.array3d(dtype=wp.int32), n: wp.vec3i):
-    """Voxel index in dense cell n, -1 outside the grid or empty."""
-    if n[0] < 0 or n[1] < 0 or n[2] < 0 or n[0] >= dense.shape[0] or n[1] >= dense.shape[1] or n[2] >= dense.shape[2]:
-        return -1
-    return dense[n[0], n[1], n[2]]
+def window_lo(g: wp.vec3i, reach: int):
+    """Lowest dense cell within `reach` cells of cell g, clamped to the grid."""
+    return wp.max(g - wp.vec3i(reach, reach, reach), wp.vec3i(0, 0, 0))
+
+
+@wp.func
+def window_hi(dense: wp.array3d(dtype=wp.int32), g: wp.vec3i, reach: int):
+    """Highest dense cell within `reach` cells of cell g, clamped to the grid."""
+    return wp.min(g + wp.vec3i(reach, reach, reach),
+                  wp.vec3i(dense.shape[0] - 1, dense.shape[1] - 1, dense.shape[2] - 1))
 
 
 @wp.kernel
-def link_neighbours_dense(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
-                          keep: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32),
-                          offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
-    """link_neighbours on a dense grid (over the kept voxels' bounding box) instead of the hash table."""
-    i = wp.tid()
-    if keep[i] == 0:
-        return
+def link_neighbours_dense(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i),
+                          centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32), origin: wp.vec3i,
+                          dense: wp.array3d(dtype=wp.int32), reach: int, tolerance: float,
+                          parent: wp.array(dtype=wp.int32)):
+    """link_neighbours on a dense grid (over the kept voxels' bounding box) instead of the hash table: the half
+    neighbourhood is the cells within `reach` that follow the voxel's own in (x, y, z) order."""
+    i = index[wp.tid()]
     g = grid[i] - origin
     c = centroids[i]
-    for k in range(offsets.shape[0]):
-        j = dense_at(dense, g + offsets[k])
-        if j >= 0 and keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
-            union(parent, i, j)
+    lo = window_lo(g, reach)
+    hi = window_hi(dense, g, reach)
+    for x in range(g[0], hi[0] + 1):
+        for y in range(wp.where(x == g[0], g[1], lo[1]), hi[1] + 1):
+            for z in range(wp.where(x == g[0] and y == g[1], g[2] + 1, lo[2]), hi[2] + 1):
+                j = dense[x, y, z]
+                if j >= 0 and keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
+                    union(parent, i, j)
 
 
 @wp.kernel
-def grow_labels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), cluster: wp.array(dtype=wp.int32),
-                origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int, label_in: wp.array(dtype=wp.int32),
-                label_out: wp.array(dtype=wp.int32)):
-    """One step of growing piece labels into unlabelled (-1) voxels of the same cluster: each takes the label of
-    its nearest labelled neighbour within `reach` cells."""
-    i = wp.tid()
+def grow_labels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
+                cluster: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int,
+                label_in: wp.array(dtype=wp.int32), label_out: wp.array(dtype=wp.int32)):
+    """One step of growing piece labels into unlabelled (-1) voxels of the same cluster: each voxel listed in
+    index (those of a cluster unlabelled before the first step; label_out equals label_in at all others) takes
+    the label of its nearest labelled neighbour within `reach` cells."""
+    i = index[wp.tid()]
     label_out[i] = label_in[i]
-    if cluster[i] < 0 or label_in[i] >= 0:
+    if label_in[i] >= 0:
         return
     g = grid[i] - origin
     c = centroids[i]
     best = float(1.0e30)
-    for dx in range(-reach, reach + 1):
-        for dy in range(-reach, reach + 1):
-            for dz in range(-reach, reach + 1):
-                j = dense_at(dense, g + wp.vec3i(dx, dy, dz))
+    lo = window_lo(g, reach)
+    hi = window_hi(dense, g, reach)
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                j = dense[x, y, z]
                 if j >= 0 and label_in[j] >= 0 and cluster[j] == cluster[i]:
                     d = wp.length(centroids[j] - c)
                     if d < best:

@@ -6,30 +6,29 @@ camera than its own tangent plane: ((mean of neighbours) - centroid) . normal > 
 """
 import warp as wp
 
-from .components import dense_at
+from .components import window_hi, window_lo
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
 
 @wp.kernel
-def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
-                  origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int, min_neighbours: int,
-                  threshold: float, crease: wp.array(dtype=wp.int32)):
-    """Crease flag of each kept voxel, judged against its normal (toward the camera, from the covariance of
-    kept neighbours within `reach` cells)."""
-    i = wp.tid()
-    crease[i] = 0
-    if keep[i] == 0:
-        return
+def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
+                  keep: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int,
+                  min_neighbours: int, threshold: float, crease: wp.array(dtype=wp.int32)):
+    """Crease flag of each kept voxel listed in index (crease starts at 0), judged against its normal (toward
+    the camera, from the covariance of kept neighbours within `reach` cells)."""
+    i = index[wp.tid()]
     g = grid[i] - origin
     c = centroids[i]
     n = int(0)
     s = wp.vec3(0.0, 0.0, 0.0)
     cov = wp.mat33(0.0)
-    for dx in range(-reach, reach + 1):
-        for dy in range(-reach, reach + 1):
-            for dz in range(-reach, reach + 1):
-                j = dense_at(dense, g + wp.vec3i(dx, dy, dz))
+    lo = window_lo(g, reach)
+    hi = window_hi(dense, g, reach)
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                j = dense[x, y, z]
                 if j >= 0 and j != i and keep[j] != 0:
                     d = centroids[j] - c
                     s += d
@@ -38,6 +37,8 @@ def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.v
     if n < min_neighbours:
         return
     mean = s / float(n)
+    if threshold >= 0.0 and wp.dot(mean, mean) < 0.81 * threshold * threshold:
+        return  # |mean . normal| <= |mean| < threshold for the unit normal: no crease, skip the eigensolve
     cov = cov / float(n) - wp.outer(mean, mean)
     q, e = wp.eig3(cov)
     k = int(0)
@@ -53,18 +54,21 @@ def crease_voxels(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.v
 
 
 @wp.kernel
-def dilate(grid: wp.array(dtype=wp.vec3i), keep: wp.array(dtype=wp.int32), mask_in: wp.array(dtype=wp.int32),
+def dilate(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask_in: wp.array(dtype=wp.int32),
            origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), mask_out: wp.array(dtype=wp.int32)):
-    """mask_out[i] = 1 where kept voxel i or one of its 26 neighbours is set in mask_in (closes gaps in a
-    crease)."""
-    i = wp.tid()
+    """mask_out[i] = 1 where kept voxel i (listed in index; mask_out starts at 0) or one of its 26 neighbours
+    is set in mask_in (closes gaps in a crease)."""
+    i = index[wp.tid()]
     mask_out[i] = mask_in[i]
-    if mask_in[i] != 0 or keep[i] == 0:
+    if mask_in[i] != 0:
         return
     g = grid[i] - origin
-    for dx in range(-1, 2):
-        for dy in range(-1, 2):
-            for dz in range(-1, 2):
-                j = dense_at(dense, g + wp.vec3i(dx, dy, dz))
+    lo = window_lo(g, 1)
+    hi = window_hi(dense, g, 1)
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                j = dense[x, y, z]
                 if j >= 0 and mask_in[j] != 0:
                     mask_out[i] = 1
+                    return
