@@ -172,19 +172,29 @@ def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
     origin = uv.min(axis=1) - 2 * cell
     i, j = ((uv - origin[:, None]) / cell).astype(np.int32)
     grid = np.zeros((i.max() + 3, j.max() + 3), dtype=np.uint8)
-    grid[i, j] = 1
+    flat = i * grid.shape[1] + j
+    grid.ravel()[flat] = 1
     _, labels = cv2.connectedComponents(grid, connectivity=8)
-    lab = labels[i, j]
+    lab = np.take(labels, flat)
     own = fit.inliers[idx]
     best = int(np.argmax(np.bincount(np.compress(own, lab)))) if own.any() else 1
     mine = own & (lab == best)
     keep = np.zeros(len(points), dtype=bool)
     keep[np.compress(mine, idx)] = True
     patch = np.zeros_like(grid)
-    patch[np.compress(mine, i), np.compress(mine, j)] = 1
+    patch.ravel()[np.compress(mine, flat)] = 1
     if mine.any():
-        cv2.fillConvexPoly(patch, cv2.convexHull(cv2.findNonZero(patch)), 1)
+        cv2.fillConvexPoly(patch, cv2.convexHull(row_ends(patch)), 1)
     return PlaneFit(fit.normal, fit.d, keep), Footprint(basis, origin, cell, patch.astype(bool))
+
+
+def row_ends(grid: np.ndarray) -> np.ndarray:
+    """(M, 1, 2) int32 (x, y) of the first and last set cell of every row that has one: the same convex hull as
+    all set cells, from far fewer points."""
+    rows = np.flatnonzero(grid.any(axis=1))
+    first = grid[rows].argmax(axis=1)
+    last = grid.shape[1] - 1 - grid[rows, ::-1].argmax(axis=1)
+    return np.stack([np.r_[first, last], np.r_[rows, rows]], axis=1).astype(np.int32)[:, None, :]
 
 
 def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height: float, max_height: float,

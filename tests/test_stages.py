@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 
 from geomdet import CameraModel, load_png_pair
 from geomdet.cluster import cluster_voxels, components_to_clusters
-from geomdet.plane import PlaneFit, find_support, largest_patch, segment_plane
+from geomdet.plane import PlaneFit, find_support, largest_patch, row_ends, segment_plane
 from geomdet.voxels import VoxelHasher, deproject
 from scenes import KINECT, Scene, look_at, render
 
@@ -136,6 +136,19 @@ def test_footprint_is_the_hull_of_the_inliers_not_of_the_bridge():
     area = footprint.grid.sum() * 0.02 ** 2
     assert 0.2 * 0.3 * 0.8 < area < 0.2 * 0.3 * 1.5  # the face's hull (in 2 cm cells), not the strip's 1.2 m
     assert footprint.contains(pts[own]).all()
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_row_ends_span_the_hull_of_all_cells(seed):
+    """The footprint's hull from each row's end cells fills exactly what the hull of every set cell fills."""
+    import cv2
+
+    grid = (np.random.default_rng(seed).random((40, 60)) < 0.05).astype(np.uint8)
+    grid[20, 30] = 1
+    ours, theirs = np.zeros_like(grid), np.zeros_like(grid)
+    cv2.fillConvexPoly(ours, cv2.convexHull(row_ends(grid)), 1)
+    cv2.fillConvexPoly(theirs, cv2.convexHull(cv2.findNonZero(grid)), 1)
+    np.testing.assert_array_equal(ours, theirs)
 
 
 def table_above_floor(objects: int, bases_per_object: int, table_at: float = 1.2, legs: bool = True) -> np.ndarray:
