@@ -186,13 +186,16 @@ class Pipeline:
         """The base voxels the objects can grow into (within BASE_STEPS cells of their box) and one dense grid
         over objects and bases, shared by splitting and base growth (None if too large or nothing there)."""
         mask = np.zeros(len(voxels), dtype=bool)
-        for c in objects:
-            mask[c] = True
+        if objects:
+            mask[np.concatenate(objects)] = True
         if base is not None and objects:
             cells = columns(np.compress(mask, voxels.grid, axis=0))
-            g = voxels.grid.T
-            base = base & np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
-                                 (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
+            candidates = np.flatnonzero(base)
+            g = columns(take(voxels.grid, candidates))
+            near = np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
+                          (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
+            base = np.zeros(len(voxels), dtype=bool)
+            base[np.compress(near, candidates)] = True
         return base, dense_grid(voxels, mask if base is None else mask | base, device=self.device)
 
     def _merge_occluded(self, voxels, objects: list[np.ndarray], extents: list, fit, frame: Frame):
