@@ -170,13 +170,15 @@ class Pipeline:
         objects, extents = [], []
         for c in components_to_clusters(root, cfg.min_cluster_size, cfg.max_cluster_size):
             cp = take(voxels.centroids, c)
+            if table.contains(cp).mean() < cfg.min_on_table:
+                continue
             extent, thickness, alignment = table_extent(cp, fit)
             thin = thickness < cfg.min_thickness
             at_edge = thin and inner.contains(cp).mean() < 0.5
             table_piece = at_edge and alignment > 0.85 and extent[2] < cfg.fragment_height
             wall = (extent[0] > cfg.max_fragment_width and thickness < 0.05 * extent[0]) or (
                 thin and extent[2] > cfg.max_height - cfg.leaf_size) or (at_edge and alignment < 0.3)
-            if table_piece or wall or table.contains(cp).mean() < cfg.min_on_table:
+            if table_piece or wall:
                 continue
             objects.append(c)
             extents.append(extent)

@@ -230,12 +230,12 @@ def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_
         idx = np.flatnonzero(remaining)
         if len(idx) < min_plane_points:
             break
-        fit = segment_plane(take(points, idx), seed=seed + k, **ransac)
+        fit = segment_plane(take(points, idx) if found else points, seed=seed + k, **ransac)
         if fit is None or fit.inliers.sum() < min_plane_points:
             break
         full = np.zeros(len(points), dtype=bool)
         full[np.compress(fit.inliers, idx)] = True
-        bridge = ~remaining & (np.abs(fit.height(points)) <= threshold)
+        bridge = ~remaining & (np.abs(fit.height(points)) <= threshold) if found else None
         c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, footprint_cell,
                       leaf, bridge)
         found.append(c)
