@@ -77,13 +77,14 @@ def segment_plane(points: np.ndarray, distance_threshold: float = 0.015, num_hyp
     rng = np.random.default_rng(seed)
     sample = take(pts, rng.integers(0, len(pts), size=num_scored)) if len(pts) > num_scored else pts
     wp_sample = to_warp(sample, wp.vec3, device)
-    planes = wp.empty(num_hypotheses, dtype=wp.vec4, device=device)
-    scores = wp.empty(num_hypotheses, dtype=wp.int32, device=device)
+    blocks = -(-num_hypotheses // kr.PLANES_PER_THREAD)
+    planes = wp.zeros(blocks * kr.PLANES_PER_THREAD, dtype=wp.vec4, device=device)  # padding: degenerate
+    scores = wp.empty(blocks * kr.PLANES_PER_THREAD, dtype=wp.int32, device=device)
     wp.launch(kr.plane_hypotheses, dim=num_hypotheses, inputs=[wp_sample, int(seed), float(distance_threshold)],
               outputs=[planes], device=device)
-    wp.launch(kr.score_planes, dim=num_hypotheses, inputs=[planes, wp_sample, float(distance_threshold)],
+    wp.launch(kr.score_planes, dim=blocks, inputs=[planes, wp_sample, float(distance_threshold)],
               outputs=[scores], device=device)
-    s = scores.numpy()
+    s = scores.numpy()[:num_hypotheses]
     best = int(np.argmax(s))
     if s[best] < 3:
         return None

@@ -92,15 +92,40 @@ def assert_same_plane(ours, theirs):
     assert abs(ours.d - d) < 0.003, f"offsets differ by {abs(ours.d - d) * 1000:.1f} mm"
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_plane_matches_open3d_on_generated_clouds(seed):
+@pytest.mark.parametrize("seed, hypotheses", [(0, 256), (1, 256), (2, 256), (3, 37)])
+def test_plane_matches_open3d_on_generated_clouds(seed, hypotheses):
     rng = np.random.default_rng(seed)
     normal = rng.normal(size=3)
     normal[2] = -abs(normal[2]) - 1.0
     pts = noisy_plane(rng, normal, 0.9)
-    ours = segment_plane(pts, 0.015, seed=seed)
+    ours = segment_plane(pts, 0.015, num_hypotheses=hypotheses, seed=seed)
     assert_same_plane(ours, open3d_plane(pts, 0.015))
     assert ours.d > 0  # the camera (origin) is on the positive side
+
+
+@pytest.mark.parametrize("hypotheses", [1, 6, 256])
+def test_ransac_scores_equal_numpy_counts(hypotheses):
+    """Every hypothesis' score is the number of points within the threshold of it (numpy), -1 if degenerate."""
+    import warp as wp
+
+    from geomdet.kernels import ransac as kr
+
+    rng = np.random.default_rng(hypotheses)
+    pts = rng.normal(size=(700, 3)).astype(np.float32) * [1.0, 1.0, 0.05]
+    normals = rng.normal(size=(hypotheses, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    planes = np.c_[normals, rng.normal(size=hypotheses) * 0.05].astype(np.float32)
+    planes[0] = 0.0  # a degenerate hypothesis
+    blocks = -(-hypotheses // kr.PLANES_PER_THREAD)
+    padded = np.zeros((blocks * kr.PLANES_PER_THREAD, 4), np.float32)
+    padded[:hypotheses] = planes
+    scores = wp.empty(len(padded), dtype=wp.int32, device="cpu")
+    wp.launch(kr.score_planes, dim=blocks, inputs=[wp.array(padded, dtype=wp.vec4), wp.array(pts, dtype=wp.vec3),
+                                                   0.02], outputs=[scores], device="cpu")
+    expected = (np.abs(pts @ planes[:, :3].T + planes[:, 3]) <= 0.02).sum(axis=0)
+    expected[0] = -1
+    np.testing.assert_array_equal(scores.numpy()[:hypotheses], expected)
+    assert (scores.numpy()[hypotheses:] == -1).all()
 
 
 def test_plane_matches_open3d_on_real_voxels(frame):
