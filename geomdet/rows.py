@@ -21,7 +21,8 @@ def take(a: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 def columns(a: np.ndarray) -> np.ndarray:
     """(K, N) contiguous copy of an (N, K) array, for fast per-column reductions."""
-    return np.ascontiguousarray(np.asarray(a).reshape(len(a), -1).T)
+    a = np.asarray(a)
+    return np.ascontiguousarray(a.reshape(len(a), int(np.prod(a.shape[1:]))).T)
 
 
 def column_mean(a: np.ndarray) -> np.ndarray:

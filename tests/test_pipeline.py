@@ -120,6 +120,15 @@ def test_box_world_scene(eye, pipeline):
     assert n_world[2] > 0.999  # the table's normal is world-up
 
 
+def test_object_held_above_the_table(pipeline):
+    """A box held 2 cm above the table (in a gripper): nothing lies in the band its base would grow into, and it
+    is still found once."""
+    boxes = [((-0.05, -0.05, 0.02), (0.05, 0.05, 0.15))]
+    eye = (0.0, -0.7, 0.5)
+    det = pipeline.detect(camera_frame(render(Scene(boxes=boxes), eye, (0, 0, 0), KINECT)))
+    assert_boxes_found(det, boxes, eye, (0, 0, 0))
+
+
 def test_floor_larger_than_table_is_not_the_support(pipeline):
     """Seen from 2 m up and away, the floor holds far more points than the small table; the table must win."""
     scene = Scene(table=(0.6, 0.5), boxes=[((-0.15, -0.1, 0.0), (-0.05, 0.0, 0.15)),
