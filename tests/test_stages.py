@@ -111,7 +111,7 @@ def test_ransac_scores_equal_numpy_counts(hypotheses):
     from geomdet.kernels import ransac as kr
 
     rng = np.random.default_rng(hypotheses)
-    pts = rng.normal(size=(700, 3)).astype(np.float32) * [1.0, 1.0, 0.05]
+    pts = (rng.normal(size=(700, 3)) * [1.0, 1.0, 0.05]).astype(np.float32)
     normals = rng.normal(size=(hypotheses, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     planes = np.c_[normals, rng.normal(size=hypotheses) * 0.05].astype(np.float32)
