@@ -45,13 +45,12 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
         region[bv0:bv1, bu0:bu1] = 1
     u0, u1 = min((b[0] for b in boxes), default=0), max((b[1] for b in boxes), default=0)
     v0, v1 = min((b[2] for b in boxes), default=0), max((b[3] for b in boxes), default=0)
-    labels = wp.zeros((h, w), dtype=wp.uint16, device=device)
-    counts = wp.zeros(kk, dtype=wp.int32, device=device)
-    sums = wp.zeros((kk, 3), dtype=wp.int64, device=device)
-    bmin = wp.full(kk, wp.vec3(np.inf, np.inf, np.inf), dtype=wp.vec3, device=device)
-    bmax = wp.full(kk, wp.vec3(-np.inf, -np.inf, -np.inf), dtype=wp.vec3, device=device)
-    box2d = wp.array(np.tile(np.array([np.inf, np.inf, -np.inf, -np.inf], np.float32), (kk, 1)), dtype=float,
-                     device=device)
+    labels = to_warp(np.zeros((h, w), np.uint16), wp.uint16, device)
+    counts = to_warp(np.zeros(kk, np.int32), wp.int32, device)
+    sums = to_warp(np.zeros((kk, 3), np.int64), wp.int64, device)
+    bmin = to_warp(np.full((kk, 3), np.inf, np.float32), wp.vec3, device)
+    bmax = to_warp(np.full((kk, 3), -np.inf, np.float32), wp.vec3, device)
+    box2d = to_warp(np.tile(np.array([np.inf, np.inf, -np.inf, -np.inf], np.float32), (kk, 1)), float, device)
     T = camera.depth_to_color
     di, ci = camera.depth, camera.color
     wp.launch(ko.object_pixels, dim=max(v1 - v0, 0),
