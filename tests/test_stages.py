@@ -62,6 +62,22 @@ def test_voxel_table_grows_when_full(frame):
     np.testing.assert_array_equal(np.sort(vox.counts), np.sort(ref.counts))
 
 
+def test_key_sorted_compaction_gives_the_same_voxels(frame):
+    """The GPU orders voxels by key (its threads fill the table in a racy order); run on the CPU, that path
+    gives the same voxels as the CPU's slot order, and every pixel the same voxel cell."""
+    cpu = VoxelHasher()(frame.depth, frame.camera.depth, 0.01, stride=2)
+    hasher = VoxelHasher()
+    hasher._sort = True  # the CUDA path
+    gpu = hasher(frame.depth, frame.camera.depth, 0.01, stride=2)
+    assert np.all(np.diff(np.lexsort(gpu.grid.T[::-1])) == 1)  # sorted by cell (the key's order)
+    as_dict = lambda v: {tuple(g): (tuple(c), n) for g, c, n in zip(v.grid.tolist(), v.centroids.tolist(),
+                                                                     v.counts.tolist())}
+    assert as_dict(cpu) == as_dict(gpu)
+    a, b = cpu.pixel_voxel, gpu.pixel_voxel
+    np.testing.assert_array_equal(a >= 0, b >= 0)
+    np.testing.assert_array_equal(cpu.grid[a[a >= 0]], gpu.grid[b[b >= 0]])
+
+
 def noisy_plane(rng, normal, d, n=20000, noise=0.003, outliers=0.4):
     normal = np.asarray(normal, float) / np.linalg.norm(normal)
     a = np.cross(normal, [1, 0, 0] if abs(normal[0]) < 0.9 else [0, 1, 0])
