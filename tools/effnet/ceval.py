@@ -1,8 +1,5 @@
 """Evaluate a classify(color, crops, extents) function on the cached suite proposals, mirroring geomdet eval."""
-import os as _os, sys as _sys
-WORK = _os.environ.get("GEOMDET_WORK", "/tmp/h4")  # renders, caches, packs
-PACK = _os.environ.get("GEOMDET_PACK", _os.path.join(WORK, "pack"))
-_sys.path[:0] = [_os.path.dirname(_os.path.abspath(__file__)), _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "..", "..")]
+from workdirs import WORK  # also puts the repository on sys.path
 
 import pickle, sys, time
 from functools import lru_cache

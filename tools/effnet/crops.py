@@ -1,8 +1,5 @@
 """Crops of matched proposals from cached dev renders -> npz (images 128 uint8, labels str, extents)."""
-import os as _os, sys as _sys
-WORK = _os.environ.get("GEOMDET_WORK", "/tmp/h4")  # renders, caches, packs
-PACK = _os.environ.get("GEOMDET_PACK", _os.path.join(WORK, "pack"))
-_sys.path[:0] = [_os.path.dirname(_os.path.abspath(__file__)), _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "..", "..")]
+import workdirs  # noqa: F401 (puts the repository on sys.path)
 
 import pickle, sys
 import numpy as np

@@ -1,7 +1,4 @@
-import os as _os, sys as _sys
-WORK = _os.environ.get("GEOMDET_WORK", "/tmp/h4")  # renders, caches, packs
-PACK = _os.environ.get("GEOMDET_PACK", _os.path.join(WORK, "pack"))
-_sys.path[:0] = [_os.path.dirname(_os.path.abspath(__file__)), _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "..", "..")]
+from workdirs import CROPS, WORK  # also puts the repository on sys.path
 import sys, time, json, pickle
 import numpy as np
 import bb, crops, ceval
@@ -22,7 +19,7 @@ TAG = sys.argv[3] if len(sys.argv) > 3 else "x"
 S = 128
 rng = np.random.default_rng(0)
 sess = bb.session(S)
-samples = [s for s in scan(_os.environ.get("GEOMDET_CROPS", "/tmp/ds_final")) if s.label != "unknown"]
+samples = [s for s in scan(CROPS) if s.label != "unknown"]
 classes = sorted({s.label for s in samples})
 lab = np.array([classes.index(s.label) for s in samples])
 imgs = load_images(samples, S)

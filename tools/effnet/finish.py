@@ -1,8 +1,5 @@
 """Fine-tuned params (npz from ft.py) -> model dir: ONNX, prototypes, open-set calibration; then dev evals."""
-import os as _os, sys as _sys
-WORK = _os.environ.get("GEOMDET_WORK", "/tmp/h4")  # renders, caches, packs
-PACK = _os.environ.get("GEOMDET_PACK", _os.path.join(WORK, "pack"))
-_sys.path[:0] = [_os.path.dirname(_os.path.abspath(__file__)), _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "..", "..")]
+from workdirs import CROPS, PACK, WORK  # also puts the repository on sys.path
 
 import sys, json
 import numpy as np, cv2
@@ -45,7 +42,7 @@ tr = np.flatnonzero((grp == 0) | (grp == 2)); va = np.flatnonzero(grp == 1); ho 
 _, f_tr = run(imgs[tr])
 protos = prototypes(f_tr, lab[tr], C)
 # size ranges from the single-object training crops (as geomdet train does)
-samples = [s for s in scan(_os.environ.get("GEOMDET_CROPS", "/tmp/ds_final")) if s.label != "unknown"]
+samples = [s for s in scan(CROPS) if s.label != "unknown"]
 slab = np.array([classes.index(s.label) for s in samples]); s_tr, s_va = split(slab, 0.2, 0)
 rule = OpenSetRule(extent_margin=0.01, extents=extent_ranges([samples[i] for i in s_tr], slab[s_tr], classes, 1.0))
 rng = np.random.default_rng(1); aug = AugmentConfig()

@@ -1,8 +1,5 @@
 """Pack crops (128 px, JPEG q95) + converted backbone params for the GPU fine-tune run."""
-import os as _os, sys as _sys
-WORK = _os.environ.get("GEOMDET_WORK", "/tmp/h4")  # renders, caches, packs
-PACK = _os.environ.get("GEOMDET_PACK", _os.path.join(WORK, "pack"))
-_sys.path[:0] = [_os.path.dirname(_os.path.abspath(__file__)), _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "..", "..")]
+from workdirs import CROPS, WORK  # also puts the repository on sys.path
 
 import sys, os
 import numpy as np, cv2
@@ -12,7 +9,7 @@ from geomdet.recognition.train import _extent_of
 from geomdet.recognition import models
 out = sys.argv[1]; os.makedirs(out, exist_ok=True)
 S = 128
-samples = [s for s in scan(_os.environ.get("GEOMDET_CROPS", "/tmp/ds_final")) if s.label != "unknown"]
+samples = [s for s in scan(CROPS) if s.label != "unknown"]
 classes = sorted({s.label for s in samples})
 lab = np.array([classes.index(s.label) for s in samples])
 imgs = load_images(samples, S)

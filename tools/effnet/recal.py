@@ -1,8 +1,5 @@
 """Recompute the open-set rule of a model dir (thresholds, extents) from the pack; write to OUT; eval on sets."""
-import os as _os, sys as _sys
-WORK = _os.environ.get("GEOMDET_WORK", "/tmp/h4")  # renders, caches, packs
-PACK = _os.environ.get("GEOMDET_PACK", _os.path.join(WORK, "pack"))
-_sys.path[:0] = [_os.path.dirname(_os.path.abspath(__file__)), _os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "..", "..")]
+from workdirs import PACK, WORK  # also puts the repository on sys.path
 
 import sys, os, json, shutil
 import numpy as np, cv2
