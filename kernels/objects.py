@@ -24,6 +24,13 @@ def flush(k: int, n: int, total: wp.vec3d, lo: wp.vec3, hi: wp.vec3, box: wp.vec
     wp.atomic_max(box2d, k, 3, box[3])
 
 
+@wp.func
+def empty_run():
+    """Statistics of an empty row run: pixel count, point sum, 3D box low / high, image box."""
+    return (int(0), wp.vec3d(0.0, 0.0, 0.0), wp.vec3(1.0e30, 1.0e30, 1.0e30), wp.vec3(-1.0e30, -1.0e30, -1.0e30),
+            wp.vec4(1.0e30, 1.0e30, -1.0e30, -1.0e30))
+
+
 @wp.kernel
 def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx: float, cy: float,
                   inv_leaf: float, min_depth: float, max_depth: float,
@@ -43,11 +50,7 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
     last_slot = int(-1)
     cur = int(-1)
     # running statistics of object `cur` along the row (plain locals: a struct is copied on every update)
-    n = int(0)
-    total = wp.vec3d(0.0, 0.0, 0.0)
-    lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
-    hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
-    box = wp.vec4(1.0e30, 1.0e30, -1.0e30, -1.0e30)
+    n, total, lo, hi, box = empty_run()
     for u in range(u0, u1):
         z = depth[v, u]
         if region[v, u] != 0 and z >= min_depth and z <= max_depth:
@@ -64,11 +67,7 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
                         if cur >= 0:
                             flush(cur, n, total, lo, hi, box, counts, sums, box3d_min, box3d_max, box2d)
                         cur = k
-                        n = 0
-                        total = wp.vec3d(0.0, 0.0, 0.0)
-                        lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
-                        hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
-                        box = wp.vec4(1.0e30, 1.0e30, -1.0e30, -1.0e30)
+                        n, total, lo, hi, box = empty_run()
                     n += 1
                     total = total + wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
                     lo = wp.min(lo, p)
