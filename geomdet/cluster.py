@@ -94,6 +94,15 @@ def components_to_clusters(root: np.ndarray, min_voxels: int = 50, max_voxels: i
     return sorted(ok, key=lambda g: (-len(g), int(g[0])))
 
 
+def cluster_labels(clusters: list[np.ndarray], n: int) -> np.ndarray:
+    """(n,) int32 position in `clusters` of the cluster holding each of n voxels, -1 for none (the inverse of
+    components_to_clusters)."""
+    label = np.full(n, -1, dtype=np.int32)
+    for k, c in enumerate(clusters):
+        label[c] = k
+    return label
+
+
 def grow_labels(voxels: VoxelCloud, label: np.ndarray, group: np.ndarray, origin, dense, steps: int,
                 device: str) -> np.ndarray:
     """Grow labels (-1 = none) into unlabelled voxels of the same group (-1 = outside), one cell per step, each
@@ -115,14 +124,13 @@ def grow_objects(voxels: VoxelCloud, objects: list[np.ndarray], candidates: np.n
     """Grow each object (voxel index arrays) into the candidate voxels it touches, one cell per step, each
     candidate joining its nearest object. Used for the object's base, the band just above the table that
     the plane's inlier distance cuts off. `grid`: a `dense_grid` holding the objects and candidates."""
-    n = len(voxels)
-    label = np.full(n, -1, dtype=np.int32)
-    for k, o in enumerate(objects):
-        label[o] = k
+    if not candidates.any():
+        return objects
+    label = cluster_labels(objects, len(voxels))
     region = (label >= 0) | candidates
-    if grid is None and candidates.any():
+    if grid is None:
         grid = dense_grid(voxels, region, device=device)
-    if grid is None or not candidates.any():
+    if grid is None:
         return objects
     origin, dense = grid
     grown = grow_labels(voxels, label, np.where(region, 0, -1), origin, dense, steps, device)

@@ -7,6 +7,7 @@ import numpy as np
 import warp as wp
 
 from .camera import CameraModel
+from .cluster import cluster_labels
 from .kernels import objects as ko
 from .plane import PlaneFit, plane_basis
 from .rows import column_mean, take
@@ -33,9 +34,7 @@ def object_pixels(depth: np.ndarray, camera: CameraModel, voxels: VoxelCloud, cl
     """Gather every valid pixel (min_depth..max_depth metres) of each cluster's voxels and measure the objects
     from those raw points."""
     k = len(clusters)
-    voxel_object = np.full(len(voxels), -1, dtype=np.int32)
-    for i, c in enumerate(clusters):
-        voxel_object[c] = i
+    voxel_object = cluster_labels(clusters, len(voxels))
     h, w = depth.shape
     d = to_warp(np.ascontiguousarray(depth, dtype=np.float32), float, device)
     kk = max(k, 1)

@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .camera import Intrinsics
+from .cluster import cluster_labels
 from .rows import columns, take
 
 
@@ -66,9 +67,7 @@ def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: n
             k = parent[k]
         return k
 
-    voxel_object = np.full(len(centroids) + 1, -1, dtype=np.int32)  # index -1 (no voxel) maps to -1
-    for k, o in enumerate(objects):
-        voxel_object[o] = k
+    voxel_object = np.append(cluster_labels(objects, len(centroids)), -1)  # index -1 (no voxel) maps to -1
     slot_object = np.append(voxel_object[slot_voxel], -1)  # slot -1 (pixel not hashed) maps to -1
     owner = None
     points = [take(centroids, o).astype(np.float64) for o in objects]

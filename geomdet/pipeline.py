@@ -190,14 +190,14 @@ class Pipeline:
         mask = np.zeros(len(voxels), dtype=bool)
         if objects:
             mask[np.concatenate(objects)] = True
-        if base is not None and objects:
-            cells = columns(np.compress(mask, voxels.grid, axis=0))
-            candidates = np.flatnonzero(base)
-            g = columns(take(voxels.grid, candidates))
-            near = np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
-                          (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
-            base = np.zeros(len(voxels), dtype=bool)
-            base[np.compress(near, candidates)] = True
+            if base is not None:
+                cells = columns(np.compress(mask, voxels.grid, axis=0))
+                candidates = np.flatnonzero(base)
+                g = columns(take(voxels.grid, candidates))
+                near = np.all((g >= cells.min(axis=1)[:, None] - BASE_STEPS) &
+                              (g <= cells.max(axis=1)[:, None] + BASE_STEPS), axis=0)
+                base = np.zeros(len(voxels), dtype=bool)
+                base[np.compress(near, candidates)] = True
         return base, dense_grid(voxels, mask if base is None else mask | base, device=self.device)
 
     def _merge_occluded(self, voxels, objects: list[np.ndarray], extents: list, fit, frame: Frame):
