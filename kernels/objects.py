@@ -43,8 +43,8 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
                   box3d_max: wp.array(dtype=wp.vec3), box2d: wp.array2d(dtype=float)):
     """For image row v0 + tid, columns u0..u1-1 where region is set (the boxes the objects project to): look up
     each valid pixel's voxel (also pixels the downsampling stride skipped), paint labels[v, u] = object + 1
-    (labels starts zeroed) and accumulate each object's pixel count, point sum, 3D box (metres, depth frame) and box in the colour
-    image (pixels: the point goes through depth->colour, then the colour intrinsics)."""
+    (labels starts zeroed) and accumulate each object's pixel count, point sum, 3D box (metres, depth frame) and
+    box in the colour image (pixels: the point goes through depth->colour, then the colour intrinsics)."""
     v = v0 + wp.tid()
     last_key = wp.int64(-1)
     last_slot = int(-1)

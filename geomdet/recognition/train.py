@@ -34,8 +34,9 @@ class TrainConfig:
     augmented ones, which stand in for the clutter of real scenes); min_prob: fixed floor on the size-gated top
     probability (the class must hold the majority; calibrating it rejected known objects in clutter and no more
     non-class objects); extent_percentile: class size ranges span these percentiles of the training crops'
-    extents; extent_margin: metres the ranges are widened by; per_class_cosine: also calibrate one cosine threshold per class
-    (same ``reject_quantile`` of that class's held-out crops) instead of one for all; seed: all randomness."""
+    extents; extent_margin: metres the ranges are widened by; per_class_cosine: also calibrate one cosine
+    threshold per class (same ``reject_quantile`` of that class's held-out crops) instead of one for all; seed: all
+    randomness."""
 
     arch: str = "small"
     input_size: int | None = None
