@@ -91,24 +91,26 @@ def _pixel_regions(voxels: VoxelCloud, clusters: list[np.ndarray], camera: Camer
     return out
 
 
-def pixel_box(extent: np.ndarray, width: int, height: int) -> list[int]:
-    """Projected extent [u_min, v_min, u_max, v_max] (pixel centres) -> [u0, v0, u1, v1] (u1, v1 exclusive),
-    clamped to the image."""
-    if not np.all(np.isfinite(extent)):
-        return [0, 0, 0, 0]
-    u0, v0 = np.floor(extent[:2] + 0.5).astype(int)
-    u1, v1 = np.floor(extent[2:] + 0.5).astype(int) + 1
-    return [int(np.clip(u0, 0, width)), int(np.clip(v0, 0, height)),
-            int(np.clip(u1, 0, width)), int(np.clip(v1, 0, height))]
+def pixel_boxes(extents: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(K, 4) projected extents [u_min, v_min, u_max, v_max] (pixel centres) -> (K, 4) int [u0, v0, u1, v1]
+    (u1, v1 exclusive), clamped to the image; all zero where an extent is not finite."""
+    e = np.asarray(extents, dtype=np.float64).reshape(-1, 4)
+    finite = np.all(np.isfinite(e), axis=1)
+    boxes = np.floor(np.where(finite[:, None], e, 0.0) + 0.5).astype(np.int64) + [0, 0, 1, 1]
+    boxes = np.clip(boxes, 0, [width, height, width, height])
+    boxes[~finite] = 0
+    return boxes
 
 
-def grow_box(box: list[int], border: float, width: int, height: int) -> list[int]:
-    """Grow a [u0, v0, u1, v1] pixel box by `border` of its size (half on each side; paper: 40 %) and clamp."""
-    u0, v0, u1, v1 = box
-    du = 0.5 * border * (u1 - u0)
-    dv = 0.5 * border * (v1 - v0)
-    return [int(max(0, np.floor(u0 - du))), int(max(0, np.floor(v0 - dv))),
-            int(min(width, np.ceil(u1 + du))), int(min(height, np.ceil(v1 + dv)))]
+def grow_boxes(boxes: np.ndarray, border: float, width: int, height: int) -> np.ndarray:
+    """Grow (K, 4) [u0, v0, u1, v1] pixel boxes by `border` of their size (half on each side; paper: 40 %) and
+    clamp them to the image."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    du = 0.5 * border * (b[:, 2] - b[:, 0])
+    dv = 0.5 * border * (b[:, 3] - b[:, 1])
+    return np.stack([np.maximum(0, np.floor(b[:, 0] - du)), np.maximum(0, np.floor(b[:, 1] - dv)),
+                     np.minimum(width, np.ceil(b[:, 2] + du)), np.minimum(height, np.ceil(b[:, 3] + dv))],
+                    axis=1).astype(np.int64)
 
 
 def table_extent(points: np.ndarray, plane: PlaneFit) -> tuple[np.ndarray, float, float]:

@@ -9,7 +9,7 @@ import warp as wp
 
 from .cluster import cluster_voxels, components_to_clusters, dense_grid, grow_objects
 from .frame import Frame
-from .objects import grow_box, object_pixels, pixel_box, table_extent
+from .objects import grow_boxes, object_pixels, pixel_boxes, table_extent
 from .occlusion import merge_occluded
 from .plane import find_support
 from .result import DetectedObject, Detection, Plane
@@ -306,10 +306,11 @@ class Pipeline:
                               self.device)
         cw, ch = frame.camera.color.width, frame.camera.color.height
         border = getattr(self.classifier, "border", cfg.border) if self.classifier is not None else cfg.border
+        boxes = pixel_boxes(stats.image_extent, cw, ch)
+        crops = grow_boxes(boxes, border, cw, ch).tolist()
         objects = []
-        for k, c in enumerate(objects_pts):
-            box = pixel_box(stats.image_extent[k], cw, ch)
-            objects.append(DetectedObject(box=box, crop=grow_box(box, border, cw, ch),
+        for k, (c, box) in enumerate(zip(objects_pts, boxes.tolist())):
+            objects.append(DetectedObject(box=box, crop=crops[k],
                                           position=stats.centroids[k].tolist(), box_min=stats.box_min[k].tolist(),
                                           box_max=stats.box_max[k].tolist(), extent=extents[k].tolist(),
                                           n_points=int(stats.counts[k]), n_voxels=len(c)))

@@ -51,6 +51,66 @@ def deproject(depth: np.ndarray, intrinsics: Intrinsics, device: str = "cpu") ->
     return points.numpy()
 
 
+class VoxelTable:
+    """A voxel hash table on a device: per slot the key, fixed-point point sums and pixel count, plus the slot ->
+    voxel map and compaction scratch. Capacities are powers of two; buffers change only with the capacity."""
+
+    def __init__(self, device: str, capacity: int, smallest: int = 1 << 10, largest: int | None = None):
+        self.device = device
+        self.capacity = 0
+        self._smallest, self._largest = smallest, largest
+        self.reserve(capacity)
+
+    def reserve(self, capacity: int) -> None:
+        """Make room for at least `capacity` slots (at least `smallest`; ValueError beyond `largest`)."""
+        capacity = max(self._smallest, 1 << int(np.ceil(np.log2(max(capacity, 1)))))
+        if self._largest is not None and capacity > self._largest:
+            raise ValueError(f"the frames need a hash table of {capacity} slots, at most {self._largest}: "
+                             "pass fewer frames")
+        if capacity == self.capacity:
+            return
+        dev = self.device
+        self.capacity = capacity
+        self.keys = wp.empty(capacity, dtype=wp.int64, device=dev)
+        self.sums = wp.empty((capacity, 3), dtype=wp.int64, device=dev)
+        self.counts = wp.empty(capacity, dtype=wp.int32, device=dev)
+        self.slot_voxel = wp.empty(capacity, dtype=wp.int32, device=dev)
+        self.n_keys = wp.empty(2, dtype=wp.int32, device=dev)
+        self._occupied = wp.empty(capacity, dtype=wp.int32, device=dev)
+        self._offsets = wp.empty(capacity, dtype=wp.int32, device=dev)
+
+    def fill(self, insert) -> int:
+        """Empty the table and call insert() (a launch adding points to keys, sums, counts and n_keys) until
+        everything fits at half load, growing the table; the number of voxels."""
+        while True:
+            self.keys.fill_(-1)
+            self.sums.zero_()
+            self.counts.zero_()
+            self.n_keys.zero_()
+            insert()
+            n, overflow = (int(x) for x in self.n_keys.numpy())
+            if overflow == 0 and 2 * n <= self.capacity:
+                return n
+            self.reserve(max(4 * n, 2 * self.capacity))
+
+    def by_key(self, n: int) -> tuple[wp.array, wp.array, wp.array]:
+        """The n occupied slots compacted in slot order, the keys sorted, and for each sorted key its position
+        in the compacted list (arrays of 2n, the radix sort's scratch)."""
+        dev = self.device
+        m = max(2 * n, 2)
+        keys = wp.empty(m, dtype=wp.int64, device=dev)
+        slots = wp.empty(m, dtype=wp.int32, device=dev)
+        order = wp.empty(m, dtype=wp.int32, device=dev)
+        wp.launch(kv.mark_occupied, dim=self.capacity, inputs=[self.keys], outputs=[self._occupied], device=dev)
+        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
+        wp.launch(kv.gather_voxels, dim=self.capacity, inputs=[self.keys, self._offsets], outputs=[keys, slots],
+                  device=dev)
+        wp.launch(kv.iota, dim=m, outputs=[order], device=dev)
+        if n > 1:
+            wp.utils.radix_sort_pairs(keys, order, n)
+        return slots, keys, order
+
+
 class VoxelHasher:
     """Voxel-hash downsampling with buffers reused across frames; the table grows when a frame overflows it."""
 
@@ -61,23 +121,8 @@ class VoxelHasher:
         # CUDA threads race for hash slots, so voxels are sorted by key to make their order reproducible;
         # the CPU runs threads in order and needs no sort.
         self._sort = cuda
-        self._capacity = 0
         self._shape = None
-        self._reserve(capacity)
-
-    def _reserve(self, capacity: int):
-        capacity = 1 << max(10, int(np.ceil(np.log2(capacity))))
-        if capacity == self._capacity:
-            return
-        dev = self.device
-        self._capacity = capacity
-        self._keys = wp.empty(capacity, dtype=wp.int64, device=dev)
-        self._sums = wp.empty((capacity, 3), dtype=wp.int64, device=dev)
-        self._counts = wp.empty(capacity, dtype=wp.int32, device=dev)
-        self._occupied = wp.empty(capacity, dtype=wp.int32, device=dev)
-        self._offsets = wp.empty(capacity, dtype=wp.int32, device=dev)
-        self._slot_voxel = wp.empty(capacity, dtype=wp.int32, device=dev)
-        self._n_keys = wp.empty(2, dtype=wp.int32, device=dev)
+        self._table = VoxelTable(device, capacity)
 
     def __call__(self, depth: np.ndarray, intrinsics: Intrinsics, leaf: float, min_depth: float = 0.1,
                  max_depth: float = 4.0, stride: int = 1) -> VoxelCloud:
@@ -86,31 +131,24 @@ class VoxelHasher:
         d = to_warp(np.ascontiguousarray(depth, dtype=np.float32), float, dev)
         pixel_slot = self._pixel_slots(d.shape, stride)
         i = intrinsics
-        while True:
-            self._keys.fill_(-1)
-            self._sums.zero_()
-            self._counts.zero_()
-            self._n_keys.zero_()
-            run = min(self._run, d.shape[1])
-            wp.launch(kv.hash_pixels, dim=d.shape[0] * -(-d.shape[1] // run),
-                      inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / float(leaf), float(min_depth), float(max_depth), int(stride), run,
-                              self._keys, self._sums, self._counts, self._n_keys, pixel_slot], device=dev)
-            n, overflow = (int(x) for x in self._n_keys.numpy())
-            if overflow == 0 and 2 * n <= self._capacity:
-                break
-            self._reserve(max(4 * n, 2 * self._capacity))
+        table = self._table
+        run = min(self._run, d.shape[1])
+        n = table.fill(lambda: wp.launch(
+            kv.hash_pixels, dim=d.shape[0] * -(-d.shape[1] // run),
+            inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / float(leaf), float(min_depth), float(max_depth),
+                    int(stride), run, table.keys, table.sums, table.counts, table.n_keys, pixel_slot], device=dev))
         order, slots = self._compact(n)
         centroids = wp.empty(n, dtype=wp.vec3, device=dev)
         counts = wp.empty(n, dtype=wp.int32, device=dev)
         grid = wp.empty(n, dtype=wp.vec3i, device=dev)
-        self._slot_voxel.fill_(-1)
+        table.slot_voxel.fill_(-1)
         if n:
-            wp.launch(kv.finish_voxels, dim=n, inputs=[order, slots, self._keys, self._sums, self._counts],
-                      outputs=[self._slot_voxel, centroids, counts, grid], device=dev)
+            wp.launch(kv.finish_voxels, dim=n, inputs=[order, slots, table.keys, table.sums, table.counts],
+                      outputs=[table.slot_voxel, centroids, counts, grid], device=dev)
         return VoxelCloud(centroids=centroids.numpy().reshape(-1, 3), counts=counts.numpy(),
-                          grid=grid.numpy().reshape(-1, 3), leaf=float(leaf), slot_voxel=self._slot_voxel.numpy(),
-                          pixel_slot=pixel_slot.numpy(), wp_centroids=centroids, wp_grid=grid, wp_keys=self._keys,
-                          wp_slot_voxel=self._slot_voxel, wp_pixel_slot=pixel_slot)
+                          grid=grid.numpy().reshape(-1, 3), leaf=float(leaf), slot_voxel=table.slot_voxel.numpy(),
+                          pixel_slot=pixel_slot.numpy(), wp_centroids=centroids, wp_grid=grid, wp_keys=table.keys,
+                          wp_slot_voxel=table.slot_voxel, wp_pixel_slot=pixel_slot)
 
     def _pixel_slots(self, shape: tuple, stride: int) -> wp.array:
         """The (H, W) pixel -> slot buffer, reused across frames of one shape and stride: hash_pixels rewrites the
@@ -125,16 +163,9 @@ class VoxelHasher:
     def _compact(self, n: int) -> tuple[wp.array, wp.array]:
         """The n occupied slots as a dense list in slot order, and the order voxels take them in (by key on CUDA,
         where the slots fill in a racy order; slot order on the CPU, compacted in numpy)."""
+        if self._sort:
+            slots, _, order = self._table.by_key(n)
+            return order, slots
         dev = self.device
-        order = to_warp(np.arange(max(2 * n, 2), dtype=np.int32), wp.int32, dev)
-        if not self._sort:
-            return order, to_warp(np.flatnonzero(self._keys.numpy() != -1).astype(np.int32), wp.int32, dev)
-        wp.launch(kv.mark_occupied, dim=self._capacity, inputs=[self._keys], outputs=[self._occupied], device=dev)
-        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
-        keys = wp.empty(max(2 * n, 2), dtype=wp.int64, device=dev)
-        slots = wp.empty(max(2 * n, 2), dtype=wp.int32, device=dev)
-        wp.launch(kv.gather_voxels, dim=self._capacity, inputs=[self._keys, self._offsets], outputs=[keys, slots],
-                  device=dev)
-        if n > 1:
-            wp.utils.radix_sort_pairs(keys, order, n)
-        return order, slots
+        return (to_warp(np.arange(max(2 * n, 2), dtype=np.int32), wp.int32, dev),
+                to_warp(np.flatnonzero(self._table.keys.numpy() != -1).astype(np.int32), wp.int32, dev))

@@ -2,22 +2,38 @@
 import warp as wp
 
 
-@wp.kernel
-def plane_hypotheses(points: wp.array(dtype=wp.vec3), seed: int, min_edge: float, planes: wp.array(dtype=wp.vec4)):
-    """planes[h] = plane through three random points (unit normal n, offset d: n.p + d = 0); zero if degenerate."""
-    h = wp.tid()
-    state = wp.rand_init(seed, h)
-    n = points.shape[0]
+@wp.func
+def triplet_plane(points: wp.array(dtype=wp.vec3), n: int, state: wp.uint32, min_edge: float):
+    """Plane through three random points of points[:n] (unit normal n, offset d: n.p + d = 0); zero if
+    degenerate (edges or area below min_edge)."""
     a = points[wp.randi(state, 0, n)]
     b = points[wp.randi(state, 0, n)]
     c = points[wp.randi(state, 0, n)]
     normal = wp.cross(b - a, c - a)
     length = wp.length(normal)
     if length < min_edge * min_edge or wp.length(b - a) < min_edge or wp.length(c - a) < min_edge:
-        planes[h] = wp.vec4(0.0, 0.0, 0.0, 0.0)
-        return
+        return wp.vec4(0.0, 0.0, 0.0, 0.0)
     normal = normal / length
-    planes[h] = wp.vec4(normal[0], normal[1], normal[2], -wp.dot(normal, a))
+    return wp.vec4(normal[0], normal[1], normal[2], -wp.dot(normal, a))
+
+
+@wp.func
+def smallest_axis(cov: wp.mat33):
+    """Unit eigenvector of the smallest eigenvalue of a covariance: the normal of the least-squares plane."""
+    q, e = wp.eig3(cov)
+    k = int(0)
+    if e[1] < e[k]:
+        k = 1
+    if e[2] < e[k]:
+        k = 2
+    return wp.vec3(q[0, k], q[1, k], q[2, k])
+
+
+@wp.kernel
+def plane_hypotheses(points: wp.array(dtype=wp.vec3), seed: int, min_edge: float, planes: wp.array(dtype=wp.vec4)):
+    """planes[h] = plane through three random points; zero if degenerate."""
+    h = wp.tid()
+    planes[h] = triplet_plane(points, points.shape[0], wp.rand_init(seed, h), min_edge)
 
 
 PLANES_PER_THREAD = wp.constant(4)  # score_planes scores this many consecutive hypotheses per thread
@@ -35,13 +51,11 @@ def score(q: wp.vec4, count: int):
     return wp.where(wp.length_sq(wp.vec3(q[0], q[1], q[2])) == 0.0, -1, count)
 
 
-@wp.kernel
-def score_planes(planes: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3), threshold: float,
-                 scores: wp.array(dtype=wp.int32)):
-    """scores[h] = number of points within threshold (metres) of plane h; -1 for a degenerate hypothesis. Each
-    thread scores PLANES_PER_THREAD consecutive hypotheses (planes is padded with zeros to a multiple), loading
-    each point once for all of them."""
-    h = wp.tid() * PLANES_PER_THREAD
+@wp.func
+def score_block(planes: wp.array(dtype=wp.vec4), h: int, points: wp.array(dtype=wp.vec3), n: int, threshold: float,
+                scores: wp.array(dtype=wp.int32)):
+    """scores[h + k] for the PLANES_PER_THREAD hypotheses from h on, against points[:n], loading each point once
+    for all of them."""
     q0 = planes[h]
     q1 = planes[h + 1]
     q2 = planes[h + 2]
@@ -50,7 +64,7 @@ def score_planes(planes: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3
     c1 = int(0)
     c2 = int(0)
     c3 = int(0)
-    for i in range(points.shape[0]):
+    for i in range(n):
         p = points[i]
         c0 += near(q0, p, threshold)
         c1 += near(q1, p, threshold)
@@ -60,6 +74,14 @@ def score_planes(planes: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3
     scores[h + 1] = score(q1, c1)
     scores[h + 2] = score(q2, c2)
     scores[h + 3] = score(q3, c3)
+
+
+@wp.kernel
+def score_planes(planes: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3), threshold: float,
+                 scores: wp.array(dtype=wp.int32)):
+    """scores[h] = number of points within threshold (metres) of plane h; -1 for a degenerate hypothesis. Each
+    thread scores PLANES_PER_THREAD consecutive hypotheses (planes is padded with zeros to a multiple)."""
+    score_block(planes, wp.tid() * PLANES_PER_THREAD, points, points.shape[0], threshold, scores)
 
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})

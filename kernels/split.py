@@ -7,6 +7,7 @@ camera than its own tangent plane: ((mean of neighbours) - centroid) . normal > 
 import warp as wp
 
 from .components import window_hi, window_lo
+from .ransac import smallest_axis
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
@@ -40,13 +41,7 @@ def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
     if threshold >= 0.0 and wp.dot(mean, mean) < 0.81 * threshold * threshold:
         return  # |mean . normal| <= |mean| < threshold for the unit normal: no crease, skip the eigensolve
     cov = cov / float(n) - wp.outer(mean, mean)
-    q, e = wp.eig3(cov)
-    k = int(0)
-    if e[1] < e[k]:
-        k = 1
-    if e[2] < e[k]:
-        k = 2
-    normal = wp.vec3(q[0, k], q[1, k], q[2, k])
+    normal = smallest_axis(cov)
     if wp.dot(normal, c) > 0.0:
         normal = -normal
     if wp.dot(mean, normal) > threshold:

@@ -133,7 +133,7 @@ def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx
     sy = wp.float64(0.0)
     sz = wp.float64(0.0)
     n = int(0)
-    for u in range(u0, u1, stride):
+    for u in range((u0 + stride - 1) / stride * stride, u1, stride):  # the stride grid, wherever the run starts
         slot_out = int(-1)
         z = depth[v, u]
         if z >= min_depth and z <= max_depth:
@@ -167,6 +167,13 @@ def mark_occupied(keys: wp.array(dtype=wp.int64), occupied: wp.array(dtype=wp.in
 
 
 @wp.kernel
+def iota(values: wp.array(dtype=wp.int32)):
+    """values[i] = i."""
+    i = wp.tid()
+    values[i] = i
+
+
+@wp.kernel
 def gather_voxels(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=wp.int32),
                   voxel_keys: wp.array(dtype=wp.int64), voxel_slot: wp.array(dtype=wp.int32)):
     """Compact the occupied slots into a dense voxel list (slot order)."""
@@ -177,6 +184,14 @@ def gather_voxels(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=wp.int
         voxel_slot[i] = s
 
 
+@wp.func
+def voxel_centroid(sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32), slot: int):
+    """Mean of the points (metres) a slot's pixels added in fixed point."""
+    inv = wp.float64(1.0) / (wp.float64(counts[slot]) * wp.float64(FIXED_POINT))
+    return wp.vec3(float(wp.float64(sums[slot, 0]) * inv), float(wp.float64(sums[slot, 1]) * inv),
+                   float(wp.float64(sums[slot, 2]) * inv))
+
+
 @wp.kernel
 def finish_voxels(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(dtype=wp.int32),
                   keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
@@ -185,11 +200,8 @@ def finish_voxels(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(dtype=wp
     """Voxel i (sorted by key) gets its centroid (metres), pixel count and grid coordinate; its slot maps back to i."""
     i = wp.tid()
     s = voxel_slot[order[i]]
-    n = counts[s]
-    inv = wp.float64(1.0) / (wp.float64(n) * wp.float64(FIXED_POINT))
-    centroids[i] = wp.vec3(float(wp.float64(sums[s, 0]) * inv), float(wp.float64(sums[s, 1]) * inv),
-                           float(wp.float64(sums[s, 2]) * inv))
-    voxel_count[i] = n
+    centroids[i] = voxel_centroid(sums, counts, s)
+    voxel_count[i] = counts[s]
     voxel_grid[i] = unpack_key(keys[s])
     slot_voxel[s] = i
 
