@@ -138,6 +138,7 @@ def run(args) -> int:
             pipe.detect_batch(batch)
             times.append(time.perf_counter() - t)
         result["batch"] = {"size": args.batch, "ms": med(times) * 1e3, "fps": args.batch / med(times)}
+        result["batch_paper"] = bench_batch_proposals(batch, cfg, args.device, max(5, args.repeat))
     if args.plot:
         plot(result, args.plot)
     if args.json:
@@ -159,8 +160,37 @@ def run(args) -> int:
           + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
     if args.batch:
         b = result["batch"]
-        print(f"batch of {b['size']}: {b['ms']:.1f} ms, {b['fps']:.0f} frames/s")
+        print(f"batch of {b['size']} (detect_batch, the full pipeline per frame): {b['ms']:.1f} ms, "
+              f"{b['fps']:.0f} frames/s")
+        b = result["batch_paper"]
+        print(f"batch of {b['size']} (geomdet.batch, the paper's stages, one launch per step): {b['ms']:.2f} ms, "
+              f"{b['fps']:.0f} frames/s; depth already on the device: {b['device_ms']:.2f} ms, "
+              f"{b['device_fps']:.0f} frames/s")
     return 0
+
+
+def bench_batch_proposals(frames: list[Frame], cfg, device: str, repeat: int) -> dict:
+    """Median time of geomdet.batch.BatchProposals on one batch, from host frames and from a depth stack already
+    on the device (after a warm-up call each; the result's arrays come back to the host in both)."""
+    import warp as wp
+
+    from .batch import BatchProposals
+
+    propose = BatchProposals(cfg, device)
+    depth = wp.array(np.stack([f.depth for f in frames]), dtype=float, device=device)
+    runs = {"host": lambda: propose(frames), "device": lambda: propose.propose_depth(depth, frames[0].camera)}
+    times = {}
+    for name, run in runs.items():
+        run()
+        t = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            run()
+            t.append(time.perf_counter() - t0)
+        times[name] = float(np.median(t))
+    n = len(frames)
+    return {"size": n, "ms": times["host"] * 1e3, "fps": n / times["host"], "device_ms": times["device"] * 1e3,
+            "device_fps": n / times["device"]}
 
 
 def plot(result: dict, path: str) -> None:

@@ -63,3 +63,21 @@ def test_pipeline_cuda_matches_cpu_and_repeats(frame):
     for a, b in zip(sorted(c.objects, key=lambda o: o.position), sorted(g1.objects, key=lambda o: o.position)):
         assert np.linalg.norm(np.subtract(a.position, b.position)) < 0.002
         assert abs(a.n_points - b.n_points) <= 0.02 * a.n_points
+
+
+def test_batch_cuda_equals_cpu(samples):
+    """geomdet.batch gives the same proposals on both devices: the same voxels, planes and objects, its sums being
+    fixed point over the same lanes."""
+    from geomdet.batch import BatchProposals
+    from geomdet.bench import load_frames
+
+    frames = load_frames(samples, CameraModel.load(samples / "camera.json"))
+    cpu = BatchProposals(device="cpu")(frames)
+    gpu = BatchProposals(device="cuda:0")(frames)
+    for a, b in zip(cpu, gpu):
+        assert np.degrees(np.arccos(min(1.0, abs(np.dot(a.plane.normal, b.plane.normal))))) < 0.01
+        assert abs(a.plane.d - b.plane.d) < 1e-5 and a.plane.n_inliers == b.plane.n_inliers
+        assert [o.n_voxels for o in a.objects] == [o.n_voxels for o in b.objects]
+        assert [o.box for o in a.objects] == [o.box for o in b.objects]
+        for x, y in zip(a.objects, b.objects):
+            np.testing.assert_allclose(x.position, y.position, atol=1e-6)
