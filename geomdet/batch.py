@@ -43,7 +43,9 @@ class BatchProposals:
         wp.init()
         self.config = config or ProposalConfig()
         self.device = str(wp.get_device(device))
-        self._run = 16 if wp.get_device(self.device).is_cuda else 1 << 30  # pixels per thread along a row
+        self._cuda = wp.get_device(self.device).is_cuda
+        self._staging = None  # pinned host buffer the frames of a CUDA batch are stacked into
+        self._run = 16 if self._cuda else 1 << 30  # pixels per thread along a row
         self._table = VoxelTable(self.device, 1 << 15, smallest=1 << 15, largest=MAX_SLOTS)
 
     def __call__(self, frames: list[Frame]) -> list[Detection]:
@@ -52,16 +54,25 @@ class BatchProposals:
             return []
         camera = frames[0].camera
         for k, f in enumerate(frames):
-            if f.camera != camera:
+            if f.camera is not camera and f.camera != camera:
                 raise ValueError(f"frame {k} has another camera than frame 0: a batch is of one camera")
-        return self.propose_depth(np.stack([f.depth for f in frames]), camera)
+        depths = [f.depth for f in frames]
+        if not self._cuda:
+            return self.propose_depth(np.stack(depths), camera)
+        shape = (len(depths),) + depths[0].shape
+        if self._staging is None or self._staging.shape != shape:
+            self._staging = wp.empty(shape, dtype=float, device="cpu", pinned=True)  # page-locked: a fast copy
+        np.stack(depths, out=self._staging.numpy())
+        return self.propose_depth(self._staging, camera)
 
     def propose_depth(self, depth, camera: CameraModel) -> list[Detection]:
-        """Proposals for a (B, H, W) stack of depth images in metres (numpy, or a Warp array already on the
-        device: no copy), 0 = invalid."""
+        """Proposals for a (B, H, W) stack of depth images in metres (numpy, or a Warp array: no copy when it
+        is on the batch's device), 0 = invalid."""
         t_start = time.perf_counter()
         d = self._depth_stack(depth, camera)
         b = d.shape[0]
+        if b > 1 and not self._cuda:  # one thread: a frame at a time keeps the hash table in cache
+            return [det for k in range(b) for det in self.propose_depth(d[k:k + 1], camera)]
         voxels = self._voxels(self._hash(d, camera), b)
         planes, inliers = self._planes(voxels, b)
         objects = self._objects(voxels, planes, b)
@@ -91,7 +102,7 @@ class BatchProposals:
         if d.ndim != 3 or d.dtype != wp.float32:
             raise ValueError(f"depth must be a (B, H, W) float32 stack, got {d.ndim} dimensions of {d.dtype}")
         if str(d.device) != self.device:
-            raise ValueError(f"depth is on {d.device}, the batch runs on {self.device}")
+            d = wp.clone(d, device=self.device)
         b, h, w = d.shape
         if (h, w) != camera.depth.shape:
             raise ValueError(f"depth images are {w}x{h} but the camera says {camera.depth.width}x"
@@ -229,10 +240,9 @@ class BatchProposals:
                 per_frame[f].append(DetectedObject(box=box, crop=crop, position=position, box_min=lo, box_max=hi,
                                                    extent=extent, n_points=n_points, n_voxels=n_voxels))
         out = []
-        for f, objects in enumerate(per_frame):
-            q = planes[f]
-            plane = Plane(tuple(float(x) for x in q[:3]), float(q[3]), int(inliers[f])) if np.any(q[:3]) else None
-            warnings = (["no valid depth in range"] if voxels[f] < 3 else ["no supporting plane found"] if plane is None
+        for objects, q, n_inliers, n_voxels in zip(per_frame, planes.tolist(), inliers.tolist(), voxels.tolist()):
+            plane = Plane(tuple(q[:3]), q[3], n_inliers) if any(q[:3]) else None
+            warnings = (["no valid depth in range"] if n_voxels < 3 else ["no supporting plane found"] if plane is None
                         else [] if objects else ["nothing stands on the plane"])
             out.append(Detection(objects, plane, {"total": ms_per_frame}, None, warnings))
         return out

@@ -28,7 +28,9 @@ def add_arguments(p):
     p.add_argument("--device", default="cpu", help="Warp device for geomdet: cpu or cuda:N")
     p.add_argument("--model", help="also classify every object with this model folder ('default': the shipped one)")
     p.add_argument("--config", help="JSON file of ProposalConfig overrides")
-    p.add_argument("--batch", type=int, default=0, help="also time detect_batch on batches of this many frames")
+    p.add_argument("--batch", type=batch_sizes, default=[],
+                   help="also time batches of this many frames (the bundled ones repeated): detect_batch for the "
+                        "first size, geomdet.batch for each of a comma-separated list, e.g. 8,64,256")
     p.add_argument("--no-open3d", action="store_true", help="skip the Open3D baseline")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--plot", help="write a bar chart of the stage medians to this PNG")
@@ -130,15 +132,17 @@ def run(args) -> int:
         result["speedup"]["matched"] = med(theirs["total"]) / med(matched)
         result["open3d_objects_per_frame"] = med(counts_o3d)
     if args.batch:
-        batch = (frames * (args.batch // len(frames) + 1))[: args.batch]
+        batch = repeat_frames(frames, args.batch[0])
         pipe.detect_batch(batch)
         times = []
         for _ in range(max(3, args.repeat // 2)):
             t = time.perf_counter()
             pipe.detect_batch(batch)
             times.append(time.perf_counter() - t)
-        result["batch"] = {"size": args.batch, "ms": med(times) * 1e3, "fps": args.batch / med(times)}
-        result["batch_paper"] = bench_batch_proposals(batch, cfg, args.device, max(5, args.repeat))
+        result["batch"] = {"size": len(batch), "ms": med(times) * 1e3, "fps": len(batch) / med(times)}
+        result["batch_paper"] = [bench_batch_proposals(repeat_frames(frames, n), cfg, args.device, max(5, args.repeat))
+                                 for n in tqdm(args.batch, desc="batches", unit="size", file=sys.stderr,
+                                               disable=args.json)]
     if args.plot:
         plot(result, args.plot)
     if args.json:
@@ -162,11 +166,24 @@ def run(args) -> int:
         b = result["batch"]
         print(f"batch of {b['size']} (detect_batch, the full pipeline per frame): {b['ms']:.1f} ms, "
               f"{b['fps']:.0f} frames/s")
-        b = result["batch_paper"]
-        print(f"batch of {b['size']} (geomdet.batch, the paper's stages, one launch per step): {b['ms']:.2f} ms, "
-              f"{b['fps']:.0f} frames/s; depth already on the device: {b['device_ms']:.2f} ms, "
-              f"{b['device_fps']:.0f} frames/s")
+        print("geomdet.batch (the paper's stages, one launch per step for the whole batch):")
+        print(f"{'batch':>6s} {'ms':>9s} {'frames/s':>9s}   {'ms':>9s} {'frames/s':>9s}  (depth already on {pipe.device})")
+        for b in result["batch_paper"]:
+            print(f"{b['size']:6d} {b['ms']:9.2f} {b['fps']:9.0f}   {b['device_ms']:9.2f} {b['device_fps']:9.0f}")
     return 0
+
+
+def batch_sizes(text: str) -> list[int]:
+    """--batch: one size or a comma-separated list of sizes (frames, >= 1)."""
+    sizes = [int(x) for x in text.split(",") if x.strip()]
+    if not sizes or min(sizes) < 1:
+        raise ValueError(f"batch sizes must be positive integers, got {text!r}")
+    return sizes
+
+
+def repeat_frames(frames: list[Frame], n: int) -> list[Frame]:
+    """n frames: the given ones repeated in order."""
+    return (frames * (n // len(frames) + 1))[:n]
 
 
 def bench_batch_proposals(frames: list[Frame], cfg, device: str, repeat: int) -> dict:

@@ -91,7 +91,8 @@ class VoxelTable:
             n, overflow = (int(x) for x in self.n_keys.numpy())
             if overflow == 0 and 2 * n <= self.capacity:
                 return n
-            self.reserve(max(4 * n, 2 * self.capacity))
+            grow = max(4 * n, 2 * self.capacity)  # room for the next frames too, unless that is over the limit
+            self.reserve(grow if self._largest is None or 2 * n > self._largest else min(grow, self._largest))
 
     def by_key(self, n: int) -> tuple[wp.array, wp.array, wp.array]:
         """The n occupied slots compacted in slot order, the keys sorted, and for each sorted key its position

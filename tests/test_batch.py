@@ -187,3 +187,19 @@ def test_batch_mosd_separated_objects_found_once(mosd):
         dist = np.linalg.norm(got[:, None] - want[None], axis=2)
         assert sorted(dist.argmin(axis=1).tolist()) == list(range(len(want))), f"{name}: objects matched twice"
         assert dist.min(axis=0).max() < 0.015, f"{name}: centroid off by {dist.min(axis=0).max() * 100:.1f} cm"
+
+
+def test_batch_table_grows_to_its_limit_and_then_says_so(frames):
+    """A batch whose voxels need more than the table's initial size grows it up to the limit, and past the limit
+    the error names the cause (with a limit of 2^16 slots, at half load: 3 bundled frames fit, 7 do not)."""
+    from geomdet.voxels import VoxelTable
+
+    small = BatchProposals()
+    small._table = VoxelTable("cpu", 1 << 10, smallest=1 << 10, largest=1 << 16)
+    stack = np.stack([f.depth for f in frames[:3]])
+    want = BatchProposals().downsample(stack, frames[0].camera)
+    got = small.downsample(stack, frames[0].camera)
+    assert all(np.array_equal(a["grid"], b["grid"]) and np.array_equal(a["counts"], b["counts"])
+               for a, b in zip(got, want))
+    with pytest.raises(ValueError, match="fewer frames"):
+        small.downsample(np.stack([f.depth for f in frames]), frames[0].camera)

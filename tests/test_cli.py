@@ -96,6 +96,15 @@ def test_bench_json_reports_both_pipelines():
     assert r["speedup"]["total"] > 0 and r["objects_per_frame"] >= 1
 
 
+def test_bench_times_the_batched_path_per_size():
+    r = json.loads(geomdet("bench", "--repeat", "1", "--no-open3d", "--batch", "2,3", "--json").stdout)
+    assert r["batch"]["size"] == 2 and r["batch"]["fps"] > 0
+    assert [b["size"] for b in r["batch_paper"]] == [2, 3]
+    assert all(b["fps"] > 0 and b["device_fps"] > 0 for b in r["batch_paper"])
+    p = geomdet("bench", "--batch", "0", check=False)
+    assert p.returncode == 2 and "--batch" in p.stderr
+
+
 def test_eval_seg_on_bundled_samples(samples):
     r = json.loads(geomdet("eval-seg", "--frames", samples, "--json").stdout)
     ours, paper = r["geomdet"]["overall"], r["paper clustering (split and merge off)"]["overall"]

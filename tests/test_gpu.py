@@ -75,7 +75,8 @@ def test_batch_cuda_equals_cpu(samples):
     cpu = BatchProposals(device="cpu")(frames)
     gpu = BatchProposals(device="cuda:0")(frames)
     for a, b in zip(cpu, gpu):
-        assert np.degrees(np.arccos(min(1.0, abs(np.dot(a.plane.normal, b.plane.normal))))) < 0.01
+        # the float32 eigensolve may round differently: normals within 1e-4 rad, offsets within 10 um
+        assert np.linalg.norm(np.subtract(a.plane.normal, b.plane.normal)) < 1e-4
         assert abs(a.plane.d - b.plane.d) < 1e-5 and a.plane.n_inliers == b.plane.n_inliers
         assert [o.n_voxels for o in a.objects] == [o.n_voxels for o in b.objects]
         assert [o.box for o in a.objects] == [o.box for o in b.objects]
