@@ -1,7 +1,7 @@
 """Batched proposals: the paper's Algorithm 1 for many frames at once (kernels in geomdet.kernels.batch).
 
-For throughput (recorded datasets, several cameras, the GPU): each step is one launch for the whole batch, and
-the host waits for the device three times per batch. It runs the paper's stages only: voxel downsample of the
+For throughput (recorded datasets, several cameras, the GPU): each step is one launch for the whole batch; the
+host waits on the device for two counts (voxels, objects) and then copies the results back. It runs the paper's stages only: voxel downsample of the
 points in the pass-through box, the dominant RANSAC plane refined by least squares, its inliers and whatever
 is outside the height band dropped, Euclidean clusters of min..max voxels, each with its centroid, 3D box and
 the image box of that 3D box projected into the colour image (paper eq. 1). None of `Pipeline`'s rules beyond
@@ -134,8 +134,9 @@ class BatchProposals:
         """The batch's voxels sorted by key (so by frame): centroids, cells, frames, slots, per-frame ranges."""
         dev, table = self.device, self._table
         slots, keys, order = table.by_key(n)
-        v = {"n": n, "centroids": wp.empty(n, dtype=wp.vec3, device=dev), "grid": wp.empty(n, dtype=wp.vec3i, device=dev),
-             "frame": wp.empty(n, dtype=wp.int32, device=dev), "slot": wp.empty(n, dtype=wp.int32, device=dev),
+        v = {"n": n, "centroids": wp.empty(n, dtype=wp.vec3, device=dev),
+             "grid": wp.empty(n, dtype=wp.vec3i, device=dev), "frame": wp.empty(n, dtype=wp.int32, device=dev),
+             "slot": wp.empty(n, dtype=wp.int32, device=dev),
              "start": wp.zeros(b, dtype=wp.int32, device=dev), "end": wp.zeros(b, dtype=wp.int32, device=dev)}
         table.slot_voxel.fill_(-1)
         if n:
@@ -190,8 +191,7 @@ class BatchProposals:
         offsets = wp.array(half_neighbourhood(reach), dtype=wp.vec3i, device=dev)
         wp.launch(kb.link_frame_voxels, dim=n,
                   inputs=[v["grid"], v["frame"], v["centroids"], v["keep"], self._table.keys, self._table.slot_voxel,
-                          offsets,
-                          cfg.cluster_tolerance], outputs=[v["parent"]], device=dev)
+                          offsets, cfg.cluster_tolerance], outputs=[v["parent"]], device=dev)
         root = wp.empty(n, dtype=wp.int32, device=dev)
         size = wp.zeros(n, dtype=wp.int32, device=dev)
         pixels = wp.zeros(n, dtype=wp.int32, device=dev)

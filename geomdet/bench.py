@@ -167,7 +167,8 @@ def run(args) -> int:
         print(f"batch of {b['size']} (detect_batch, the full pipeline per frame): {b['ms']:.1f} ms, "
               f"{b['fps']:.0f} frames/s")
         print("geomdet.batch (the paper's stages, one launch per step for the whole batch):")
-        print(f"{'batch':>6s} {'ms':>9s} {'frames/s':>9s}   {'ms':>9s} {'frames/s':>9s}  (depth already on {pipe.device})")
+        print(f"{'batch':>6s} {'ms':>9s} {'frames/s':>9s}   {'ms':>9s} {'frames/s':>9s}"
+              f"  (right: depth already on {pipe.device})")
         for b in result["batch_paper"]:
             print(f"{b['size']:6d} {b['ms']:9.2f} {b['fps']:9.0f}   {b['device_ms']:9.2f} {b['device_fps']:9.0f}")
     return 0

@@ -140,7 +140,8 @@ def frame_hypotheses(samples: wp.array2d(dtype=wp.vec3), sample_count: wp.array(
     f, h = wp.tid()
     m = sample_count[f]
     if m >= 3:
-        planes[f, h] = triplet_plane(samples[f], m, wp.rand_init(seed, h), min_edge)
+        # streams after the samples' (sample_frames draws from streams 0..S-1)
+        planes[f, h] = triplet_plane(samples[f], m, wp.rand_init(seed, samples.shape[1] + h), min_edge)
 
 
 @wp.kernel
