@@ -97,6 +97,9 @@ class BatchProposals:
     def _depth_stack(self, depth, camera: CameraModel) -> wp.array:
         """The depth stack on the device, checked against the camera and the key's limits."""
         cfg = self.config
+        if not isinstance(depth, wp.array) and not np.issubdtype(np.asarray(depth).dtype, np.floating):
+            raise ValueError(f"depth must be float metres, got {np.asarray(depth).dtype}: scale raw sensor units by "
+                             "the camera's depth_scale (or pass Frames)")
         d = depth if isinstance(depth, wp.array) else wp.array(np.ascontiguousarray(depth, dtype=np.float32),
                                                                dtype=float, device=self.device)
         if d.ndim != 3 or d.dtype != wp.float32:

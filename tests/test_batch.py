@@ -159,6 +159,13 @@ def test_batch_bad_frames_do_not_disturb_the_others(frames, batch, proposals):
         assert got.to_dict()["objects"] == want.to_dict()["objects"]
 
 
+def test_batch_raw_stack_of_invalid_depths(frames, batch):
+    cam = frames[0].camera
+    stack = np.stack([np.full(cam.depth.shape, v, np.float32) for v in (np.nan, np.inf, -1.0, 0.0)])
+    for det in batch.propose_depth(stack, cam):
+        assert det.objects == [] and det.plane is None and det.warnings == ["no valid depth in range"]
+
+
 def test_batch_input_errors(frames, batch):
     cam = frames[0].camera
     assert batch([]) == []
@@ -167,6 +174,8 @@ def test_batch_input_errors(frames, batch):
         batch([frames[0], Frame(frames[1].depth, None, other)])
     with pytest.raises(ValueError, match="B, H, W"):
         batch.propose_depth(frames[0].depth, cam)
+    with pytest.raises(ValueError, match="depth_scale"):
+        batch.propose_depth(np.zeros((1, 480, 640), np.uint16), cam)
     with pytest.raises(ValueError, match="640x480"):
         batch.propose_depth(np.zeros((2, 240, 320), np.float32), cam)
     with pytest.raises(ValueError, match="cells"):
