@@ -7,11 +7,11 @@ from geomdet import CameraModel, Frame, load_png_pair
 from geomdet.batch import BatchProposals, project_boxes
 from geomdet.bench import bundled_frames, load_frames
 from geomdet.pipeline import ProposalConfig
+from geomdet.plane import PlaneFit
 from geomdet.voxels import deproject
 from scenes import KINECT, Scene, render
 from test_pipeline import BOXES, assert_boxes_found, mosd_ground_truth, separated_single_part_frames
-from test_stages import assert_same_plane, brute_force_components, open3d_plane, partition, sort_by_grid, unique_oracle
-
+from test_stages import assert_same_plane, brute_force_components, open3d_plane, partition, unique_oracle
 
 TABLE_VIEW = (0.0, -0.8, 0.7)
 BIG_TABLE = Scene(table=(3.0, 3.0), boxes=BOXES)  # the table holds more points than the floor, as the paper needs
@@ -62,10 +62,9 @@ def test_batch_workspace_passes_points_through(frames):
 def test_batch_planes_match_open3d(frames, batch, proposals):
     voxels = batch.downsample(np.stack([f.depth for f in frames]), frames[0].camera)
     for det, v in zip(proposals, voxels):
-        fit = np.asarray(det.plane.normal), det.plane.d
-        ours = type("Fit", (), {"normal": fit[0], "d": fit[1]})
+        ours = PlaneFit(np.asarray(det.plane.normal), det.plane.d, None)
         assert_same_plane(ours, open3d_plane(v["centroids"], 0.015))
-        assert det.plane.n_inliers == int((np.abs(v["centroids"] @ fit[0].astype(np.float32) + fit[1]) <= 0.015).sum())
+        assert det.plane.n_inliers == int((np.abs(ours.height(v["centroids"])) <= 0.015).sum())
 
 
 def test_batch_objects_are_brute_force_components(frames, batch, proposals):
