@@ -214,7 +214,8 @@ class Pipeline:
                         for m, g in zip(merged, groups)]
 
     def detect_batch(self, frames: list[Frame]) -> list[Detection]:
-        """Detect in several frames."""
+        """Detect in several frames, one after the other (for the paper's stages over a whole batch in one launch
+        per step, see geomdet.batch)."""
         return [self.detect(f) for f in frames]
 
     def detect(self, frame: Frame) -> Detection:
