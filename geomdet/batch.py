@@ -1,13 +1,14 @@
 """Batched proposals: the paper's Algorithm 1 for many frames at once (kernels in geomdet.kernels.batch).
 
 For throughput (recorded datasets, several cameras, the GPU): each step is one launch for the whole batch; the
-host waits on the device for two counts (voxels, objects) and then copies the results back. It runs the paper's stages only: voxel downsample of the
-points in the pass-through box, the dominant RANSAC plane refined by least squares, its inliers and whatever
-is outside the height band dropped, Euclidean clusters of min..max voxels, each with its centroid, 3D box and
-the image box of that 3D box projected into the colour image (paper eq. 1). None of `Pipeline`'s rules beyond
-the paper (the support among several planes, table-fragment and wall filters, crease split, occlusion merge,
-regrown bases, per-pixel measurements): where the table is the dominant plane it proposes what the paper's
-pipeline does; where the floor or a wall holds more points, that is taken for the table.
+host waits on the device for two counts (voxels, objects) and then copies the results back. It runs the
+paper's stages only: voxel downsample of the points in the pass-through box, the dominant RANSAC plane refined
+by least squares, its inliers and whatever is outside the height band dropped, Euclidean clusters of min..max
+voxels, each with its centroid, 3D box and the image box of that 3D box projected into the colour image (paper
+eq. 1). None of `Pipeline`'s rules beyond the paper (the support among several planes, table-fragment and wall
+filters, crease split, occlusion merge, regrown bases, per-pixel measurements): where the table is the dominant
+plane it proposes what the paper's pipeline does; where the floor or a wall holds more points, that is taken
+for the table.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numpy as np
 import warp as wp
 
 from .camera import CameraModel
-from .cluster import half_neighbourhood
+from .cluster import cell_reach, half_neighbourhood
 from .frame import Frame
 from .kernels import batch as kb
 from .kernels.ransac import PLANES_PER_THREAD
@@ -25,6 +26,7 @@ from .objects import grow_boxes, pixel_boxes
 from .pipeline import ProposalConfig
 from .result import DetectedObject, Detection, Plane
 from .voxels import VoxelTable
+from .warp_arrays import to_warp
 
 LANES = 64  # threads per frame for the per-frame sums; the same on every device, so that sums agree exactly
 MAX_FRAMES = 1 << 15  # frames per batch (the key's frame field)
@@ -100,8 +102,8 @@ class BatchProposals:
         if not isinstance(depth, wp.array) and not np.issubdtype(np.asarray(depth).dtype, np.floating):
             raise ValueError(f"depth must be float metres, got {np.asarray(depth).dtype}: scale raw sensor units by "
                              "the camera's depth_scale (or pass Frames)")
-        d = depth if isinstance(depth, wp.array) else wp.array(np.ascontiguousarray(depth, dtype=np.float32),
-                                                               dtype=float, device=self.device)
+        d = depth if isinstance(depth, wp.array) else to_warp(np.ascontiguousarray(depth, dtype=np.float32), float,
+                                                              self.device)
         if d.ndim != 3 or d.dtype != wp.float32:
             raise ValueError(f"depth must be a (B, H, W) float32 stack, got {d.ndim} dimensions of {d.dtype}")
         if str(d.device) != self.device:
@@ -125,7 +127,7 @@ class BatchProposals:
         lo, hi = (np.asarray(cfg.workspace, dtype=np.float32) if cfg.workspace is not None
                   else np.float32([[-1e30] * 3, [1e30] * 3]))
         table = self._table
-        table.reserve(max(table.capacity, 2 * b * 8192))
+        table.reserve(2 * b * 8192)
         run = min(self._run, w)
         return table.fill(lambda: wp.launch(
             kb.hash_frames, dim=b * h * -(-w // run),
@@ -171,13 +173,12 @@ class BatchProposals:
         wp.launch(kb.inlier_moments, dim=(b, LANES), inputs=[c, start, end, best, cfg.distance_threshold, LANES],
                   outputs=[moments], device=dev)
         wp.launch(kb.refine_planes, dim=b, inputs=[c, start, best, moments], outputs=[planes], device=dev)
-        low = max(cfg.min_height, cfg.distance_threshold)
         v["keep"] = wp.zeros(max(v["n"], 1), dtype=wp.int32, device=dev)
         v["parent"] = wp.empty(max(v["n"], 1), dtype=wp.int32, device=dev)
         lo = wp.full(b, wp.vec2(1e30, 1e30), dtype=wp.vec2, device=dev)
         hi = wp.full(b, wp.vec2(-1e30, -1e30), dtype=wp.vec2, device=dev)
         wp.launch(kb.above_planes, dim=(b, LANES),
-                  inputs=[c, start, end, planes, cfg.distance_threshold, low, cfg.max_height, LANES],
+                  inputs=[c, start, end, planes, cfg.distance_threshold, cfg.cut_height, cfg.max_height, LANES],
                   outputs=[v["keep"], v["parent"], inliers, lo, hi], device=dev)
         v["accepted"] = wp.empty(b, dtype=wp.int32, device=dev)
         wp.launch(kb.accept_planes, dim=b, inputs=[inliers, lo, hi, cfg.min_plane_points, cfg.min_plane_density,
@@ -190,8 +191,7 @@ class BatchProposals:
         cfg, dev, n = self.config, self.device, v["n"]
         if n == 0:
             return {"frame": np.zeros(0, np.int32)}  # every frame empty
-        reach = max(1, int(np.ceil(cfg.cluster_tolerance / cfg.leaf_size - 1e-9)))
-        offsets = wp.array(half_neighbourhood(reach), dtype=wp.vec3i, device=dev)
+        offsets = to_warp(half_neighbourhood(cell_reach(cfg.cluster_tolerance, cfg.leaf_size)), wp.vec3i, dev)
         wp.launch(kb.link_frame_voxels, dim=n,
                   inputs=[v["grid"], v["frame"], v["centroids"], v["keep"], self._table.keys, self._table.slot_voxel,
                           offsets, cfg.cluster_tolerance], outputs=[v["parent"]], device=dev)

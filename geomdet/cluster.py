@@ -20,6 +20,11 @@ def half_neighbourhood(reach: int) -> np.ndarray:
     return np.asarray(offs, dtype=np.int32)
 
 
+def cell_reach(tolerance: float, leaf: float) -> int:
+    """Grid cells (at least one) within which voxel centroids can lie `tolerance` metres apart."""
+    return max(1, int(np.ceil(tolerance / leaf - 1e-9)))
+
+
 def dense_grid(voxels: VoxelCloud, keep: np.ndarray, max_cells: int = 1 << 23,
                device: str = "cpu") -> tuple[wp.vec3i, wp.array] | None:
     """Dense int32 grid over the kept voxels' bounding box (cell = voxel index, -1 = empty) and its origin cell;
@@ -62,7 +67,7 @@ def link_components(voxels: VoxelCloud, keep: np.ndarray, tolerance: float, grid
     voxels within `tolerance` metres and ceil(tolerance / leaf) cells of each other, looked up in `grid` (a
     `dense_grid` holding them) or, when None, in the voxel hash table."""
     n = len(voxels)
-    reach = max(1, int(np.ceil(tolerance / voxels.leaf - 1e-9)))
+    reach = cell_reach(tolerance, voxels.leaf)
     if grid is None:
         kernel = kc.link_neighbours
         lookup = [voxels.wp_keys, voxels.wp_slot_voxel, to_warp(half_neighbourhood(reach), wp.vec3i, device)]

@@ -116,6 +116,12 @@ class ProposalConfig:
                 raise ValueError("ProposalConfig.workspace must be ((x_min, y_min, z_min), (x_max, y_max, z_max)) "
                                  "with min < max")
 
+    @property
+    def cut_height(self) -> float:
+        """Height above the plane (metres) up to which voxels are dropped with the table: min_height, but never
+        below the RANSAC inlier distance."""
+        return max(self.min_height, self.distance_threshold)
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -206,7 +212,7 @@ class Pipeline:
         groups = merge_occluded(objects, [e[2] for e in extents], voxels.centroids, frame.depth,
                                 voxels.pixel_slot, voxels.slot_voxel, cfg.pixel_stride, frame.camera.depth,
                                 fit.normal, fit.d, cfg.cluster_tolerance,
-                                table_height=max(cfg.min_height, cfg.distance_threshold))
+                                table_height=cfg.cut_height)
         if len(groups) == len(objects):
             return objects, extents
         merged = [np.concatenate([objects[k] for k in g]) for g in groups]
@@ -247,7 +253,7 @@ class Pipeline:
             lo, hi = np.asarray(cfg.workspace, dtype=np.float32)
             in_ws = np.all((pts >= lo) & (pts <= hi), axis=1)
         ws_idx = np.flatnonzero(in_ws)
-        low = max(cfg.min_height, cfg.distance_threshold)
+        low = cfg.cut_height
         support, qualified = find_support(
             take(pts, ws_idx), np.take(voxels.counts, ws_idx), low, cfg.max_height, cfg.leaf_size,
             max_planes=cfg.max_planes, min_plane_points=cfg.min_plane_points, min_density=cfg.min_plane_density,

@@ -67,7 +67,7 @@ class VoxelTable:
         if self._largest is not None and capacity > self._largest:
             raise ValueError(f"the frames need a hash table of {capacity} slots, at most {self._largest}: "
                              "pass fewer frames")
-        if capacity == self.capacity:
+        if capacity <= self.capacity:
             return
         dev = self.device
         self.capacity = capacity
