@@ -156,10 +156,19 @@ class Pipeline:
     classifier: an object with ``classify(color, crops, extents) -> [(label, score, known)]`` (crops: colour-image
     boxes; extents: table-frame sizes in metres) and an optional ``border`` attribute (e.g.
     geomdet.recognition.Classifier); without one every object is labelled ``object``.
+
+    opencv_threads: the thread count set on OpenCV (process-wide) at construction, None to leave it. The
+    pipeline's OpenCV calls work on grids of a few thousand cells, where a thread pool costs more than it gives:
+    one thread saves ~0.2 ms a frame on a 2-core CPU.
     """
 
-    def __init__(self, config: ProposalConfig | None = None, device: str = "cpu", classifier=None):
+    def __init__(self, config: ProposalConfig | None = None, device: str = "cpu", classifier=None,
+                 opencv_threads: int | None = 1):
         wp.init()
+        if opencv_threads is not None:
+            import cv2
+
+            cv2.setNumThreads(int(opencv_threads))
         self.config = config or ProposalConfig()
         self.device = str(wp.get_device(device))
         self.classifier = classifier

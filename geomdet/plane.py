@@ -80,10 +80,8 @@ def segment_plane(points: np.ndarray, distance_threshold: float = 0.015, num_hyp
     blocks = -(-num_hypotheses // kr.PLANES_PER_THREAD)
     planes = wp.zeros(blocks * kr.PLANES_PER_THREAD, dtype=wp.vec4, device=device)  # padding: degenerate
     scores = wp.empty(blocks * kr.PLANES_PER_THREAD, dtype=wp.int32, device=device)
-    wp.launch(kr.plane_hypotheses, dim=num_hypotheses, inputs=[wp_sample, int(seed), float(distance_threshold)],
-              outputs=[planes], device=device)
-    wp.launch(kr.score_planes, dim=blocks, inputs=[planes, wp_sample, float(distance_threshold)],
-              outputs=[scores], device=device)
+    wp.launch(kr.score_planes, dim=blocks, inputs=[wp_sample, int(seed), int(num_hypotheses),
+                                                   float(distance_threshold)], outputs=[planes, scores], device=device)
     s = scores.numpy()[:num_hypotheses]
     best = int(np.argmax(s))
     if s[best] < 3:

@@ -29,13 +29,6 @@ def smallest_axis(cov: wp.mat33):
     return wp.vec3(q[0, k], q[1, k], q[2, k])
 
 
-@wp.kernel
-def plane_hypotheses(points: wp.array(dtype=wp.vec3), seed: int, min_edge: float, planes: wp.array(dtype=wp.vec4)):
-    """planes[h] = plane through three random points; zero if degenerate."""
-    h = wp.tid()
-    planes[h] = triplet_plane(points, points.shape[0], wp.rand_init(seed, h), min_edge)
-
-
 PLANES_PER_THREAD = wp.constant(4)  # score_planes scores this many consecutive hypotheses per thread
 
 
@@ -77,11 +70,17 @@ def score_block(planes: wp.array(dtype=wp.vec4), h: int, points: wp.array(dtype=
 
 
 @wp.kernel
-def score_planes(planes: wp.array(dtype=wp.vec4), points: wp.array(dtype=wp.vec3), threshold: float,
-                 scores: wp.array(dtype=wp.int32)):
-    """scores[h] = number of points within threshold (metres) of plane h; -1 for a degenerate hypothesis. Each
-    thread scores PLANES_PER_THREAD consecutive hypotheses (planes is padded with zeros to a multiple)."""
-    score_block(planes, wp.tid() * PLANES_PER_THREAD, points, points.shape[0], threshold, scores)
+def score_planes(points: wp.array(dtype=wp.vec3), seed: int, num_hypotheses: int, threshold: float,
+                 planes: wp.array(dtype=wp.vec4), scores: wp.array(dtype=wp.int32)):
+    """planes[h] = the plane through three random points (zero if degenerate) for h < num_hypotheses, and
+    scores[h] = the points within threshold (metres) of it (-1 if degenerate). Each thread draws and scores
+    PLANES_PER_THREAD consecutive hypotheses (planes starts zeroed, padded to a multiple)."""
+    h = wp.tid() * PLANES_PER_THREAD
+    n = points.shape[0]
+    for k in range(PLANES_PER_THREAD):
+        if h + k < num_hypotheses:
+            planes[h + k] = triplet_plane(points, n, wp.rand_init(seed, h + k), threshold)
+    score_block(planes, h, points, n, threshold, scores)
 
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})

@@ -121,27 +121,30 @@ def test_plane_matches_open3d_on_generated_clouds(seed, hypotheses):
 
 @pytest.mark.parametrize("hypotheses", [1, 6, 256])
 def test_ransac_scores_equal_numpy_counts(hypotheses):
-    """Every hypothesis' score is the number of points within the threshold of it (numpy), -1 if degenerate."""
+    """Every hypothesis is a plane through three of the points (zero where they are degenerate), and its score is
+    the number of points within the threshold of it (numpy), -1 if degenerate; the padding stays degenerate."""
     import warp as wp
 
     from geomdet.kernels import ransac as kr
 
     rng = np.random.default_rng(hypotheses)
     pts = (rng.normal(size=(700, 3)) * [1.0, 1.0, 0.05]).astype(np.float32)
-    normals = rng.normal(size=(hypotheses, 3))
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    planes = np.c_[normals, rng.normal(size=hypotheses) * 0.05].astype(np.float32)
-    planes[0] = 0.0  # a degenerate hypothesis
+    pts[:350] = pts[0]  # half the points coincide: a triplet with two of them is degenerate
     blocks = -(-hypotheses // kr.PLANES_PER_THREAD)
-    padded = np.zeros((blocks * kr.PLANES_PER_THREAD, 4), np.float32)
-    padded[:hypotheses] = planes
-    scores = wp.empty(len(padded), dtype=wp.int32, device="cpu")
-    wp.launch(kr.score_planes, dim=blocks, inputs=[wp.array(padded, dtype=wp.vec4), wp.array(pts, dtype=wp.vec3),
-                                                   0.02], outputs=[scores], device="cpu")
-    expected = (np.abs(pts @ planes[:, :3].T + planes[:, 3]) <= 0.02).sum(axis=0)
-    expected[0] = -1
-    np.testing.assert_array_equal(scores.numpy()[:hypotheses], expected)
-    assert (scores.numpy()[hypotheses:] == -1).all()
+    planes = wp.zeros(blocks * kr.PLANES_PER_THREAD, dtype=wp.vec4, device="cpu")
+    scores = wp.empty(blocks * kr.PLANES_PER_THREAD, dtype=wp.int32, device="cpu")
+    wp.launch(kr.score_planes, dim=blocks, inputs=[wp.array(pts, dtype=wp.vec3), 7, hypotheses, 0.02],
+              outputs=[planes, scores], device="cpu")
+    q = planes.numpy().astype(np.float64)
+    degenerate = ~np.any(q[:, :3] != 0.0, axis=1)
+    dist = np.abs(pts.astype(np.float64) @ q[:, :3].T + q[:, 3])
+    np.testing.assert_array_equal(scores.numpy(), np.where(degenerate, -1, (dist <= 0.02).sum(axis=0)))
+    assert degenerate[hypotheses:].all()
+    real = np.flatnonzero(~degenerate)
+    np.testing.assert_allclose(np.linalg.norm(q[real, :3], axis=1), 1.0, atol=1e-5)
+    assert ((dist[:, real] < 1e-4).sum(axis=0) >= 3).all()  # through three of the points
+    if hypotheses == 256:
+        assert 0 < len(real) < hypotheses
 
 
 def test_plane_matches_open3d_on_real_voxels(frame):

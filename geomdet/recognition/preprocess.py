@@ -13,13 +13,6 @@ def clamp_box(box, width: int, height: int) -> list[int]:
     return [max(0, min(u0, width)), max(0, min(v0, height)), max(0, min(u1, width)), max(0, min(v1, height))]
 
 
-def grow_box(box, border: float, width: int, height: int) -> list[int]:
-    """Grow a tight box by ``border`` x its width/height in total (half on each side), clamped to the image."""
-    u0, v0, u1, v1 = (float(c) for c in box)
-    du, dv = 0.5 * border * (u1 - u0), 0.5 * border * (v1 - v0)
-    return clamp_box([np.floor(u0 - du), np.floor(v0 - dv), np.ceil(u1 + du), np.ceil(v1 + dv)], width, height)
-
-
 def resize(img: np.ndarray, size: int) -> np.ndarray:
     """Resize an HxWx3 uint8 image to size x size (area averaging when shrinking, bilinear when enlarging)."""
     h, w = img.shape[:2]
