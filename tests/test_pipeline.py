@@ -249,6 +249,25 @@ def test_same_seed_same_result(samples):
     np.testing.assert_array_equal(a.labels, b.labels)
 
 
+def test_opencv_threads_set_only_when_asked(samples):
+    """Pipeline sets OpenCV's thread count (default one), None leaves it; the objects do not depend on it."""
+    cam = CameraModel.load(samples / "camera.json")
+    f = load_png_pair(samples / "learn20-color.png", samples / "learn20-depth.png", cam)
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        two = cv2.getNumThreads()  # 2, or 1 where OpenCV is built without threads
+        kept = Pipeline(opencv_threads=None)
+        assert cv2.getNumThreads() == two
+        a = kept.detect(f)
+        one = Pipeline()
+        assert cv2.getNumThreads() == 1
+        b = one.detect(f)
+    finally:
+        cv2.setNumThreads(before)
+    assert [o.to_dict() for o in a.objects] == [o.to_dict() for o in b.objects]
+
+
 def test_workspace_box_restricts_objects(pipeline):
     """Camera x is world x for this pose, so a workspace of camera x <= -0.12 m holds only the first box."""
     eye = (0.0, -0.7, 0.5)
