@@ -380,9 +380,7 @@ def gather_objects(marks: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.i
     out_root[k] = i
     out_size[k] = size[i]
     out_pixels[k] = pixels[i]
-    inv = wp.float64(1.0) / (wp.float64(pixels[i]) * wp.float64(FIXED_POINT))
-    out_centroid[k] = wp.vec3(float(wp.float64(point_sum[i, 0]) * inv), float(wp.float64(point_sum[i, 1]) * inv),
-                              float(wp.float64(point_sum[i, 2]) * inv))
+    out_centroid[k] = voxel_centroid(point_sum, pixels, i)  # the mean of the pixels' points, as a voxel's
     out_lo[k] = box_lo[i]
     out_hi[k] = box_hi[i]
     span = table_hi[i] - table_lo[i]
