@@ -4,8 +4,13 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
+# shared objects open3d loads (tools/check_syslibs.py names the apt packages); checked before anything is built
+OPEN3D_LIBS ?= libusb-1.0.so.0 libGL.so.1 libgomp.so.1
 
-.PHONY: demo test install bench clean
+.PHONY: demo test install bench clean syslibs
+
+syslibs:
+	@$(PY) tools/check_syslibs.py $(OPEN3D_LIBS)
 
 $(BIN)/geomdet: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -15,14 +20,14 @@ $(BIN)/geomdet: pyproject.toml
 
 install: $(BIN)/geomdet
 
-demo: install
+demo: syslibs install
 	mkdir -p $(OUT)
 	$(BIN)/geomdet detect --color geomdet/data/mosd/learn0-color.png --depth geomdet/data/mosd/learn0-depth.png \
 	    --camera geomdet/data/mosd/camera.json --json $(OUT)/learn0.json --labels $(OUT)/learn0-labels.png \
 	    --overlay $(OUT)/learn0-overlay.png
 	@echo "wrote $(OUT)/learn0.json, $(OUT)/learn0-overlay.png, $(OUT)/learn0-labels.png"
 
-test: install
+test: syslibs install
 	$(BIN)/python -m pytest tests
 
 bench: install

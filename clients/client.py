@@ -11,19 +11,26 @@ from __future__ import annotations
 
 import asyncio
 import json
+import random
 import threading
 import time
+import weakref
 from collections.abc import Sequence
 
 import numpy as np
 import zenoh
 
 from .results import DetectError, DetectResult, DetectTimeout, ServiceBusy, ServiceInfo, error_for
-from .session import DEFAULT_ENDPOINT, open_session
+from .session import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
 from .wire import Keys, decode_error, encode_frame
 
 DEFAULT_TIMEOUT = 2.0
 """Seconds a query waits for its reply."""
+
+BACKOFF_S = (0.005, 0.25)
+"""First and largest pause (seconds) before asking again when every instance answered ``busy``; each pause is
+drawn uniformly below min(largest, first * 2**attempt) ("full jitter"), so clients that were refused together
+do not come back together."""
 
 
 class _Instances:
@@ -68,6 +75,10 @@ class _Instances:
             self._load[instance] += 1
             return instance
 
+    def untried(self, tried: Sequence[str]) -> bool:
+        with self._cond:
+            return any(k not in tried for k in self._load)
+
     def release(self, instance: str | None) -> None:
         with self._cond:
             if instance in self._load:
@@ -75,25 +86,38 @@ class _Instances:
 
 
 class _Base:
-    def __init__(self, camera: str = "cam0", connect: Sequence[str] = (DEFAULT_ENDPOINT,), *,
+    def __init__(self, camera: str = "cam0", connect: Sequence[str] | None = None, *,
                  listen: Sequence[str] = (), multicast: bool = False, config: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT, session: zenoh.Session | None = None):
         self.keys = Keys(camera)
         self.timeout = float(timeout)
         self._own_session = session is None
-        self.session = session if session is not None else open_session(
-            listen=listen, connect=connect, multicast=multicast, config_file=config)
+        if session is None:
+            cfg = zenoh_config(listen=listen, connect=connect, multicast=multicast, config_file=config)
+            if not connect and not file_endpoints(cfg, "connect"):
+                cfg = zenoh_config(listen=listen, connect=[DEFAULT_ENDPOINT], multicast=multicast,
+                                   config_file=config)
+            session = zenoh.open(cfg)
+        self.session = session
         self._instances = _Instances()
-        self._tokens = self.session.liveliness().declare_subscriber(self.keys.alive_all, self._instances.on_token,
-                                                                    history=True)
+        self._random = random.Random()
+        self._tokens = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, _direct(self._instances.on_token), history=True)
+        # closes the session at interpreter exit (or when the client is collected) if close() was never called:
+        # an open zenoh session would keep the process from exiting
+        self._finalizer = weakref.finalize(self, _release, self.session, self._tokens, self._own_session)
 
     def close(self) -> None:
         """Stop watching the service's instances; close the zenoh session if this client opened it."""
-        if self.session.is_closed():
-            return
-        self._tokens.undeclare()
-        if self._own_session:
-            self.session.close()
+        self._finalizer()
+
+    def _pause(self, attempt: int, t0: float, timeout: float) -> float | None:
+        """Seconds to wait before asking again after ``busy`` (see BACKOFF_S), or None when the query's time would
+        run out first."""
+        first, largest = BACKOFF_S
+        pause = self._random.uniform(0.0, min(largest, first * 2 ** min(attempt, 16)))
+        left = timeout - (time.perf_counter() - t0)
+        return pause if pause + first < left else None
 
     @property
     def instances(self) -> list[str]:
@@ -107,18 +131,33 @@ class _Base:
         key = self.keys.detect if instance is None else self.keys.detect_on(instance)
         return zenoh.Selector(key, params) if params else key
 
-    def _retry(self, outcome: DetectError, instance: str | None, t0: float, timeout: float) -> bool:
-        """Try another instance after a ``busy`` one or one that vanished, while time is left."""
-        return (instance is not None and isinstance(outcome, (ServiceBusy, DetectTimeout))
-                and time.perf_counter() - t0 < 0.95 * timeout)
+    def _next(self, outcome: DetectError, instance: str | None, tried: list[str], attempt: int, t0: float,
+              timeout: float) -> float | None:
+        """After a failed attempt: seconds to wait before the next one (0: try another instance now), or None to
+        give up and raise ``outcome``. A ``busy`` instance or one that vanished is retried on another live
+        instance; when every one was busy the query waits a jittered pause and starts over, within its timeout."""
+        if not (isinstance(outcome, ServiceBusy) or (instance is not None and isinstance(outcome, DetectTimeout))):
+            return None
+        if instance is not None:
+            tried.append(instance)
+            if time.perf_counter() - t0 < 0.95 * timeout and self._instances.untried(tried):
+                return 0.0
+        if not isinstance(outcome, ServiceBusy):
+            return None
+        tried.clear()
+        return self._pause(attempt, t0, timeout)
 
 
 class DetectClient(_Base):
     """Blocking client for one camera's service, ``geomdet/<camera>/...``; safe to share between threads.
 
-    connect: zenoh endpoints of the service (default tcp/127.0.0.1:7447); multicast: discover by scouting instead;
-    config: a zenoh JSON5 config file; timeout: default seconds per query; session: reuse an open zenoh session.
-    Queries are spread over the live instances; a ``busy`` or vanished instance is retried on another one.
+    connect: zenoh endpoints of the service (default: the config file's, else tcp/127.0.0.1:7447); listen:
+    endpoints to accept connections on (default none: no other host can connect to the client); multicast:
+    discover by scouting; config: a zenoh JSON5 config file (TLS, user/password; docs/service.md); timeout: default
+    seconds per query, retries included; session: reuse an open zenoh session. Queries are spread over the live
+    instances; a ``busy`` or vanished instance is retried on another one, and when all are busy the query waits a
+    jittered, growing pause (BACKOFF_S) and asks again while its timeout allows. A client that is not closed is
+    closed at interpreter exit.
     Errors from the service raise `DetectError` (`ServiceBusy` when busy, `DetectTimeout` without a reply);
     arrays that cannot be sent raise `geomdet.clients.wire.WireError` (a ValueError) before anything is sent.
     """
@@ -186,32 +225,41 @@ class DetectClient(_Base):
         timeout = self._timeout(timeout)
         t0 = time.perf_counter()
         tried: list[str] = []
-        last_error = None
-        while True:
+        for attempt in range(1 << 30):
             instance = self._instances.acquire(tried)
-            if instance is None and last_error is not None:
-                raise last_error  # every live instance was busy or gone
             try:
-                outcome = self._ask(self._selector(instance, params), payload, t0, timeout)
+                outcome = self._ask(instance, params, payload, t0, timeout)
             finally:
                 self._instances.release(instance)
             if isinstance(outcome, DetectResult):
                 return outcome
-            if not self._retry(outcome, instance, t0, timeout):
+            pause = self._next(outcome, instance, tried, attempt, t0, timeout)
+            if pause is None:
                 raise outcome
-            tried.append(instance)
-            last_error = outcome
+            time.sleep(pause)
+        raise AssertionError("unreachable")
 
-    def _ask(self, sel, payload: bytes, t0: float, timeout: float) -> DetectResult | DetectError:
+    def _ask(self, instance: str | None, params: dict[str, str], payload: bytes, t0: float,
+             timeout: float) -> DetectResult | DetectError:
+        """One query; waits on an Event (so Ctrl-C interrupts it) for the first reply or the query's end."""
+        sel = self._selector(instance, params)
         left = max(1e-3, timeout - (time.perf_counter() - t0))
+        first: list = []
+        done = threading.Event()
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if not first:
+                first.append((reply, time.perf_counter()))
+            done.set()
+
+        self.session.get(sel, _direct(on_reply, done.set), payload=payload, timeout=left)
+        done.wait(left + 1.0)
+        if not first or _zenoh_timeout(first[0][0]):
+            return _no_reply(str(sel), time.perf_counter() - t0, timeout)
         try:
-            for reply in self.session.get(sel, payload=payload, timeout=left):
-                if _zenoh_timeout(reply):
-                    break
-                return _result(reply, time.perf_counter(), t0)
+            return _result(*first[0], t0, instance)
         except DetectError as e:
             return e
-        return _no_reply(str(sel), time.perf_counter() - t0, timeout)
 
 
 class AsyncDetectClient(_Base):
@@ -255,8 +303,7 @@ class AsyncDetectClient(_Base):
         loop = asyncio.get_running_loop()
         done = loop.create_future()
         replies: list[zenoh.Reply] = []
-        self.session.get(self.keys.info, zenoh.handlers.Callback(replies.append,
-                                                                 lambda: _resolve_threadsafe(loop, done, None)),
+        self.session.get(self.keys.info, _direct(replies.append, lambda: _resolve_threadsafe(loop, done, None)),
                          target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                          timeout=self._timeout(timeout))
         await done
@@ -276,28 +323,28 @@ class AsyncDetectClient(_Base):
         timeout = self._timeout(timeout)
         t0 = time.perf_counter()
         tried: list[str] = []
-        last_error = None
-        while True:
+        for attempt in range(1 << 30):
             instance = self._instances.acquire(tried)
-            if instance is None and last_error is not None:
-                raise last_error  # every live instance was busy or gone
             try:
-                outcome = await self._ask(self._selector(instance, params), payload, t0, timeout)
+                outcome = await self._ask(instance, params, payload, t0, timeout)
             finally:
                 self._instances.release(instance)
             if isinstance(outcome, DetectResult):
                 return outcome
-            if not self._retry(outcome, instance, t0, timeout):
+            pause = self._next(outcome, instance, tried, attempt, t0, timeout)
+            if pause is None:
                 raise outcome
-            tried.append(instance)
-            last_error = outcome
+            await asyncio.sleep(pause)
+        raise AssertionError("unreachable")
 
-    async def _ask(self, sel, payload: bytes, t0: float, timeout: float) -> DetectResult | DetectError:
+    async def _ask(self, instance: str | None, params: dict[str, str], payload: bytes, t0: float,
+                   timeout: float) -> DetectResult | DetectError:
+        sel = self._selector(instance, params)
         reply = await self._first_reply(sel, payload, max(1e-3, timeout - (time.perf_counter() - t0)))
         if reply is None or _zenoh_timeout(reply[0]):
             return _no_reply(str(sel), time.perf_counter() - t0, timeout)
         try:
-            return _result(*reply, t_sent=t0)
+            return _result(*reply, t0, instance)
         except DetectError as e:
             return e
 
@@ -312,8 +359,15 @@ class AsyncDetectClient(_Base):
         def on_end() -> None:
             _resolve_threadsafe(loop, done, None)
 
-        self.session.get(sel, zenoh.handlers.Callback(on_reply, on_end), payload=payload, timeout=timeout)
+        self.session.get(sel, _direct(on_reply, on_end), payload=payload, timeout=timeout)
         return await done
+
+
+def _direct(callback, drop=None) -> zenoh.handlers.Callback:
+    """A zenoh callback run on zenoh's own thread. The default (``indirect``) runs each in a Python thread of its
+    own, which the interpreter joins at exit before any atexit hook could close the session: the process would
+    never exit. Every callback given here is a few list/lock/Event operations."""
+    return zenoh.handlers.Callback(callback, drop, indirect=False)
 
 
 def _resolve_threadsafe(loop: asyncio.AbstractEventLoop, fut: asyncio.Future, value) -> None:
@@ -341,10 +395,33 @@ def _params(classes, min_score, max_age) -> dict[str, str]:
     return params
 
 
-def _result(reply: zenoh.Reply, t_reply: float, t_sent: float) -> DetectResult:
+def _result(reply: zenoh.Reply, t_reply: float, t_sent: float, instance: str | None = None) -> DetectResult:
+    """The reply as a result or a DetectError. A query addressed to one instance accepts only that instance's
+    reply: another peer answering for it (a spoofed result) is refused as ``foreign_reply``."""
+    replier = str(reply.replier_id.zid) if reply.replier_id is not None else None
+    if instance is not None and replier != instance:
+        raise DetectError("foreign_reply", f"a reply for instance {instance} came from {replier}; refused")
     if reply.ok is None:
         raise error_for(*decode_error(reply.err.payload.to_bytes()))
-    return DetectResult.from_dict(json.loads(reply.ok.payload.to_bytes()), latency_ms=(t_reply - t_sent) * 1e3)
+    try:
+        body = json.loads(reply.ok.payload.to_bytes())
+        if instance is not None and body.get("instance") != instance:
+            raise ValueError(f"it names instance {str(body.get('instance'))[:40]!r}, not {instance}")
+        return DetectResult.from_dict(body, latency_ms=(t_reply - t_sent) * 1e3)
+    except (ValueError, KeyError, TypeError) as e:
+        raise DetectError("bad_reply", f"the reply is not a detect result: {str(e)[:200]}") from None
+
+
+def _release(session: zenoh.Session, tokens, own_session: bool) -> None:
+    """Undeclare the liveliness subscriber and close an owned session (the client's finalizer)."""
+    if session.is_closed():
+        return
+    try:
+        tokens.undeclare()
+    except zenoh.ZError:
+        pass
+    if own_session:
+        session.close()
 
 
 def _zenoh_timeout(reply: zenoh.Reply) -> bool:

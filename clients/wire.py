@@ -362,7 +362,15 @@ def _jpeg_header(data: memoryview) -> tuple[int, int, int, int]:
 
 
 def _valid_stamp(stamp) -> bool:
-    return stamp is None or (isinstance(stamp, (int, float)) and not isinstance(stamp, bool) and math.isfinite(stamp))
+    """None or a finite number of seconds that fits a float (JSON integers have no size limit)."""
+    if stamp is None:
+        return True
+    if not isinstance(stamp, (int, float)) or isinstance(stamp, bool):
+        return False
+    try:
+        return math.isfinite(float(stamp))
+    except OverflowError:
+        return False
 
 
 def _check_depth_values(depth: np.ndarray) -> None:

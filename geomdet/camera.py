@@ -18,6 +18,11 @@ class CameraError(ValueError):
     """camera.json (or a camera dict) is missing a field or is not a valid pinhole camera."""
 
 
+MAX_FOV_DEG = 150.0
+"""Widest field of view (degrees, per axis) accepted for a pinhole camera: wide-angle RGB-D sensors reach about
+120 degrees; a smaller focal length would spread one depth image over hundreds of metres."""
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     """Pinhole intrinsics: image size (pixels), focal lengths and principal point (pixels)."""
@@ -40,6 +45,14 @@ class Intrinsics:
                 raise CameraError(f"camera {name} must be a finite number, got {v!r}")
         if self.fx <= 0 or self.fy <= 0:
             raise CameraError(f"camera focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        for f, side, fname, sname in ((self.fx, self.width, "fx", "width"), (self.fy, self.height, "fy", "height")):
+            least = side / (2 * math.tan(math.radians(MAX_FOV_DEG) / 2))
+            if f < least:
+                raise CameraError(f"camera {fname}={f:g} pixels is too short for {sname} {side}: the field of view "
+                                  f"would exceed {MAX_FOV_DEG:g} degrees (fx, fy >= {least:.1f} pixels)")
+        if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
+            raise CameraError(f"camera principal point ({self.cx:g}, {self.cy:g}) lies outside the "
+                              f"{self.width}x{self.height} image")
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "camera") -> "Intrinsics":

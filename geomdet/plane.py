@@ -24,6 +24,8 @@ by this rule (see `choose_support`):
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,15 +161,20 @@ BASE_BAND = 0.02  # metres above the height band's floor where objects standing 
 
 
 def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
-                  bridge: np.ndarray | None = None) -> tuple[PlaneFit, Footprint]:
+                  bridge: np.ndarray | None = None, max_cells: int = 1 << 22) -> tuple[PlaneFit, Footprint]:
     """The plane with only the inliers of its largest 8-connected patch on a grid of `cell` metres, and the
     patch's footprint (the convex hull of its inliers' cells). `bridge` points (on the plane but claimed by
-    another) connect patches without becoming inliers or widening the footprint."""
+    another) connect patches without becoming inliers or widening the footprint. A plane wider than max_cells
+    cells of `cell` metres gets coarser cells, so the grid's memory stays bounded whatever the points."""
     import cv2
 
     basis = plane_basis(fit.normal)
     idx = np.flatnonzero(fit.inliers | bridge) if bridge is not None else np.flatnonzero(fit.inliers)
     uv = basis @ take(points, idx).T
+    span = uv.max(axis=1) - uv.min(axis=1)
+    cell = max(cell, cell * math.sqrt(float(np.prod(span / cell + 5)) / max_cells))
+    while float(np.prod(span / cell + 5)) > max_cells:  # the 2-cell margins do not shrink with the cells
+        cell *= 1.1
     origin = uv.min(axis=1) - 2 * cell
     i, j = ((uv - origin[:, None]) / cell).astype(np.int32)
     grid = np.zeros((i.max() + 3, j.max() + 3), dtype=np.uint8)

@@ -24,13 +24,16 @@ import zenoh
 from geomdet import __version__
 from geomdet.camera import CameraModel
 from geomdet.clients.replay import load_frames, replay
-from geomdet.clients.session import DEFAULT_ENDPOINT, open_session
+from geomdet.clients.session import DEFAULT_ENDPOINT, file_endpoints, is_wildcard, zenoh_config
 from geomdet.clients.wire import VERSION as WIRE_VERSION
 from geomdet.clients.wire import Keys, WireError, WireLimits, decode_frame, encode_error
 
 from .handling import LatestFrame, RequestError, Stats, detect_reply, parse_params, to_frame
 
 log = logging.getLogger("geomdet.service")
+STALL_CLOSE_MS = 500
+"""A peer that stops reading its socket holds a blocking message (a reply, a declaration) at most this long (ms)
+before zenoh closes its link, instead of zenoh's 5 s, so it cannot hold up a worker and every other client."""
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
@@ -88,21 +91,30 @@ class DetectService:
                           s.liveliness().declare_token(self.keys.alive(self.instance))]
         return self
 
-    def close(self) -> None:
-        """Withdraw the token and the key expressions, answer every accepted query, stop the workers."""
+    def close(self, timeout: float = 30.0) -> None:
+        """Withdraw the token, answer every accepted query (new ones get ``shutting_down``), stop the workers,
+        then withdraw the key expressions. Waits at most ``timeout`` seconds for the workers."""
         with self._lock:
             if self._closing:
                 return
             self._closing = True
-        for entity in reversed(self._declared):
+        self._undeclare(self._declared[-1:])  # the liveliness token first: clients stop choosing this instance
+        for _ in self._workers:
+            self._jobs.put(None)
+        deadline = time.monotonic() + timeout
+        for t in self._workers:
+            t.join(max(0.0, deadline - time.monotonic()))
+        if any(t.is_alive() for t in self._workers):
+            log.warning("a worker is still busy after %g s; closing anyway", timeout)
+        self._undeclare(reversed(self._declared[:-1]))
+
+    @staticmethod
+    def _undeclare(entities) -> None:
+        for entity in entities:
             try:
                 entity.undeclare()
             except zenoh.ZError as e:  # the session is already closed
                 log.debug("undeclare: %s", e)
-        for _ in self._workers:
-            self._jobs.put(None)
-        for t in self._workers:
-            t.join()
 
     @property
     def waiting(self) -> int:
@@ -140,11 +152,20 @@ class DetectService:
     def _on_frame(self, sample: zenoh.Sample) -> None:
         n = self.stats.count("frames")
         try:
-            self.latest.put(decode_frame(sample.payload.to_bytes(), self.config.limits))
-        except WireError as e:
-            bad = self.stats.count("frames_rejected")
-            if bad == 1 or bad % 100 == 0:
-                log.warning("rejected frame %d on %s (%d rejected so far): %s", n, self.keys.frames, bad, e)
+            wf = decode_frame(sample.payload.to_bytes(), self.config.limits)
+            to_frame(wf, self.calibration)  # a frame that detect_latest could not use must not replace a good one
+        except (WireError, RequestError, ValueError) as e:
+            self._reject_frame(n, str(e))
+        except Exception as e:  # a bug must cost one frame, never the subscriber
+            log.exception("unexpected failure decoding frame %d", n)
+            self._reject_frame(n, f"unexpected failure ({type(e).__name__})")
+        else:
+            self.latest.put(wf)
+
+    def _reject_frame(self, n: int, why: str) -> None:
+        bad = self.stats.count("frames_rejected")
+        if bad == 1 or bad % 100 == 0:
+            log.warning("rejected frame %d on %s (%d rejected so far): %s", n, self.keys.frames, bad, why)
 
     # -- workers ---------------------------------------------------------------------------------------
 
@@ -155,8 +176,8 @@ class DetectService:
                 self._answer(pipeline, query, key, t_arrival)
             except Exception as e:  # a bug must cost one reply, never the worker
                 log.exception("unexpected failure answering a detect query")
-                self._reply_err(query, "internal", f"unexpected failure ({type(e).__name__}: {e}); "
-                                                   f"see the service log")
+                # the exception's text stays in the log: it may name files and build paths of this host
+                self._reply_err(query, "internal", f"unexpected failure ({type(e).__name__}); see the service log")
             finally:
                 del query, job  # dropping the query finalizes it (zenoh ends the client's wait)
 
@@ -223,7 +244,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                        "without it every object is labelled 'object'")
     parser.add_argument("--device", default="cpu", help="Warp device for the pipeline: cpu or cuda:N")
     parser.add_argument("--listen", nargs="*", metavar="ENDPOINT", default=None,
-                        help=f"zenoh endpoints to listen on (default {DEFAULT_ENDPOINT})")
+                        help=f"zenoh endpoints to listen on (default: the --config file's, else {DEFAULT_ENDPOINT}); "
+                             f"none at all needs --connect")
+    parser.add_argument("--any-interface", action="store_true",
+                        help="allow listening on every interface (tcp/0.0.0.0:..., tcp/[::]:...); refused otherwise")
     parser.add_argument("--connect", nargs="*", metavar="ENDPOINT", default=[], help="zenoh endpoints to connect to")
     parser.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (--listen/--connect override it)")
     parser.add_argument("--multicast", action="store_true", help="enable zenoh multicast scouting (off by default)")
@@ -252,9 +276,8 @@ def run(args: argparse.Namespace) -> int:
         pipelines = build_pipelines(args.workers, args.device, args.model)
         if args.config and not os.path.isfile(args.config):
             raise FileNotFoundError(f"zenoh config file not found: {args.config}")
-        listen = args.listen if args.listen is not None else ([] if args.config else [DEFAULT_ENDPOINT])
-        session = open_session(listen=listen, connect=args.connect, multicast=args.multicast,
-                               config_file=args.config)
+        zconfig, listen, connect = session_config(args)
+        session = zenoh.open(zconfig)
     except (ValueError, OSError, ImportError, zenoh.ZError) as e:
         log.error("error: %s", re.sub(r" at /\S+\.rs:\d+\.?", "", str(e)))  # drop zenoh's Rust source locations
         return 2
@@ -262,9 +285,11 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     service = DetectService(session, pipelines, config, calibration).start()
-    log.info("serving %s/{detect,frames,info} as instance %s on %s (peer, multicast %s); %d workers, queue %d, "
-             "device %s, model %s", f"geomdet/{config.camera_id}", service.instance, listen or args.connect,
-             "on" if args.multicast else "off", args.workers, args.queue, pipelines[0].device, args.model or "none")
+    log.info("serving %s/{detect,frames,info} as instance %s; listening on %s, connecting to %s (%s, multicast "
+             "%s); %d workers, queue %d, device %s, model %s", f"geomdet/{config.camera_id}", service.instance,
+             ", ".join(listening_addresses(listen)) or "nothing", ", ".join(connect) or "nothing",
+             json.loads(zconfig.get_json("mode")), "on" if args.multicast else "off", args.workers, args.queue,
+             pipelines[0].device, args.model or "none")
     replayer = None
     if recorded is not None:
         replayer = threading.Thread(target=replay, name="geomdet-replay", daemon=True,
@@ -281,6 +306,51 @@ def run(args: argparse.Namespace) -> int:
     snap = service.stats.snapshot()
     log.info("stopped after %d queries (%d errors)", snap["counters"]["queries"], snap["counters"]["errors"])
     return 0
+
+
+def session_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str], list[str]]:
+    """(zenoh config, listen endpoints, connect endpoints) for `geomdet serve`. Listen endpoints come from
+    --listen, else the --config file, else DEFAULT_ENDPOINT; wildcard addresses need --any-interface, and a
+    session that would neither listen nor connect is refused. Raises ValueError naming the fix."""
+    listen = args.listen
+    if listen is None and not args.config:
+        listen = [DEFAULT_ENDPOINT]
+    zconfig = zenoh_config(listen=listen or (), connect=args.connect, multicast=args.multicast,
+                           config_file=args.config, stall_close_ms=STALL_CLOSE_MS)
+    listen, connect = file_endpoints(zconfig, "listen"), file_endpoints(zconfig, "connect")
+    wild = [e for e in listen if is_wildcard(e)]
+    if wild and not args.any_interface:
+        raise ValueError(f"refusing to listen on every interface ({', '.join(wild)}): any host on the network could "
+                         f"query the service or publish frames; name one address (e.g. {DEFAULT_ENDPOINT}), or pass "
+                         f"--any-interface to allow it")
+    if not listen and not connect and not args.multicast:
+        raise ValueError("the service would neither listen nor connect: give --listen ENDPOINT, --connect ENDPOINT "
+                         "(e.g. a router), or endpoints in the --config file")
+    return zconfig, listen, connect
+
+
+def listening_addresses(endpoints: list[str]) -> list[str]:
+    """The endpoints with the port the OS chose for a ``:0`` one, read from this process's listening TCP sockets
+    (Linux /proc); the configured text where that cannot be read."""
+    if not any(e.rsplit(":", 1)[-1].split("#")[0] == "0" for e in endpoints):
+        return list(endpoints)
+    try:
+        inodes = {os.readlink(f"/proc/self/fd/{fd}")[8:-1] for fd in os.listdir("/proc/self/fd")
+                  if os.readlink(f"/proc/self/fd/{fd}").startswith("socket:[")}
+        ports = []
+        for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+            with open(table) as f:
+                for line in list(f)[1:]:
+                    cols = line.split()
+                    if cols[3] == "0A" and cols[9] in inodes:  # state LISTEN, owned by this process
+                        ports.append(int(cols[1].rsplit(":", 1)[1], 16))
+    except OSError:
+        return list(endpoints)
+    out = []
+    for e in endpoints:
+        proto, _, port = e.partition("#")[0].rpartition(":")
+        out.extend([f"{proto}:{p}" for p in sorted(ports)] if port == "0" and ports else [e])
+    return out
 
 
 def build_pipelines(n: int, device: str, model: str | None) -> list:

@@ -1,0 +1,474 @@
+"""Issue 16's defects, each against real zenoh sessions on loopback (subprocesses with deadlines where a hang or an
+exit is the question): bounded work per query, who listens, shared memory, slow consumers, exit, busy backoff, and
+the smaller ones."""
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from geomdet.camera import CameraError, CameraModel, Intrinsics
+from geomdet.clients import AsyncDetectClient, DetectClient, DetectError, ServiceBusy, open_session, zenoh_config
+from geomdet.clients.wire import encode_frame
+from geomdet.plane import PlaneFit, largest_patch
+from geomdet.result import Detection
+from geomdet.service.server import STALL_CLOSE_MS, DetectService, ServiceConfig
+from test_service import CAMERA, MOSD, WAIT, Gate, free_endpoint, get, rewrite
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL_CAM = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}
+SMALL_DEPTH = np.full((48, 64), 800, np.uint16)
+
+
+class Quick:
+    """A pipeline stand-in that answers after ``delay`` seconds with no objects."""
+
+    device = "cpu"
+
+    def __init__(self, delay: float = 0.0, fail: Exception | None = None):
+        self.delay, self.fail = delay, fail
+
+    def detect(self, frame):
+        time.sleep(self.delay)
+        if self.fail is not None:
+            raise self.fail
+        return Detection([], None, {"total": 0.0})
+
+
+class Serving:
+    """A DetectService on its own session, listening on a fresh loopback port."""
+
+    def __init__(self, pipes, **config):
+        self.endpoint = free_endpoint()
+        self.session = zenoh.open(zenoh_config(listen=[self.endpoint], stall_close_ms=STALL_CLOSE_MS))
+        calibration = config.pop("calibration", None)
+        self.service = DetectService(self.session, pipes, ServiceConfig(**config), calibration).start()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.service.close()
+        self.session.close()
+
+
+def listening_ports(pid: int | str = "self") -> set[int]:
+    """TCP ports a process listens on (Linux /proc)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if link.startswith("socket:["):
+            inodes.add(link[8:-1])
+    ports = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            for line in list(f)[1:]:
+                cols = line.split()
+                if cols[3] == "0A" and cols[9] in inodes:
+                    ports.add(int(cols[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
+def run_python(code: str, timeout: float = 30.0, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, **kw)
+
+
+# -- 1. bounded work per query -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("field, value, words", [
+    ("fx", 1.0, "fx=1 pixels is too short"), ("fy", 0.5, "fy=0.5 pixels is too short"),
+    ("cx", 2.0 ** 31, "principal point"), ("cx", 1e9, "principal point"), ("cy", -3.0, "principal point")])
+def test_intrinsics_are_checked_against_the_image_size(field, value, words):
+    with pytest.raises(CameraError, match=words):
+        CameraModel.from_dict({**CAMERA, field: value})
+    with pytest.raises(CameraError, match=words):
+        CameraModel.from_dict({**CAMERA, "color": {**CAMERA, field: value}, "depth_to_color": np.eye(4).tolist()})
+    CameraModel.from_dict(CAMERA)
+    CameraModel(Intrinsics(640, 480, 186.0, 186.0, 0.0, 480.0))  # 120 degrees, principal point on the border
+
+
+def test_largest_patch_grid_is_bounded_whatever_the_extent():
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-50, 50, (20000, 2)), np.zeros(20000)].astype(np.float32)  # a 100 m x 100 m plane
+    fit = PlaneFit(np.array([0.0, 0.0, 1.0]), 0.0, np.ones(len(pts), bool))
+    patch, footprint = largest_patch(pts, fit, 0.02, max_cells=1 << 12)
+    assert footprint.grid.size <= 1 << 12  # 25 million cells of 2 cm otherwise
+    assert footprint.cell > 0.02
+    assert patch.inliers.all()  # uniform points on one plane: a single patch
+    small = pts[:, :2] * 0.001  # a 10 cm plane keeps its 2 cm cells
+    _, fp = largest_patch(np.c_[small, np.zeros(len(small))].astype(np.float32), fit, 0.02, max_cells=1 << 12)
+    assert fp.cell == 0.02
+
+
+def test_absurd_intrinsics_get_bad_camera_at_once():
+    depth = np.full((480, 640), 900, np.uint16)
+    with Serving([Quick()]) as srv, DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        good = encode_frame(None, depth, CAMERA)
+        for field, value in (("fx", 1.0), ("fx", 0.5), ("cx", 2.0 ** 31), ("cx", 1e9)):
+            t = time.perf_counter()
+            with pytest.raises(DetectError) as e:
+                client.detect_payload(rewrite(good, lambda h: h["camera"].update({field: value})))
+            assert e.value.code == "bad_camera" and time.perf_counter() - t < WAIT
+
+
+# -- 2. nobody listens by surprise -------------------------------------------------------------------------------
+
+
+def test_a_client_listens_on_no_port():
+    with Serving([Quick()]) as srv:
+        before = listening_ports()
+        with DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+            client.wait_for_service(WAIT)
+            assert listening_ports() == before
+            # a peer that dials the client's process on any port it opened finds nothing to connect to
+            assert json.loads(zenoh_config(connect=[srv.endpoint]).get_json("listen/endpoints")) == []
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("extra, words", [
+    (["--listen"], "neither listen nor connect"),
+    (["--listen", "tcp/0.0.0.0:0"], "refusing to listen on every interface"),
+    (["--config", "{cfg}"], "neither listen nor connect"),
+    (["--config", "{wild}"], "refusing to listen on every interface")])
+def test_serve_refuses_to_listen_everywhere_unless_asked(tmp_path, extra, words):
+    (tmp_path / "empty.json5").write_text("{}")
+    (tmp_path / "wild.json5").write_text('{listen: {endpoints: ["tcp/[::]:0"]}}')
+    args = [a.format(cfg=tmp_path / "empty.json5", wild=tmp_path / "wild.json5") for a in extra]
+    out = subprocess.run([sys.executable, "-m", "geomdet.cli", "serve", *args], capture_output=True, text=True,
+                         timeout=120, cwd=ROOT)
+    assert out.returncode == 2 and words in out.stderr, out.stderr
+
+
+@pytest.mark.slow
+def test_serve_logs_the_address_it_really_listens_on():
+    proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "serve", "--listen", "tcp/127.0.0.1:0"],
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 120
+        line = ""
+        while "serving" not in line and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+        ports = listening_ports(proc.pid)
+        assert len(ports) == 1 and f"listening on tcp/127.0.0.1:{ports.pop()}," in line, line
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(WAIT)
+
+
+# -- 3. per-session shared memory --------------------------------------------------------------------------------
+
+
+def shm_bytes(pid: int | str = "self") -> int:
+    """Bytes of shared-memory mappings (/dev/shm) in a process."""
+    total, shm = 0, False
+    with open(f"/proc/{pid}/smaps") as f:
+        for line in f:
+            cols = line.split()
+            if "-" in cols[0] and len(cols) >= 5 and ":" in cols[3]:
+                shm = len(cols) >= 6 and cols[5].startswith("/dev/shm")
+            elif cols[0] == "Size:" and shm:
+                total += int(cols[1]) * 1024
+    return total
+
+
+def test_client_sessions_leave_no_shared_memory_in_the_service():
+    color = np.zeros((480, 640, 3), np.uint8)
+    depth = np.full((480, 640), 900, np.uint16)
+    with Serving([Quick()]) as srv:
+        before = shm_bytes()
+        for _ in range(6):  # sessions with zenoh's own defaults, shared memory on: an older or foreign client
+            config = zenoh.Config()
+            config.insert_json5("mode", '"peer"')
+            config.insert_json5("scouting/multicast/enabled", "false")
+            config.insert_json5("connect/endpoints", json.dumps([srv.endpoint]))
+            with zenoh.open(config) as s:
+                ok, err = get(s, srv.service.keys.detect, encode_frame(color, depth, CAMERA))
+                assert err is None
+        # the service runs in this process: the client sessions' segments would be mapped here
+        assert shm_bytes() - before < 16 << 20
+
+
+# -- 4. slow consumers -------------------------------------------------------------------------------------------
+
+
+class StallingProxy:
+    """A TCP proxy for one connection that stops reading from the server side when ``stall`` is set, as a client
+    whose process stops reading its socket does."""
+
+    def __init__(self, target: str):
+        host, port = target.split("/", 1)[1].rsplit(":", 1)
+        self.target = (host, int(port))
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.endpoint = f"tcp/127.0.0.1:{self.listener.getsockname()[1]}"
+        self.stall = threading.Event()
+        self.closed = threading.Event()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self):
+        self.listener.settimeout(WAIT)
+        try:
+            down, _ = self.listener.accept()
+        except OSError:
+            return
+        up = socket.socket()
+        up.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        up.connect(self.target)
+        self.socks = (down, up)
+        threading.Thread(target=self._pump, args=(down, up, False), daemon=True).start()
+        threading.Thread(target=self._pump, args=(up, down, True), daemon=True).start()
+
+    def _pump(self, src, dst, stallable):
+        src.settimeout(0.2)
+        while not self.closed.is_set():
+            if stallable and self.stall.is_set():
+                time.sleep(0.05)
+                continue
+            try:
+                data = src.recv(65536)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            try:
+                dst.sendall(data)
+            except OSError:
+                return
+
+    def close(self):
+        self.closed.set()
+        for s in getattr(self, "socks", ()):
+            s.close()
+        self.listener.close()
+
+
+def test_a_client_that_stops_reading_does_not_stall_the_others():
+    with Serving([Quick(0.002)], queue=64) as srv:
+        proxy = StallingProxy(srv.endpoint)
+        slow = open_session(connect=[proxy.endpoint])
+        try:
+            with DetectClient(connect=[srv.endpoint], timeout=WAIT) as good:
+                good.wait_for_service(WAIT)
+                payload = encode_frame(None, SMALL_DEPTH, SMALL_CAM)
+                good.detect_payload(payload)
+                proxy.stall.set()
+                pending = [slow.get(srv.service.keys.info, zenoh.handlers.Callback(lambda r: None), timeout=30)
+                           for _ in range(3000)]  # replies pile up in front of the stalled reader
+                pending += [slow.get(srv.service.keys.detect, zenoh.handlers.Callback(lambda r: None), payload=payload,
+                                     timeout=30) for _ in range(200)]
+                latencies = []
+                t_end = time.monotonic() + 8.0
+                while time.monotonic() < t_end:
+                    t = time.perf_counter()
+                    good.detect_payload(payload, timeout=3.0)
+                    latencies.append(time.perf_counter() - t)
+                assert max(latencies) < 1.0, f"the good client waited {max(latencies):.2f} s"
+                assert srv.service.stats.snapshot()["counters"]["replies"] > 200  # the slow one's detects ran
+        finally:
+            proxy.close()
+            slow.close()
+
+
+# -- 5. a client that is never closed --------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("ending", ["", "raise RuntimeError('before close')", "os.kill(os.getpid(), signal.SIGINT)"])
+def test_an_unclosed_client_lets_its_process_exit(ending):
+    with Serving([Quick()]) as srv:
+        code = f"""
+            import os, signal
+            from geomdet.clients import DetectClient
+            client = DetectClient(connect=["{srv.endpoint}"], timeout=5)
+            client.wait_for_service(20)
+            print("connected", flush=True)
+            {ending}
+            """
+        out = run_python(code, timeout=60)
+        assert "connected" in out.stdout, out.stderr
+        assert out.returncode == (0 if not ending else 1), out.stderr
+
+
+@pytest.mark.slow
+def test_ctrl_c_interrupts_a_waiting_detect():
+    gate = Gate()
+    with Serving([gate]) as srv:
+        code = f"""
+            import numpy as np
+            from geomdet.clients import DetectClient
+            client = DetectClient(connect=["{srv.endpoint}"], timeout=600)
+            client.wait_for_service(20)
+            print("asking", flush=True)
+            client.detect(None, np.full((48, 64), 800, np.uint16), {SMALL_CAM!r})
+            """
+        proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        try:
+            assert proc.stdout.readline().strip() == "asking"
+            assert gate.entered.acquire(timeout=WAIT)  # the query is in the service, the client waits for it
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=WAIT)
+            assert proc.returncode == 1 and "KeyboardInterrupt" in err, err
+        finally:
+            gate.release.set()
+            proc.kill()
+
+
+# -- 6. busy: backoff with jitter, within the deadline -----------------------------------------------------------
+
+
+def test_hundreds_in_flight_are_all_answered_through_busy():
+    async def main(endpoint):
+        async with AsyncDetectClient(connect=[endpoint], timeout=30.0) as client:
+            await client.wait_for_service(WAIT)
+            payload = encode_frame(None, SMALL_DEPTH, SMALL_CAM)
+            return await asyncio.gather(*(client.detect_payload(payload) for _ in range(200)),
+                                        return_exceptions=True)
+
+    with Serving([Quick(0.002)], queue=2) as srv:
+        results = asyncio.run(main(srv.endpoint))
+        failures = [r for r in results if isinstance(r, Exception)]
+        assert not failures, f"{len(failures)} failed, e.g. {failures[0]!r}"
+        assert srv.service.stats.snapshot()["counters"]["busy"] > 0  # the queue did overflow: the retries worked
+
+
+def test_busy_is_retried_within_the_deadline_and_no_longer():
+    gate = Gate()
+    with Serving([gate], queue=1) as srv, DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        holders = [threading.Thread(target=client.detect, args=(None, SMALL_DEPTH, SMALL_CAM)) for _ in range(2)]
+        for t in holders:
+            t.start()
+        assert gate.entered.acquire(timeout=WAIT)
+        while srv.service.waiting < 1:
+            time.sleep(0.01)
+        busy0 = srv.service.stats.snapshot()["counters"]["busy"]
+        t = time.perf_counter()
+        with pytest.raises(ServiceBusy):
+            client.detect(None, SMALL_DEPTH, SMALL_CAM, timeout=1.0)
+        elapsed = time.perf_counter() - t
+        tries = srv.service.stats.snapshot()["counters"]["busy"] - busy0
+        gate.release.set()
+        for h in holders:
+            h.join(WAIT)
+        assert 0.5 < elapsed < 1.5  # kept asking while the timeout allowed, then gave up
+        assert 3 <= tries < 100  # with growing pauses, not a storm
+
+
+def test_backoff_pauses_are_jittered_and_grow():
+    with DetectClient(connect=[free_endpoint()], timeout=WAIT) as client:
+        t0 = time.perf_counter()
+        pauses = np.array([[client._pause(k, t0, 1e6) for k in range(8)] for _ in range(400)])
+    means = pauses.mean(axis=0)
+    assert np.all(np.diff(means[:5]) > 0) and means[-1] <= 0.25 / 2 * 1.2
+    assert len(np.unique(pauses[:, 3])) == len(pauses)  # drawn, not fixed
+
+
+# -- 7. the smaller ones -----------------------------------------------------------------------------------------
+
+
+def test_a_huge_stamp_is_a_bad_header_on_detect_and_on_frames():
+    huge = rewrite(encode_frame(None, SMALL_DEPTH, SMALL_CAM), lambda h: h.update(stamp=10 ** 400))
+    assert b"1" + b"0" * 400 in huge
+    with Serving([Quick()]) as srv, open_session(connect=[srv.endpoint]) as s:
+        ok, err = get(s, srv.service.keys.detect, huge)
+        assert err["code"] == "bad_header" and "stamp" in err["message"]
+        s.put(srv.service.keys.frames, huge)
+        deadline = time.monotonic() + WAIT
+        while srv.service.stats.snapshot()["counters"]["frames_rejected"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert srv.service.stats.snapshot()["counters"]["frames_rejected"] == 1
+
+
+def test_a_camera_less_frame_does_not_replace_the_latest_good_one():
+    with Serving([Quick()]) as srv, DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        client.publish_frame(None, SMALL_DEPTH, SMALL_CAM, frame_id="good")
+        deadline = time.monotonic() + WAIT
+        while srv.service.latest.age() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        client.publish_frame(None, SMALL_DEPTH, None, frame_id="no camera")
+        while srv.service.stats.snapshot()["counters"]["frames"] < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.1)
+        assert client.detect_latest().frame_id == "good"
+        assert srv.service.stats.snapshot()["counters"]["frames_rejected"] == 1
+
+
+def test_client_config_file_endpoints_are_dialled(tmp_path):
+    with Serving([Quick()]) as srv:
+        cfg = tmp_path / "zenoh.json5"
+        cfg.write_text(json.dumps({"connect": {"endpoints": [srv.endpoint]}}))
+        with DetectClient(config=str(cfg), timeout=WAIT) as client:
+            assert client.wait_for_service(WAIT) == [srv.service.instance]
+            assert client.detect(None, SMALL_DEPTH, SMALL_CAM).objects == ()
+
+
+def test_internal_errors_name_no_paths_of_the_service_host():
+    boom = RuntimeError("OpenCV(5.1.0) /io/opencv/modules/core/src/alloc.cpp:73: error: (-4:Insufficient memory)")
+    with Serving([Quick(fail=boom)]) as srv, DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        with pytest.raises(DetectError) as e:
+            client.detect(None, SMALL_DEPTH, SMALL_CAM)
+        assert e.value.code == "internal" and "RuntimeError" in e.value.message
+        assert "/" not in e.value.message and "alloc" not in e.value.message
+
+
+def test_queries_during_shutdown_get_shutting_down():
+    gate = Gate()
+    srv = Serving([gate])
+    with open_session(connect=[srv.endpoint]) as s:
+        payload = encode_frame(None, SMALL_DEPTH, SMALL_CAM)
+        first = []
+        asker = threading.Thread(target=lambda: first.append(get(s, srv.service.keys.detect, payload)))
+        asker.start()
+        assert gate.entered.acquire(timeout=WAIT)
+        closer = threading.Thread(target=srv.service.close)
+        closer.start()
+        deadline = time.monotonic() + WAIT
+        while list(s.liveliness().get(srv.service.keys.alive_all, timeout=1.0)) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        ok, err = get(s, srv.service.keys.detect, payload)
+        assert err is not None and err["code"] == "shutting_down"
+        gate.release.set()
+        for t in (asker, closer):
+            t.join(WAIT)
+        assert first[0][1] is None  # the accepted query was still answered
+    srv.session.close()
+
+
+# -- 8. make checks open3d's system libraries first ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("target", ["test", "demo"])
+def test_make_names_the_missing_system_library_within_a_second(target):
+    t = time.perf_counter()
+    out = subprocess.run(["make", "-s", target, "OPEN3D_LIBS=libgeomdet-absent.so.9 libc.so.6",
+                          "VENV=/nonexistent/venv"], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    elapsed = time.perf_counter() - t
+    assert out.returncode != 0 and elapsed < 1.0 + 2.0  # a shared 2-core machine: one second plus headroom
+    assert "libgeomdet-absent.so.9" in out.stderr
+    assert "sudo apt-get install -y libusb-1.0-0 libgl1 libgomp1" in out.stderr
+    assert not Path("/nonexistent/venv").exists()  # stopped before building anything
+    ok = subprocess.run([sys.executable, "tools/check_syslibs.py"], capture_output=True, text=True, timeout=30,
+                        cwd=ROOT)
+    assert ok.returncode == 0, ok.stderr  # this machine has them (.ci/run installs them)
