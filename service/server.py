@@ -335,8 +335,14 @@ def listening_addresses(endpoints: list[str]) -> list[str]:
     if not any(e.rsplit(":", 1)[-1].split("#")[0] == "0" for e in endpoints):
         return list(endpoints)
     try:
-        inodes = {os.readlink(f"/proc/self/fd/{fd}")[8:-1] for fd in os.listdir("/proc/self/fd")
-                  if os.readlink(f"/proc/self/fd/{fd}").startswith("socket:[")}
+        inodes = set()
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                link = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:  # closed meanwhile (the listing's own descriptor)
+                continue
+            if link.startswith("socket:["):
+                inodes.add(link[8:-1])
         ports = []
         for table in ("/proc/net/tcp", "/proc/net/tcp6"):
             with open(table) as f:

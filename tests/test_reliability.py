@@ -305,7 +305,8 @@ def test_an_unclosed_client_lets_its_process_exit(ending):
             """
         out = run_python(code, timeout=60)
         assert "connected" in out.stdout, out.stderr
-        assert out.returncode == (0 if not ending else 1), out.stderr
+        # an exception exits with 1; an unhandled KeyboardInterrupt re-raises SIGINT (-2)
+        assert out.returncode == (0 if not ending else 1 if "raise" in ending else -signal.SIGINT), out.stderr
 
 
 @pytest.mark.slow
@@ -327,7 +328,7 @@ def test_ctrl_c_interrupts_a_waiting_detect():
             assert gate.entered.acquire(timeout=WAIT)  # the query is in the service, the client waits for it
             proc.send_signal(signal.SIGINT)
             _, err = proc.communicate(timeout=WAIT)
-            assert proc.returncode == 1 and "KeyboardInterrupt" in err, err
+            assert proc.returncode in (1, -signal.SIGINT) and "KeyboardInterrupt" in err, err
         finally:
             gate.release.set()
             proc.kill()
