@@ -49,12 +49,14 @@ class WireError(ValueError):
 
 @dataclass(frozen=True)
 class WireLimits:
-    """Bounds the decoder enforces before allocating anything (bytes, pixels)."""
+    """Bounds the decoder enforces before allocating anything (bytes, pixels). The depth image bounds the
+    pipeline's work (max_depth_pixels: 1280x1024, the largest common depth sensors), colour only its decoding."""
 
     max_payload_bytes: int = 32 * 1024 * 1024
     max_header_bytes: int = 64 * 1024
     max_side: int = 8192
-    max_pixels: int = 4096 * 4096
+    max_pixels: int = 3840 * 2160
+    max_depth_pixels: int = 1280 * 1024
     max_frame_id_chars: int = 256
 
 
@@ -280,9 +282,10 @@ def _parse_arrays(arrays, limits: WireLimits) -> list[_ArraySpec]:
         if name == "color" and shape[2] != 3:
             raise WireError("bad_array", f"color shape must be [H, W, 3], got {shape}")
         h, w = shape[0], shape[1]
-        if not (1 <= h <= limits.max_side and 1 <= w <= limits.max_side) or h * w > limits.max_pixels:
+        most = limits.max_pixels if name == "color" else min(limits.max_pixels, limits.max_depth_pixels)
+        if not (1 <= h <= limits.max_side and 1 <= w <= limits.max_side) or h * w > most:
             raise WireError("bad_array", f"{name} is {w}x{h}; sides must be 1..{limits.max_side} and at most "
-                                         f"{limits.max_pixels} pixels"[:300])
+                                         f"{most} pixels"[:300])
         if isinstance(nbytes, bool) or not isinstance(nbytes, int) or not 0 <= nbytes <= limits.max_payload_bytes:
             raise WireError("bad_array", f"{name} nbytes must be an integer in 0..{limits.max_payload_bytes}")
         dt = _DTYPES[dtype]

@@ -10,6 +10,10 @@ EMPTY = wp.constant(wp.int64(-1))
 KEY_OFFSET = wp.constant(wp.int64(1 << 20))  # grid coordinates are packed as 21-bit fields, offset to be >= 0
 KEY_MASK = wp.constant(wp.int64((1 << 21) - 1))
 FIXED_POINT = wp.constant(1.0e7)  # fixed-point units per metre for the centroid sums
+# Longest probe run of an insertion. At the table's half load runs stay a few slots long; a frame with more
+# voxels than the table holds gives up here (counted as overflow, so the table grows) instead of probing the
+# whole full table for every pixel (O(pixels x slots): seconds for one 640x480 frame of noise).
+MAX_PROBES = wp.constant(256)
 
 
 @wp.func
@@ -72,7 +76,7 @@ def insert_key(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.array(d
     full."""
     mask = keys.shape[0] - 1
     slot = hash_slot(key, mask)
-    for _probe in range(keys.shape[0]):
+    for _probe in range(wp.min(keys.shape[0], MAX_PROBES)):
         prev = wp.atomic_cas(keys, slot, EMPTY, key)
         if prev == EMPTY:
             wp.atomic_add(n_keys, 0, 1)
