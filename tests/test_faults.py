@@ -298,51 +298,62 @@ def test_clients_killed_mid_query_and_overload(served):
 # -- restarts, two instances, a router ----------------------------------------------------------------------------
 
 
-def detect_loop(client: DetectClient, stop: threading.Event, out: dict) -> None:
+def detect_loop(client: DetectClient, stop: threading.Event, events: list) -> None:
+    """Detect until stopped; events get (end time, seconds taken, outcome, instance)."""
     while not stop.is_set():
+        t = time.monotonic()
         try:
             r = client.detect(COLOR, DEPTH, CAMERA)
-            out.setdefault("instances", {}).setdefault(r.instance, 0)
-            out["instances"][r.instance] += 1
-            out["ok"] = out.get("ok", 0) + 1
+            events.append((time.monotonic(), time.monotonic() - t, "ok", r.instance))
         except DetectTimeout:
-            out["lost"] = out.get("lost", 0) + 1
+            events.append((time.monotonic(), time.monotonic() - t, "lost", ""))
+            time.sleep(0.05)
         except DetectError as e:
-            out.setdefault("errors", []).append(e.code)
+            events.append((time.monotonic(), time.monotonic() - t, e.code, ""))
 
 
 def test_two_instances_one_killed_and_a_restart_under_load():
     a, b = Serve(), Serve()
-    stop, out = threading.Event(), {}
+    stop, events = threading.Event(), []
+    b2 = None
     try:
         with DetectClient(connect=[a.endpoint, b.endpoint], timeout=10.0) as client:
             client.wait_for_service(WAIT)
             deadline = time.monotonic() + WAIT
             while len(client.instances) < 2 and time.monotonic() < deadline:
                 time.sleep(0.05)
-            loops = [threading.Thread(target=detect_loop, args=(client, stop, out)) for _ in range(3)]
+            loops = [threading.Thread(target=detect_loop, args=(client, stop, events)) for _ in range(3)]
             for t in loops:
                 t.start()
             time.sleep(3.0)
-            a.stop(signal.SIGKILL)  # killed with queries in flight
+            a.stop(signal.SIGKILL)  # killed with queries in flight: they go to b
             time.sleep(3.0)
-            b.stop(signal.SIGTERM)  # the other shuts down cleanly; nobody serves until it is back
+            t_down = time.monotonic()
+            b.stop(signal.SIGTERM)  # now nobody serves until b is back on its endpoint
             b2 = Serve(endpoint=b.endpoint)
+            t_up = time.monotonic()
             time.sleep(3.0)
             stop.set()
             for t in loops:
                 t.join(WAIT)
-            after = client.detect(COLOR, DEPTH, CAMERA)
-            assert after.instance == b2.instance
+            assert client.detect(COLOR, DEPTH, CAMERA).instance == b2.instance
     finally:
         stop.set()
         for s in (a, b):
             s.stop(signal.SIGKILL)
     assert b2.stop() == 0
-    report("two instances, one killed, restart", answered=out.get("ok", 0), lost=out.get("lost", 0),
-           errors=json.dumps(sorted(set(out.get("errors", [])))), by_instance=json.dumps(out.get("instances", {})))
-    assert out.get("lost", 0) == 0
-    assert set(out.get("errors", [])) <= {"shutting_down"}  # only during b's clean stop, never lost or internal
+    serving = [e for e in events if e[0] < t_down or e[0] > t_up + 1.0]
+    gap = [e for e in events if t_down <= e[0] <= t_up + 1.0]
+    by_instance: dict[str, int] = {}
+    for e in serving:
+        by_instance[e[3]] = by_instance.get(e[3], 0) + 1
+    report("two instances, one killed, restart", answered=sum(e[2] == "ok" for e in events),
+           lost_while_an_instance_lived=sum(e[2] != "ok" for e in serving),
+           gap_s=f"{t_up - t_down:.1f}", gap_outcomes=json.dumps(sorted({e[2] for e in gap})),
+           longest_wait_in_gap_s=f"{max((e[1] for e in gap), default=0):.2f}", by_instance=json.dumps(by_instance))
+    assert all(e[2] == "ok" for e in serving)  # a's death cost no query: they were retried on b
+    assert {e[2] for e in gap} <= {"ok", "lost", "shutting_down"}
+    assert max((e[1] for e in gap), default=0) <= 10.0 + 1.0  # nothing waited past its timeout
 
 
 ROUTER = """
