@@ -204,8 +204,9 @@ def _progress_bar(duration: float, enabled: bool):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = LoadConfig()
-    parser.add_argument("--connect", nargs="*", default=[DEFAULT_ENDPOINT], metavar="ENDPOINT",
-                        help=f"zenoh endpoints of the service instance(s) (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--connect", nargs="*", default=None, metavar="ENDPOINT",
+                        help=f"zenoh endpoints of the service instance(s) (default: the --config file's, else "
+                             f"{DEFAULT_ENDPOINT})")
     parser.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file")
     parser.add_argument("--camera-id", default="cam0", help="which service: geomdet/<id>/detect (default cam0)")
     parser.add_argument("--clients", type=int, default=d.clients, help="concurrent client tasks (default %(default)s)")

@@ -461,15 +461,16 @@ def test_queries_during_shutdown_get_shutting_down():
 
 
 @pytest.mark.parametrize("target", ["test", "demo"])
-def test_make_names_the_missing_system_library_within_a_second(target):
+def test_make_names_the_missing_system_library_within_a_second(target, tmp_path):
+    venv = tmp_path / "venv"
     t = time.perf_counter()
-    out = subprocess.run(["make", "-s", target, "OPEN3D_LIBS=libgeomdet-absent.so.9 libc.so.6",
-                          "VENV=/nonexistent/venv"], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    out = subprocess.run(["make", "-s", target, "OPEN3D_LIBS=libgeomdet-absent.so.9 libc.so.6", f"VENV={venv}",
+                          f"OUT={tmp_path / 'out'}"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     elapsed = time.perf_counter() - t
     assert out.returncode != 0 and elapsed < 1.0 + 2.0  # a shared 2-core machine: one second plus headroom
     assert "libgeomdet-absent.so.9" in out.stderr
     assert "sudo apt-get install -y libusb-1.0-0 libgl1 libgomp1" in out.stderr
-    assert not Path("/nonexistent/venv").exists()  # stopped before building anything
+    assert not venv.exists() and not (tmp_path / "out").exists()  # stopped before building anything
     ok = subprocess.run([sys.executable, "tools/check_syslibs.py"], capture_output=True, text=True, timeout=30,
                         cwd=ROOT)
     assert ok.returncode == 0, ok.stderr  # this machine has them (.ci/run installs them)
