@@ -25,7 +25,7 @@ from geomdet.clients.wire import encode_frame
 from geomdet.plane import PlaneFit, largest_patch
 from geomdet.result import Detection
 from geomdet.service.server import STALL_CLOSE_MS, DetectService, ServiceConfig
-from test_service import CAMERA, MOSD, WAIT, Gate, free_endpoint, get, rewrite
+from test_service import CAMERA, WAIT, Gate, free_endpoint, get, rewrite
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_CAM = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}
