@@ -127,9 +127,11 @@ class _Base:
     def _timeout(self, timeout: float | None) -> float:
         return self.timeout if timeout is None else float(timeout)
 
-    def _selector(self, instance: str | None, params: dict[str, str]):
+    def _selector(self, instance: str | None, params: dict[str, str], left: float):
+        """The query's selector; ``_wait_ms`` tells the service how long this client will wait (milliseconds), so
+        it skips a query still queued after that instead of computing a reply nobody reads."""
         key = self.keys.detect if instance is None else self.keys.detect_on(instance)
-        return zenoh.Selector(key, params) if params else key
+        return zenoh.Selector(key, {**params, "_wait_ms": str(max(1, int(left * 1e3)))})
 
     def _next(self, outcome: DetectError, instance: str | None, tried: list[str], attempt: int, t0: float,
               timeout: float) -> float | None:
@@ -242,8 +244,8 @@ class DetectClient(_Base):
     def _ask(self, instance: str | None, params: dict[str, str], payload: bytes, t0: float,
              timeout: float) -> DetectResult | DetectError:
         """One query; waits on an Event (so Ctrl-C interrupts it) for the first reply or the query's end."""
-        sel = self._selector(instance, params)
         left = max(1e-3, timeout - (time.perf_counter() - t0))
+        sel = self._selector(instance, params, left)
         first: list = []
         done = threading.Event()
 
@@ -339,8 +341,9 @@ class AsyncDetectClient(_Base):
 
     async def _ask(self, instance: str | None, params: dict[str, str], payload: bytes, t0: float,
                    timeout: float) -> DetectResult | DetectError:
-        sel = self._selector(instance, params)
-        reply = await self._first_reply(sel, payload, max(1e-3, timeout - (time.perf_counter() - t0)))
+        left = max(1e-3, timeout - (time.perf_counter() - t0))
+        sel = self._selector(instance, params, left)
+        reply = await self._first_reply(sel, payload, left)
         if reply is None or _zenoh_timeout(reply[0]):
             return _no_reply(str(sel), time.perf_counter() - t0, timeout)
         try:

@@ -35,7 +35,7 @@ _JPEG_MAX_SEGMENTS = 256
 # Error codes carried in {"code": ..., "message": ...} error replies (docs/wire.md lists their meaning).
 ERROR_CODES = ("too_large", "bad_payload", "unsupported_version", "bad_header", "bad_array", "bad_camera",
                "bad_depth", "bad_params", "no_camera", "no_frame", "stale_frame", "bad_frame", "busy",
-               "shutting_down", "internal")
+               "expired", "shutting_down", "internal")
 
 
 class WireError(ValueError):

@@ -54,6 +54,18 @@ def parse_params(items) -> DetectParams:
     return DetectParams(classes, _number(values, "min_score", 0.0, 1.0), _number(values, "max_age", 0.0, math.inf))
 
 
+def client_wait(items) -> float | None:
+    """Seconds the client said it waits for the reply (selector parameter ``_wait_ms``), or None."""
+    for name, value in items:
+        if name == "_wait_ms":
+            try:
+                wait = float(value) / 1e3
+            except ValueError:
+                return None
+            return wait if math.isfinite(wait) and wait > 0 else None
+    return None
+
+
 def _number(values: dict, name: str, lo: float, hi: float) -> float | None:
     if name not in values:
         return None
@@ -147,7 +159,7 @@ class Stats:
         with self._lock:
             counts, errors = dict(self._counts), dict(self._errors)
             lat = np.asarray(self._latency, dtype=np.float64)
-        names = ("queries", "replies", "errors", "busy", "frames", "frames_rejected")
+        names = ("queries", "replies", "errors", "busy", "expired", "frames", "frames_rejected")
         latency = {"n": int(lat.size)}
         if lat.size:
             latency.update(p50=round(float(np.percentile(lat, 50)), 3), p90=round(float(np.percentile(lat, 90)), 3),

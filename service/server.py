@@ -28,7 +28,7 @@ from geomdet.clients.session import DEFAULT_ENDPOINT, file_endpoints, is_wildcar
 from geomdet.clients.wire import VERSION as WIRE_VERSION
 from geomdet.clients.wire import Keys, WireError, WireLimits, decode_frame, encode_error
 
-from .handling import LatestFrame, RequestError, Stats, detect_reply, parse_params, to_frame
+from .handling import LatestFrame, RequestError, Stats, client_wait, detect_reply, parse_params, to_frame
 
 log = logging.getLogger("geomdet.service")
 STALL_CLOSE_MS = 500
@@ -182,6 +182,12 @@ class DetectService:
                 del query, job  # dropping the query finalizes it (zenoh ends the client's wait)
 
     def _answer(self, pipeline, query: zenoh.Query, key: str, t_arrival: float) -> None:
+        waited = time.perf_counter() - t_arrival
+        wait = client_wait(query.parameters)
+        if wait is not None and waited > wait:  # the client has given up: under overload, work only for live ones
+            self.stats.count("expired")
+            return self._reply_err(query, "expired", f"the query waited {waited:.3f} s for a worker, longer than "
+                                                     f"the {wait:g} s its client waits")
         try:
             params = parse_params(query.parameters)
             payload = query.payload

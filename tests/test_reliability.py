@@ -375,6 +375,28 @@ def test_busy_is_retried_within_the_deadline_and_no_longer():
         assert 3 <= tries < 100  # with growing pauses, not a storm
 
 
+def test_queries_whose_client_gave_up_are_skipped():
+    gate = Gate()
+    with Serving([gate], queue=4) as srv, DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        holder = threading.Thread(target=client.detect, args=(None, SMALL_DEPTH, SMALL_CAM))
+        holder.start()
+        assert gate.entered.acquire(timeout=WAIT)  # the only worker is blocked
+        for _ in range(3):  # queued behind it; their clients wait 0.3 s
+            with pytest.raises(DetectError):
+                client.detect(None, SMALL_DEPTH, SMALL_CAM, timeout=0.3)
+        gate.release.set()
+        holder.join(WAIT)
+        deadline = time.monotonic() + WAIT
+        while srv.service.stats.snapshot()["counters"]["expired"] < 3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        counters = srv.service.stats.snapshot()
+        assert counters["counters"]["expired"] == 3 and counters["errors_by_code"]["expired"] == 3
+        assert client.detect(None, SMALL_DEPTH, SMALL_CAM).objects == ()
+        assert gate.entered.acquire(timeout=0.0) and not gate.entered.acquire(timeout=0.0)  # ran twice in all
+        assert srv.service.stats.snapshot()["counters"]["replies"] == 2
+
+
 def test_backoff_pauses_are_jittered_and_grow():
     with DetectClient(connect=[free_endpoint()], timeout=WAIT) as client:
         t0 = time.perf_counter()
