@@ -18,14 +18,14 @@ import numpy as np
 import warp as wp
 
 from .camera import CameraModel
-from .cluster import cell_reach, half_neighbourhood
+from .config import ProposalConfig
 from .frame import Frame
 from .kernels import batch as kb
 from .kernels.ransac import PLANES_PER_THREAD
-from .objects import grow_boxes, pixel_boxes
-from .pipeline import ProposalConfig
+from .proposals.cluster import cell_reach, half_neighbourhood
+from .proposals.objects import grow_boxes, pixel_boxes
+from .proposals.voxels import VoxelTable
 from .result import DetectedObject, Detection, Plane
-from .voxels import VoxelTable
 from .warp_arrays import to_warp
 
 LANES = 64  # threads per frame for the per-frame sums; the same on every device, so that sums agree exactly
@@ -115,7 +115,7 @@ class BatchProposals:
         if not 1 <= b <= MAX_FRAMES:
             raise ValueError(f"a batch holds 1 to {MAX_FRAMES} frames, got {b}")
         i = camera.depth
-        reach = cfg.max_depth / cfg.leaf_size * (1.0 + max(w, h) / min(i.fx, i.fy))
+        reach = cfg.voxels.max_depth / cfg.voxels.leaf_size * (1.0 + max(w, h) / min(i.fx, i.fy))
         if reach >= MAX_CELL:
             raise ValueError(f"max_depth / leaf_size spans {reach:.0f} cells; batch keys hold {MAX_CELL}")
         return d
@@ -124,15 +124,15 @@ class BatchProposals:
         """Fill the hash table with the batch's voxels; their number."""
         cfg, dev, i = self.config, self.device, camera.depth
         b, h, w = d.shape
-        lo, hi = (np.asarray(cfg.workspace, dtype=np.float32) if cfg.workspace is not None
+        lo, hi = (np.asarray(cfg.workspace.box, dtype=np.float32) if cfg.workspace.box is not None
                   else np.float32([[-1e30] * 3, [1e30] * 3]))
         table = self._table
         table.reserve(2 * b * 8192)
         run = min(self._run, w)
         return table.fill(lambda: wp.launch(
             kb.hash_frames, dim=b * h * -(-w // run),
-            inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / cfg.leaf_size, cfg.min_depth, cfg.max_depth,
-                    cfg.pixel_stride, run, wp.vec3(*lo), wp.vec3(*hi)],
+            inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / cfg.voxels.leaf_size, cfg.voxels.min_depth,
+                    cfg.voxels.max_depth, cfg.voxels.pixel_stride, run, wp.vec3(*lo), wp.vec3(*hi)],
             outputs=[table.keys, table.sums, table.counts, table.n_keys], device=dev))
 
     def _voxels(self, n: int, b: int) -> dict:
@@ -153,7 +153,8 @@ class BatchProposals:
     def _planes(self, v: dict, b: int) -> tuple[wp.array, wp.array]:
         """Each frame's dominant plane (zero where none) and its inlier count."""
         cfg, dev = self.config, self.device
-        s, nh = cfg.num_scored, cfg.num_hypotheses
+        s, nh = cfg.plane.num_scored, cfg.plane.num_hypotheses
+        seed, threshold = cfg.plane.seed, cfg.plane.distance_threshold
         padded = -(-nh // PLANES_PER_THREAD) * PLANES_PER_THREAD
         samples = wp.empty((b, s), dtype=wp.vec3, device=dev)
         count = wp.empty(b, dtype=wp.int32, device=dev)
@@ -164,13 +165,13 @@ class BatchProposals:
         planes = wp.empty(b, dtype=wp.vec4, device=dev)
         inliers = wp.zeros(b, dtype=wp.int32, device=dev)
         c, start, end = v["centroids"], v["start"], v["end"]
-        wp.launch(kb.sample_frames, dim=(b, s), inputs=[c, start, end, cfg.seed], outputs=[samples, count], device=dev)
-        wp.launch(kb.frame_hypotheses, dim=(b, nh), inputs=[samples, count, cfg.seed, cfg.distance_threshold],
+        wp.launch(kb.sample_frames, dim=(b, s), inputs=[c, start, end, seed], outputs=[samples, count], device=dev)
+        wp.launch(kb.frame_hypotheses, dim=(b, nh), inputs=[samples, count, seed, threshold],
                   outputs=[hypotheses], device=dev)
         wp.launch(kb.score_frame_planes, dim=(b, padded // PLANES_PER_THREAD),
-                  inputs=[hypotheses, samples, count, cfg.distance_threshold], outputs=[scores], device=dev)
+                  inputs=[hypotheses, samples, count, threshold], outputs=[scores], device=dev)
         wp.launch(kb.best_planes, dim=b, inputs=[hypotheses, scores, nh], outputs=[best], device=dev)
-        wp.launch(kb.inlier_moments, dim=(b, LANES), inputs=[c, start, end, best, cfg.distance_threshold, LANES],
+        wp.launch(kb.inlier_moments, dim=(b, LANES), inputs=[c, start, end, best, threshold, LANES],
                   outputs=[moments], device=dev)
         wp.launch(kb.refine_planes, dim=b, inputs=[c, start, best, moments], outputs=[planes], device=dev)
         v["keep"] = wp.zeros(max(v["n"], 1), dtype=wp.int32, device=dev)
@@ -178,11 +179,12 @@ class BatchProposals:
         lo = wp.full(b, wp.vec2(1e30, 1e30), dtype=wp.vec2, device=dev)
         hi = wp.full(b, wp.vec2(-1e30, -1e30), dtype=wp.vec2, device=dev)
         wp.launch(kb.above_planes, dim=(b, LANES),
-                  inputs=[c, start, end, planes, cfg.distance_threshold, cfg.cut_height, cfg.max_height, LANES],
+                  inputs=[c, start, end, planes, threshold, cfg.cut_height, cfg.band.max_height, LANES],
                   outputs=[v["keep"], v["parent"], inliers, lo, hi], device=dev)
         v["accepted"] = wp.empty(b, dtype=wp.int32, device=dev)
-        wp.launch(kb.accept_planes, dim=b, inputs=[inliers, lo, hi, cfg.min_plane_points, cfg.min_plane_density,
-                                                   cfg.leaf_size], outputs=[v["accepted"]], device=dev)
+        wp.launch(kb.accept_planes, dim=b, inputs=[inliers, lo, hi, cfg.support.min_plane_points,
+                                                   cfg.support.min_plane_density, cfg.voxels.leaf_size],
+                  outputs=[v["accepted"]], device=dev)
         return planes, inliers
 
     def _objects(self, v: dict, planes: wp.array, b: int) -> dict:
@@ -191,10 +193,10 @@ class BatchProposals:
         cfg, dev, n = self.config, self.device, v["n"]
         if n == 0:
             return {"frame": np.zeros(0, np.int32)}  # every frame empty
-        offsets = to_warp(half_neighbourhood(cell_reach(cfg.cluster_tolerance, cfg.leaf_size)), wp.vec3i, dev)
+        offsets = to_warp(half_neighbourhood(cell_reach(cfg.cluster.tolerance, cfg.voxels.leaf_size)), wp.vec3i, dev)
         wp.launch(kb.link_frame_voxels, dim=n,
                   inputs=[v["grid"], v["frame"], v["centroids"], v["keep"], self._table.keys, self._table.slot_voxel,
-                          offsets, cfg.cluster_tolerance], outputs=[v["parent"]], device=dev)
+                          offsets, cfg.cluster.tolerance], outputs=[v["parent"]], device=dev)
         root = wp.empty(n, dtype=wp.int32, device=dev)
         size = wp.zeros(n, dtype=wp.int32, device=dev)
         pixels = wp.zeros(n, dtype=wp.int32, device=dev)
@@ -208,8 +210,8 @@ class BatchProposals:
                           self._table.counts, planes], outputs=[root, size, pixels, point_sum, *boxes], device=dev)
         marks = wp.empty(n, dtype=wp.int32, device=dev)
         index = wp.empty(n, dtype=wp.int32, device=dev)
-        wp.launch(kb.mark_objects, dim=n, inputs=[root, size, v["frame"], v["accepted"], cfg.min_cluster_size,
-                                                  cfg.max_cluster_size],
+        wp.launch(kb.mark_objects, dim=n, inputs=[root, size, v["frame"], v["accepted"], cfg.cluster.min_voxels,
+                                                  cfg.cluster.max_voxels],
                   outputs=[marks], device=dev)
         wp.utils.array_scan(marks, index, inclusive=False)
         last = np.concatenate([index[n - 1:].numpy(), marks[n - 1:].numpy()])
@@ -235,7 +237,7 @@ class BatchProposals:
             boxes = pixel_boxes(project_boxes(o["lo"], o["hi"], camera), cw, ch)
             spans = o["table"].astype(np.float64)
             extents = np.stack([spans[:, :2].max(axis=1), spans[:, :2].min(axis=1), np.maximum(spans[:, 2], 0.0)], 1)
-            columns = zip(o["frame"].tolist(), boxes.tolist(), grow_boxes(boxes, cfg.border, cw, ch).tolist(),
+            columns = zip(o["frame"].tolist(), boxes.tolist(), grow_boxes(boxes, cfg.crops.border, cw, ch).tolist(),
                           o["centroid"].astype(np.float64).tolist(), o["lo"].astype(np.float64).tolist(),
                           o["hi"].astype(np.float64).tolist(), extents.tolist(), o["pixels"].tolist(),
                           o["size"].tolist())

@@ -173,3 +173,11 @@ class Classifier:
         decided = iter(self.decide(res["probs"], res.get("cosine"),
                                    [extents[i] for i in np.flatnonzero(valid)] if extents is not None else None))
         return [next(decided) if v else (UNKNOWN, 0.0, False) for v in valid]
+
+
+def classify_objects(classifier, color: np.ndarray, objects: list) -> None:
+    """The pipeline's classify stage: label, score and known of each DetectedObject from its crop of the RGB
+    `color` image and its table-frame extent, in one batch (`classifier`: any object with Classifier.classify)."""
+    names = classifier.classify(color, [o.crop for o in objects], extents=[o.extent for o in objects])
+    for obj, (label, score, known) in zip(objects, names):
+        obj.label, obj.score, obj.known = label, float(score), bool(known)

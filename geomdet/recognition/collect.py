@@ -144,7 +144,7 @@ def collect(frames, label: str, out: str | Path, source: str, config=None, count
     from ..pipeline import Pipeline, ProposalConfig
 
     pipe = Pipeline(config or ProposalConfig(), device=device)
-    border = pipe.config.border
+    border = pipe.config.crops.border
     n_frames, saved, skipped = 0, 0, Counter()
     bar = tqdm(total=count or total, desc=f"collect {label}", unit="crop" if count else "frame",
                disable=not progress, dynamic_ncols=True)
@@ -206,12 +206,12 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from ..pipeline import ProposalConfig
+    from ..config import CropConfig, ProposalConfig
 
     if args.label == "" or "/" in args.label or args.label.startswith("."):
         print(f"geomdet collect: bad class name {args.label!r}", file=sys.stderr)
         return 2
-    config = ProposalConfig(border=args.border) if args.border is not None else ProposalConfig()
+    config = ProposalConfig(crops=CropConfig(border=args.border)) if args.border is not None else ProposalConfig()
     src = args.source
     try:
         if src.startswith("synth:"):

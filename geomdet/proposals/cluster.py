@@ -1,4 +1,4 @@
-"""Stage 6: Euclidean clustering as connected components over the occupied voxels (Warp union-find)."""
+"""Stage 5: Euclidean clustering as connected components over the occupied voxels (Warp union-find)."""
 from __future__ import annotations
 
 import itertools
@@ -7,10 +7,11 @@ from functools import lru_cache
 import numpy as np
 import warp as wp
 
-from .kernels import components as kc
-from .rows import columns, take
+from ..config import ClusterConfig
+from ..kernels import components as kc
+from ..rows import columns, take
+from ..warp_arrays import index_to_warp, mask_to_warp, to_warp
 from .voxels import VoxelCloud
-from .warp_arrays import index_to_warp, mask_to_warp, to_warp
 
 
 @lru_cache(maxsize=8)
@@ -25,7 +26,7 @@ def cell_reach(tolerance: float, leaf: float) -> int:
     return max(1, int(np.ceil(tolerance / leaf - 1e-9)))
 
 
-def dense_grid(voxels: VoxelCloud, keep: np.ndarray, max_cells: int = 1 << 23,
+def dense_grid(voxels: VoxelCloud, keep: np.ndarray, max_cells: int = ClusterConfig.max_dense_cells,
                device: str = "cpu") -> tuple[wp.vec3i, wp.array] | None:
     """Dense int32 grid over the kept voxels' bounding box (cell = voxel index, -1 = empty) and its origin cell;
     None when the box has more than max_cells cells. The stages after the plane share one such grid over
@@ -45,8 +46,9 @@ def dense_grid(voxels: VoxelCloud, keep: np.ndarray, max_cells: int = 1 << 23,
     return origin, dense
 
 
-def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = 0.02, device: str = "cpu",
-                   max_dense_cells: int = 1 << 23, grid: tuple | None = None) -> np.ndarray:
+def cluster_voxels(voxels: VoxelCloud, keep: np.ndarray, tolerance: float = ClusterConfig.tolerance,
+                   device: str = "cpu", max_dense_cells: int = ClusterConfig.max_dense_cells,
+                   grid: tuple | None = None) -> np.ndarray:
     """Component label per voxel (-1 for voxels not kept): kept voxels whose centroids lie within `tolerance`
     metres (and whose cells are within ceil(tolerance / leaf) cells) are connected. Labels are the smallest
     voxel index of each component, so they do not depend on thread order.
@@ -84,7 +86,8 @@ def link_components(voxels: VoxelCloud, keep: np.ndarray, tolerance: float, grid
     return root.numpy()
 
 
-def components_to_clusters(root: np.ndarray, min_voxels: int = 50, max_voxels: int | None = None) -> list[np.ndarray]:
+def components_to_clusters(root: np.ndarray, min_voxels: int = ClusterConfig.min_voxels,
+                           max_voxels: int | None = None) -> list[np.ndarray]:
     """Voxel index arrays of the components with min_voxels <= size <= max_voxels, largest first."""
     kept = np.flatnonzero(root >= 0)
     if len(kept) == 0:
@@ -122,21 +125,3 @@ def grow_labels(voxels: VoxelCloud, label: np.ndarray, group: np.ndarray, origin
                                                           origin, dense, 1, a], outputs=[b], device=device)
         a, b = b, a
     return a.numpy()
-
-
-def grow_objects(voxels: VoxelCloud, objects: list[np.ndarray], candidates: np.ndarray, steps: int = 2,
-                 device: str = "cpu", grid: tuple | None = None) -> list[np.ndarray]:
-    """Grow each object (voxel index arrays) into the candidate voxels it touches, one cell per step, each
-    candidate joining its nearest object. Used for the object's base, the band just above the table that
-    the plane's inlier distance cuts off. `grid`: a `dense_grid` holding the objects and candidates."""
-    if not candidates.any():
-        return objects
-    label = cluster_labels(objects, len(voxels))
-    region = (label >= 0) | candidates
-    if grid is None:
-        grid = dense_grid(voxels, region, device=device)
-    if grid is None:
-        return objects
-    origin, dense = grid
-    grown = grow_labels(voxels, label, np.where(region, 0, -1), origin, dense, steps, device)
-    return [np.flatnonzero(grown == k) for k in range(len(objects))]

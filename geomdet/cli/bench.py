@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import CameraModel
-from .frame import Frame, find_frames, load_png_pair
+from ..camera import CameraModel
+from ..frame import Frame, find_frames, load_png_pair
 
 STAGES = ("voxels", "plane", "cluster", "split", "merge", "objects", "classify", "total")
 MATCHED = ("voxels", "plane", "cluster")  # the stages Open3D's pipeline also runs
@@ -29,15 +29,15 @@ def add_arguments(p):
     p.add_argument("--model", help="also classify every object with this model folder ('default': the shipped one)")
     p.add_argument("--config", help="JSON file of ProposalConfig overrides")
     p.add_argument("--batch", type=batch_sizes, default=[],
-                   help="also time batches of this many frames (the bundled ones repeated): detect_batch for the "
-                        "first size, geomdet.batch for each of a comma-separated list, e.g. 8,64,256")
+                   help="also time batches of this many frames (the bundled ones repeated): the Pipeline frame by frame "
+                        "for the first size, geomdet.batch for each of a comma-separated list, e.g. 8,64,256")
     p.add_argument("--no-open3d", action="store_true", help="skip the Open3D baseline")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--plot", help="write a bar chart of the stage medians to this PNG")
 
 
 def bundled_frames() -> Path:
-    return Path(__file__).parent / "data" / "mosd"
+    return Path(__file__).resolve().parents[1] / "data" / "mosd"
 
 
 def load_frames(folder: Path, camera: CameraModel) -> list[Frame]:
@@ -93,7 +93,7 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from .detect import load_classifier, load_config
-    from .pipeline import Pipeline
+    from ..pipeline import Pipeline
 
     folder = Path(args.frames) if args.frames else bundled_frames()
     camera = CameraModel.load(args.camera or folder / "camera.json")
@@ -114,14 +114,15 @@ def run(args) -> int:
             matched.append(sum(det.timing_ms.get(s, 0.0) for s in MATCHED))
             counts_ours.append(len(det.objects))
             if not args.no_open3d:
-                t, n = open3d_proposals(f, cfg.leaf_size, cfg.distance_threshold, cfg.num_hypotheses,
-                                        cfg.cluster_tolerance, cfg.min_cluster_size, cfg.max_height)
+                t, n = open3d_proposals(f, cfg.voxels.leaf_size, cfg.plane.distance_threshold,
+                                        cfg.plane.num_hypotheses, cfg.cluster.tolerance, cfg.cluster.min_voxels,
+                                        cfg.band.max_height)
                 for s in theirs:
                     theirs[s].append(t[s])
                 counts_o3d.append(n)
     med = lambda v: float(np.median(v)) if v else None
     result = {"machine": machine(), "device": pipe.device, "frames": len(frames), "repeat": args.repeat,
-              "split": cfg.split, "model": args.model,
+              "split": cfg.split.enabled, "model": args.model,
               "resolution": [camera.depth.width, camera.depth.height],
               "geomdet_ms": {s: med(v) for s, v in ours.items()},
               "open3d_ms": {s: med(v) for s, v in theirs.items()} if not args.no_open3d else None,
@@ -133,11 +134,11 @@ def run(args) -> int:
         result["open3d_objects_per_frame"] = med(counts_o3d)
     if args.batch:
         batch = repeat_frames(frames, args.batch[0])
-        pipe.detect_batch(batch)
+        detect_each(pipe, batch)
         times = []
         for _ in range(max(3, args.repeat // 2)):
             t = time.perf_counter()
-            pipe.detect_batch(batch)
+            detect_each(pipe, batch)
             times.append(time.perf_counter() - t)
         result["batch"] = {"size": len(batch), "ms": med(times) * 1e3, "fps": len(batch) / med(times)}
         result["batch_paper"] = [bench_batch_proposals(repeat_frames(frames, n), cfg, args.device, max(5, args.repeat))
@@ -164,7 +165,7 @@ def run(args) -> int:
           + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
     if args.batch:
         b = result["batch"]
-        print(f"batch of {b['size']} (detect_batch, the full pipeline per frame): {b['ms']:.1f} ms, "
+        print(f"batch of {b['size']} (the full pipeline, frame by frame): {b['ms']:.1f} ms, "
               f"{b['fps']:.0f} frames/s")
         print("geomdet.batch (the paper's stages, one launch per step for the whole batch):")
         print(f"{'batch':>6s} {'ms':>9s} {'frames/s':>9s}   {'ms':>9s} {'frames/s':>9s}"
@@ -172,6 +173,11 @@ def run(args) -> int:
         for b in result["batch_paper"]:
             print(f"{b['size']:6d} {b['ms']:9.2f} {b['fps']:9.0f}   {b['device_ms']:9.2f} {b['device_fps']:9.0f}")
     return 0
+
+
+def detect_each(pipe, frames: list[Frame]) -> list:
+    """Pipeline.detect on each frame in turn (the full pipeline has no batched path; see geomdet.batch)."""
+    return [pipe.detect(f) for f in frames]
 
 
 def batch_sizes(text: str) -> list[int]:
@@ -192,7 +198,7 @@ def bench_batch_proposals(frames: list[Frame], cfg, device: str, repeat: int) ->
     on the device (after a warm-up call each; the result's arrays come back to the host in both)."""
     import warp as wp
 
-    from .batch import BatchProposals
+    from ..batch import BatchProposals
 
     propose = BatchProposals(cfg, device)
     depth = wp.array(np.stack([f.depth for f in frames]), dtype=float, device=device)

@@ -1,4 +1,4 @@
-"""Stage 7: per-object measurements: centroid, 3D box, table-frame extent, image box (paper eq. 1), crop box."""
+"""Stage 10: per-object measurements: centroid, 3D box, table-frame extent, image box (paper eq. 1), crop box."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -6,13 +6,14 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .camera import CameraModel
+from ..camera import CameraModel
+from ..kernels import objects as ko
+from ..result import DetectedObject
+from ..rows import column_mean, take
+from ..warp_arrays import to_warp
 from .cluster import cluster_labels
-from .kernels import objects as ko
 from .plane import PlaneFit, plane_basis
-from .rows import column_mean, take
 from .voxels import VoxelCloud
-from .warp_arrays import to_warp
 
 
 @dataclass
@@ -129,3 +130,16 @@ def table_extent(points: np.ndarray, plane: PlaneFit) -> tuple[np.ndarray, float
     uv = vecs[:, ::-1].T @ uv
     span = uv.max(axis=1) - uv.min(axis=1)
     return np.array([span[0], span[1], max(float(h.max()), 0.0)]), thickness, alignment
+
+
+def detected_objects(stats: ObjectPixels, extents: list[np.ndarray], n_voxels: list[int], camera: CameraModel,
+                     border: float) -> list[DetectedObject]:
+    """The stage's result: per object its tight colour-image box (from its pixels' projections), the crop (the
+    box grown by `border` of its size), centroid, 3D box, table-frame extent (metres) and sizes."""
+    cw, ch = camera.color.width, camera.color.height
+    boxes = pixel_boxes(stats.image_extent, cw, ch)
+    crops = grow_boxes(boxes, border, cw, ch).tolist()
+    return [DetectedObject(box=box, crop=crops[k], position=stats.centroids[k].tolist(),
+                           box_min=stats.box_min[k].tolist(), box_max=stats.box_max[k].tolist(),
+                           extent=extents[k].tolist(), n_points=int(stats.counts[k]), n_voxels=n)
+            for k, (box, n) in enumerate(zip(boxes.tolist(), n_voxels))]

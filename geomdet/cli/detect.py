@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import CameraError, CameraModel
-from .frame import FrameError, find_frames, load_png_pair
-from .result import Detection
+from ..camera import CameraError, CameraModel
+from ..frame import FrameError, find_frames, load_png_pair
+from ..result import Detection
 
 
 def add_arguments(p):
@@ -22,7 +22,7 @@ def add_arguments(p):
                    help="classifier folder (ONNX + labels.json), or the name of a shipped model: 'default' (the "
                         "default; the small CNN) or 'effnet' (EfficientNet-Lite0); 'none' for geometry only (every "
                         "object labelled 'object')")
-    p.add_argument("--config", help="JSON file of ProposalConfig parameters overriding the paper's defaults")
+    p.add_argument("--config", help="JSON file of ProposalConfig parameters overriding the defaults (nested or flat keys, see geomdet/config.py)")
     p.add_argument("--json", help="write the result here instead of printing it")
     p.add_argument("--labels", help="write the instance-label PNG (uint16, depth grid, k = objects[k-1])")
     p.add_argument("--overlay", help="write the colour image with boxes, ids and heights (PNG); with --frames, a "
@@ -32,7 +32,7 @@ def add_arguments(p):
 
 def load_config(path: str | None):
     """ProposalConfig from a JSON file of overrides (or the defaults)."""
-    from .pipeline import ProposalConfig
+    from ..config import ProposalConfig
 
     if path is None:
         return ProposalConfig()
@@ -46,7 +46,7 @@ def load_classifier(model: str | None):
     """The classifier for --model (None or 'none': no classifier)."""
     if model is None or model == "none":
         return None
-    from .recognition import Classifier, default_model_dir
+    from ..recognition import Classifier, default_model_dir
 
     return Classifier.load(default_model_dir() if model == "default" else model)  # also resolves shipped names
 
@@ -93,7 +93,7 @@ def write_overlay(path: str | Path, color, det: Detection, camera: CameraModel) 
 
 
 def run(args) -> int:
-    from .pipeline import Pipeline
+    from ..pipeline import Pipeline
 
     try:
         if args.frames is None and (args.color is None or args.depth is None):

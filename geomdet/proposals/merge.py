@@ -1,4 +1,4 @@
-"""Stage 6c (beyond the paper): rejoin the parts of one object that the sensor sees as two.
+"""Stage 8 (beyond the paper): rejoin the parts of one object that the sensor sees as two.
 
 An object hidden in the middle by a nearer one, or whose sides return no depth (a thin rim, a dark or shiny
 band), falls into two clusters. Two clusters are rejoined when their nearest voxels are less than ``max_gap``
@@ -6,16 +6,21 @@ metres apart, their tops stand at the same height above the table (within ``heig
 straight gap between those nearest voxels is never seen through: at every point of it the depth image sees
 a third, nearer object (an occluder), the two clusters' own surface, or nothing (no depth), and never the
 table, anything behind the gap, or one of the two clusters standing in front of it (then the gap is merely
-out of sight, and two objects one behind the other stay apart).
+out of sight, and two objects one behind the other stay apart). The parameters are geomdet.config.MergeConfig's
+fields.
 """
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .camera import Intrinsics
+from ..camera import Intrinsics
+from ..config import MergeConfig, PlaneConfig
+from ..rows import columns, take
 from .cluster import cluster_labels
-from .rows import columns, take
+from .objects import table_extent
+from .plane import PlaneFit
+from .voxels import VoxelCloud
 
 
 def nearest_pair(tree_a: cKDTree, b: np.ndarray, max_distance: float) -> tuple[int, int, float]:
@@ -27,8 +32,9 @@ def nearest_pair(tree_a: cKDTree, b: np.ndarray, max_distance: float) -> tuple[i
 
 
 def gap_unseen(a: np.ndarray, b: np.ndarray, pair: tuple[int, int], depth: np.ndarray, owner: np.ndarray,
-               stride: int, intrinsics: Intrinsics, normal: np.ndarray, d: float, margin: float = 0.01,
-               table_height: float = 0.015, step: float = 0.005) -> bool:
+               stride: int, intrinsics: Intrinsics, normal: np.ndarray, d: float,
+               margin: float = MergeConfig.see_through_margin, table_height: float = PlaneConfig.distance_threshold,
+               step: float = MergeConfig.sample_step) -> bool:
     """Whether the segment between points a and b (metres, depth frame; ends excluded) of the objects `pair`
     is nowhere seen through in the depth image (metres), by the rule in this module's docstring. `owner`:
     object index (-1 none) of each pixel of the `stride` grid (owner[v // stride, u // stride]), where the
@@ -53,13 +59,15 @@ def gap_unseen(a: np.ndarray, b: np.ndarray, pair: tuple[int, int], depth: np.nd
 
 def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: np.ndarray, depth: np.ndarray,
                    pixel_slot: np.ndarray, slot_voxel: np.ndarray, stride: int, intrinsics: Intrinsics,
-                   normal: np.ndarray, d: float, min_gap: float, max_gap: float = 0.2,
-                   height_tolerance: float = 0.015, table_height: float = 0.015) -> list[list[int]]:
+                   normal: np.ndarray, d: float, min_gap: float, table_height: float,
+                   cfg: MergeConfig) -> list[list[int]]:
     """Groups of object indices to rejoin (each group sorted, singletons included) among `objects` (voxel
     index arrays into `centroids`, metres) with their top `heights` above the table n.p + d = 0 (metres), by
     the rule in this module's docstring. `pixel_slot`, `slot_voxel`: the voxel hash's pixel -> slot -> voxel
-    maps (geomdet.voxels.VoxelCloud; pixels on the `stride` grid are hashed). Pairs nearer than `min_gap`
-    (the cluster tolerance) are touching objects that splitting separated on purpose, and stay apart."""
+    maps (geomdet.proposals.voxels.VoxelCloud; pixels on the `stride` grid are hashed). Pairs nearer than
+    `min_gap` (the cluster tolerance) are touching objects that splitting separated on purpose, and stay apart;
+    a surface within `table_height` of the plane (metres) is the table."""
+    max_gap, height_tolerance = cfg.max_gap, cfg.height_tolerance
     parent = list(range(len(objects)))
 
     def root(k):
@@ -88,9 +96,24 @@ def merge_occluded(objects: list[np.ndarray], heights: list[float], centroids: n
             a, b = points[i][ia], points[j][ib]
             if owner is None:
                 owner = slot_object[pixel_slot[::stride, ::stride]]
-            if gap_unseen(a, b, (i, j), depth, owner, stride, intrinsics, normal, d, table_height=table_height):
+            if gap_unseen(a, b, (i, j), depth, owner, stride, intrinsics, normal, d, cfg.see_through_margin,
+                          table_height, cfg.sample_step):
                 parent[max(root(i), root(j))] = min(root(i), root(j))
     groups: dict[int, list[int]] = {}
     for k in range(len(objects)):
         groups.setdefault(root(k), []).append(k)
     return list(groups.values())
+
+
+def merge_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[np.ndarray], fit: PlaneFit,
+                  depth: np.ndarray, intrinsics: Intrinsics, stride: int, min_gap: float, table_height: float,
+                  cfg: MergeConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The stage: objects (voxel index arrays) and their table-frame extents with the parts of occluded objects
+    rejoined; `depth` (metres) is the frame's depth image, hashed every `stride` pixels."""
+    groups = merge_occluded(objects, [e[2] for e in extents], voxels.centroids, depth, voxels.pixel_slot,
+                            voxels.slot_voxel, stride, intrinsics, fit.normal, fit.d, min_gap, table_height, cfg)
+    if len(groups) == len(objects):
+        return objects, extents
+    merged = [np.concatenate([objects[k] for k in g]) for g in groups]
+    return merged, [table_extent(take(voxels.centroids, m), fit)[0] if len(g) > 1 else extents[g[0]]
+                    for m, g in zip(merged, groups)]

@@ -1,4 +1,4 @@
-"""Stage 1-2: deproject the depth image and voxel-hash downsample it (Warp kernels in geomdet.kernels.voxel)."""
+"""Stage 1: deproject the depth image and voxel-hash downsample it (Warp kernels in geomdet.kernels.voxel)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -6,9 +6,10 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .camera import Intrinsics
-from .kernels import voxel as kv
-from .warp_arrays import to_warp
+from ..camera import Intrinsics
+from ..config import VoxelConfig
+from ..kernels import voxel as kv
+from ..warp_arrays import to_warp
 
 
 @dataclass
@@ -170,3 +171,8 @@ class VoxelHasher:
         dev = self.device
         return (to_warp(np.arange(max(2 * n, 2), dtype=np.int32), wp.int32, dev),
                 to_warp(np.flatnonzero(self._table.keys.numpy() != -1).astype(np.int32), wp.int32, dev))
+
+
+def voxelize(hasher: VoxelHasher, depth: np.ndarray, intrinsics: Intrinsics, cfg: VoxelConfig) -> VoxelCloud:
+    """The stage: a (H, W) depth image (metres) downsampled to one centroid per occupied voxel."""
+    return hasher(depth, intrinsics, cfg.leaf_size, cfg.min_depth, cfg.max_depth, cfg.pixel_stride)

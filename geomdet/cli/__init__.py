@@ -7,13 +7,13 @@ import sys
 
 # name -> (module, one-line help). Each module defines add_arguments(parser) and run(args) -> int.
 COMMANDS = {
-    "detect": ("geomdet.detect", "detect objects in RGB-D frames (DESIGN.md contract)"),
-    "bench": ("geomdet.bench", "benchmark the proposal stages against Open3D"),
+    "detect": ("geomdet.cli.detect", "detect objects in RGB-D frames (DESIGN.md contract)"),
+    "bench": ("geomdet.cli.bench", "benchmark the proposal stages against Open3D"),
     "synth": ("geomdet.synth", "render synthetic RGB-D tabletop frames with ground truth"),
     "collect": ("geomdet.recognition.collect", "store labelled crops of one known object (dataset acquisition)"),
     "train": ("geomdet.recognition.train", "train a classifier in JAX and export it to ONNX"),
-    "eval": ("geomdet.recognition.evaluate", "evaluate recognition over a scene suite"),
-    "eval-seg": ("geomdet.evalseg", "evaluate segmentation against ground-truth masks"),
+    "eval": ("geomdet.cli.eval", "evaluate recognition over a scene suite"),
+    "eval-seg": ("geomdet.cli.eval_seg", "evaluate segmentation against ground-truth masks"),
     "serve": ("geomdet.service.server", "serve detect queries over zenoh"),
     "loadtest": ("geomdet.clients.loadtest", "load-test a running detect service"),
 }
@@ -34,7 +34,3 @@ def main(argv: list[str] | None = None) -> int:
     module.add_arguments(cmd)
     args = cmd.parse_args(argv[1:])
     return int(module.run(args) or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

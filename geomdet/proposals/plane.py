@@ -1,26 +1,30 @@
-"""Stage 4: the supporting plane, by RANSAC (hypotheses scored in parallel by Warp) and least-squares refinement.
+"""Stage 3: the supporting plane, by RANSAC (hypotheses scored in parallel by Warp) and least-squares refinement.
 
 The table is not always the largest plane: seen from afar, the floor or a wall can hold more points. So
 several planes are extracted in turn (each among the points the earlier ones left) and the support is chosen
 by this rule (see `choose_support`):
 
 1. a candidate is the largest connected patch of a plane's inliers, and must be a real surface big enough
-   for a table: its inliers cover at least ``min_density`` of its footprint (the convex hull of their feet),
-   which spans at least ``min_area``; scattered points that happen to fit a plane, the coplanar fronts of
-   boxes in a row, and the faces of most boxes do not qualify;
+   for a table: its inliers cover at least ``min_plane_density`` of its footprint (the convex hull of their
+   feet), which spans at least ``min_plane_area``; scattered points that happen to fit a plane, the coplanar
+   fronts of boxes in a row, and the faces of most boxes do not qualify;
 2. a candidate that stands on another (over half of its inliers in the other's height band and over its
    footprint if the two are parallel, over 80 % if not) is the face of an object on it, like the top of a
    box or of a stack, and is dropped, unless the other also stands on it (a small table against a wall);
-3. of the rest, those with objects standing on them qualify: at least ``min_support`` voxels over the
-   footprint in the height band (its load), and at the bottom of the band (within 2 cm: the bases of objects
-   resting on it) a fifth as many and at least 2 % of the load. Bases on other candidates that have objects
-   on them and do not stand on this one do not count, so a wall does not qualify by the table in front of
-   it. A candidate parallel to a qualifying one and nearer the camera by more than the height band (a
-   table above the floor) needs no bases: steep views hide the bases of tall or round objects. With none
-   qualifying, a candidate with a load that is parallel to any other candidate farther by more than the height
-   band qualifies (a single ball on a table whose legs hide from view: neither shows bases).
+3. of the rest, those with objects standing on them qualify: at least ``min_load`` voxels over the
+   footprint in the height band (its load), and at the bottom of the band (within ``base_band``: the bases of
+   objects resting on it) at least ``min_bases`` and ``min_base_share`` of the load. Bases on other
+   candidates that have objects on them and do not stand on this one do not count, so a wall does not qualify
+   by the table in front of it. A candidate parallel to a qualifying one and nearer the camera by more than
+   the height band (a table above the floor) needs no bases: steep views hide the bases of tall or round
+   objects. With none qualifying, a candidate with a load that is parallel to any other candidate farther by
+   more than the height band qualifies (a single ball on a table whose legs hide from view: neither shows
+   bases).
 4. The nearest qualifying candidate to the camera (smallest distance d) wins: the table lies between the camera
    and the floor. With none, the largest plane is reported and nothing detected.
+
+The thresholds are the fields of geomdet.config.SupportConfig. Without the rule (``SupportConfig.rule`` off,
+the paper), the dominant plane is the table.
 """
 from __future__ import annotations
 
@@ -29,9 +33,10 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .kernels import ransac as kr
-from .rows import columns, select, take
-from .warp_arrays import to_warp
+from ..config import PlaneConfig, SupportConfig
+from ..kernels import ransac as kr
+from ..rows import columns, select, take
+from ..warp_arrays import to_warp
 
 
 @dataclass(frozen=True)
@@ -62,8 +67,9 @@ def toward_camera(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
     return (normal, d) if d >= 0 else (-normal, -d)
 
 
-def segment_plane(points: np.ndarray, distance_threshold: float = 0.015, num_hypotheses: int = 256,
-                  num_scored: int = 512, refine_iterations: int = 1, seed: int = 0,
+def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.distance_threshold,
+                  num_hypotheses: int = PlaneConfig.num_hypotheses, num_scored: int = PlaneConfig.num_scored,
+                  refine_iterations: int = PlaneConfig.refine_iterations, seed: int = PlaneConfig.seed,
                   device: str = "cpu") -> PlaneFit | None:
     """Dominant plane of (N, 3) points (metres) by RANSAC.
 
@@ -155,9 +161,6 @@ class SupportCandidate:
         return int(self.on_top.sum())
 
 
-BASE_BAND = 0.02  # metres above the height band's floor where objects standing on a plane have their base
-
-
 def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
                   bridge: np.ndarray | None = None) -> tuple[PlaneFit, Footprint]:
     """The plane with only the inliers of its largest 8-connected patch on a grid of `cell` metres, and the
@@ -197,10 +200,11 @@ def row_ends(grid: np.ndarray) -> np.ndarray:
 
 
 def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height: float, max_height: float,
-              cell: float, leaf: float, bridge: np.ndarray | None = None) -> SupportCandidate:
+              cell: float, leaf: float, base_band: float, bridge: np.ndarray | None = None) -> SupportCandidate:
     """Measure a plane as a support candidate: its largest connected patch of inliers (a surface, not the
     coplanar faces of several objects), the patch's footprint, inlier density over it (fraction of footprint
-    cells of leaf size that hold an inlier), and which points stand on it."""
+    cells of leaf size that hold an inlier), which points stand on it (heights in (min_height, max_height]
+    metres) and which of those are bases (within base_band metres of min_height)."""
     fit, footprint = largest_patch(points, fit, cell, bridge)
     area = footprint.grid.sum() * cell * cell
     density = float(fit.inliers.sum() * leaf * leaf / max(area, 1e-9))
@@ -209,49 +213,54 @@ def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height:
     on_top = np.zeros(len(points), dtype=bool)
     in_band = np.flatnonzero(band)
     on_top[in_band] = footprint.contains(take(points, in_band))
-    base = on_top & (h <= min_height + BASE_BAND)
+    base = on_top & (h <= min_height + base_band)
     return SupportCandidate(fit, footprint, int(np.compress(fit.inliers, pixels).sum()), density, on_top,
                             float(area), base)
 
 
+def fit_plane(points: np.ndarray, cfg: PlaneConfig, seed: int, device: str) -> PlaneFit | None:
+    """`segment_plane` with the parameters of `cfg` and the given seed."""
+    return segment_plane(points, cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored, cfg.refine_iterations,
+                         seed, device)
+
+
 def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
-                 max_planes: int = 3, min_plane_points: int = 300, min_density: float = 0.15,
-                 min_area: float = 0.06, min_support: int = 50, footprint_cell: float = 0.02, seed: int = 0,
-                 **ransac) -> tuple[SupportCandidate | None, bool]:
+                 cfg: SupportConfig, ransac: PlaneConfig,
+                 device: str = "cpu") -> tuple[SupportCandidate | None, bool]:
     """The supporting plane of (N, 3) voxel centroids (metres; `pixels` per voxel) by the rule in this module's
-    docstring, and whether it qualified (has objects on it). Planes are extracted in turn by `segment_plane`,
-    each among the points that are no earlier plane's inliers; where a plane crosses an earlier one, the
-    points they share still connect its patches."""
+    docstring, and whether it qualified (has objects on it); the height band is (min_height, max_height]
+    metres. Planes are extracted in turn by `segment_plane`, each among the points that are no earlier plane's
+    inliers; where a plane crosses an earlier one, the points they share still connect its patches."""
     remaining = np.ones(len(points), dtype=bool)
-    threshold = ransac.get("distance_threshold", 0.015)
     found: list[SupportCandidate] = []
-    for k in range(max_planes):
+    for k in range(cfg.max_planes):
         idx = np.flatnonzero(remaining)
-        if len(idx) < min_plane_points:
+        if len(idx) < cfg.min_plane_points:
             break
-        fit = segment_plane(take(points, idx) if found else points, seed=seed + k, **ransac)
-        if fit is None or fit.inliers.sum() < min_plane_points:
+        fit = fit_plane(take(points, idx) if found else points, ransac, ransac.seed + k, device)
+        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
             break
         full = np.zeros(len(points), dtype=bool)
         full[np.compress(fit.inliers, idx)] = True
-        bridge = ~remaining & (np.abs(fit.height(points)) <= threshold) if found else None
-        c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, footprint_cell,
-                      leaf, bridge)
+        bridge = ~remaining & (np.abs(fit.height(points)) <= ransac.distance_threshold) if found else None
+        c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, cfg.footprint_cell,
+                      leaf, cfg.base_band, bridge)
         found.append(c)
         remaining &= ~full
-    return choose_support(found, points, min_density, min_area, min_support, min_plane_points, max_height)
+    return choose_support(found, points, cfg, max_height)
 
 
-def choose_support(found: list[SupportCandidate], points: np.ndarray, min_density: float = 0.15,
-                   min_area: float = 0.06, min_support: int = 50, min_points: int = 300,
-                   max_height: float = 0.5) -> tuple[SupportCandidate | None, bool]:
+def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: SupportConfig,
+                   max_height: float) -> tuple[SupportCandidate | None, bool]:
     """Apply the support rule to measured candidates: (the support, True), or (the largest real plane or None,
     False) when no candidate has objects on it. max_height: the top of the height band (metres)."""
-    real = [c for c in found
-            if c.density >= min_density and c.area >= min_area and c.fit.inliers.sum() >= min_points]
+    min_support, parallel = cfg.min_load, cfg.parallel_cosine
+    real = [c for c in found if c.density >= cfg.min_plane_density and c.area >= cfg.min_plane_area
+            and c.fit.inliers.sum() >= cfg.min_plane_points]
+
     def stands_on(c, o):
         share = np.compress(c.fit.inliers, o.on_top).mean()
-        return share > (0.5 if abs(o.fit.normal @ c.fit.normal) > 0.9 else 0.8)
+        return share > (cfg.face_share_parallel if abs(o.fit.normal @ c.fit.normal) > parallel else cfg.face_share)
 
     free = [c for c in real if not any(o is not c and stands_on(c, o) and not stands_on(o, c) for o in real)]
 
@@ -262,24 +271,57 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, min_densit
         near = np.zeros(len(idx), dtype=bool)
         for o in real:
             if o is not c and o.support >= min_support and not stands_on(o, c):
-                near |= np.abs(o.fit.height(take(points, idx))) <= BASE_BAND
+                near |= np.abs(o.fit.height(take(points, idx))) <= cfg.base_band
         return int((~near).sum())
 
     counted = {id(c): bases(c) for c in free if c.support >= min_support}
     candidates = [c for c in free if id(c) in counted]
-    supported = [c for c in candidates if counted[id(c)] >= max(min_support // 5, 0.02 * c.support)]
+    supported = [c for c in candidates if counted[id(c)] >= max(cfg.min_bases, cfg.min_base_share * c.support)]
     # a plane parallel to a supported one, between it and the camera and above its height band (a table
     # above the floor) needs no bases: steep views hide the bases of tall or round objects, and a wall's
     # confusion of fronts with bases cannot arise between parallel planes
     supported += [c for c in candidates if all(c is not o for o in supported)
-                  and any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d - max_height
+                  and any(abs(c.fit.normal @ o.fit.normal) > parallel and c.fit.d < o.fit.d - max_height
                           for o in supported)]
     if not supported:
         # with none qualified, a plane with a load, parallel to another plane farther by more than the height
         # band (a table above the floor whose few objects, like a single ball, show no bases, and under which
         # the floor's bases hide) is the support
         supported = [c for c in candidates
-                     if any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d - max_height for o in real)]
+                     if any(abs(c.fit.normal @ o.fit.normal) > parallel and c.fit.d < o.fit.d - max_height
+                            for o in real)]
     if supported:
         return min(supported, key=lambda c: c.fit.d), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
+
+
+@dataclass(frozen=True)
+class Support:
+    """The table: its plane (inliers over all voxels), its footprint (None without the support rule) and whether
+    objects stand on it."""
+
+    fit: PlaneFit
+    footprint: Footprint | None
+    qualified: bool
+
+
+def support_plane(points: np.ndarray, pixels: np.ndarray, in_workspace: np.ndarray, min_height: float,
+                  max_height: float, leaf: float, ransac: PlaneConfig, cfg: SupportConfig,
+                  device: str = "cpu") -> Support | None:
+    """The stage: the supporting plane among the workspace's voxels (centroids `points`, metres; `pixels` per
+    voxel), by the support rule (`find_support`) or, without it, the dominant plane; None when there is none."""
+    ws = np.flatnonzero(in_workspace)
+    if cfg.rule:
+        found, qualified = find_support(take(points, ws), np.take(pixels, ws), min_height, max_height, leaf, cfg,
+                                        ransac, device)
+        if found is None:
+            return None
+        fit, footprint = found.fit, found.footprint
+    else:
+        fit = fit_plane(take(points, ws), ransac, ransac.seed, device)
+        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
+            return None
+        footprint, qualified = None, True
+    inliers = np.zeros(len(points), dtype=bool)
+    inliers[np.compress(fit.inliers, ws)] = True
+    return Support(PlaneFit(fit.normal, fit.d, inliers), footprint, qualified)

@@ -1,19 +1,20 @@
-"""Stage 6b (beyond the paper): split clusters of touching or stacked objects at concave creases.
+"""Stage 7 (beyond the paper): split clusters of touching or stacked objects at concave creases.
 
 Each object alone is mostly convex; where two objects touch or one stands on another, their surfaces meet in
 a concave crease. Crease voxels are set aside, the rest of each cluster falls into pieces by connected
 components, small pieces are dissolved, and crease and dissolved voxels join the nearest piece of their
-cluster. A cluster with no crease stays whole.
+cluster. A cluster with no crease stays whole. The parameters are geomdet.config.SplitConfig's fields.
 """
 from __future__ import annotations
 
 import numpy as np
 import warp as wp
 
+from ..config import ClusterConfig, SplitConfig
+from ..kernels import split as ks
+from ..warp_arrays import index_to_warp, mask_to_warp
 from .cluster import dense_grid, grow_labels, link_components
-from .kernels import split as ks
 from .voxels import VoxelCloud
-from .warp_arrays import index_to_warp, mask_to_warp
 
 
 def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: float) -> np.ndarray:
@@ -32,16 +33,15 @@ def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: fl
     return wide
 
 
-def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02, normal_reach: int = 2,
-                   min_neighbours: int = 8, crease_depth: float = 0.002, crease_dilation: int = 1,
-                   max_crease_width: float = 0.1, min_piece: int = 40, grow_steps: int = 4,
-                   device: str = "cpu", max_dense_cells: int = 1 << 23, grid: tuple | None = None) -> np.ndarray:
+def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
+                   max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
-    concave creases: voxels whose neighbours (within normal_reach cells) sit more than crease_depth metres in
-    front of their tangent plane, grown by crease_dilation cells to close gaps. Creases wider than
-    max_crease_width metres are concave surfaces and do not cut. Pieces under min_piece voxels are dissolved
-    into their neighbours; crease voxels no piece reaches in grow_steps cells join their cluster's largest
-    piece. `grid`: a `dense_grid` holding at least the clusters' voxels (else one is built)."""
+    concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
+    metres in front of their tangent plane, grown by cfg.crease_dilation cells to close gaps. Creases wider than
+    cfg.max_crease_width metres are concave surfaces and do not cut. Pieces under cfg.min_piece voxels are
+    dissolved into their neighbours; crease voxels no piece reaches in cfg.grow_steps cells join their cluster's
+    largest piece. Pieces connect within `tolerance` metres. `grid`: a `dense_grid` holding at least the
+    clusters' voxels (else one is built)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -55,9 +55,9 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
     index = index_to_warp(np.flatnonzero(keep), device)
     crease = wp.zeros(n, dtype=wp.int32, device=device)
     wp.launch(ks.crease_voxels, dim=index.shape[0],
-              inputs=[index, voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(normal_reach),
-                      int(min_neighbours), float(crease_depth)], outputs=[crease], device=device)
-    for _ in range(crease_dilation):
+              inputs=[index, voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(cfg.normal_reach),
+                      int(cfg.min_neighbours), float(cfg.crease_depth)], outputs=[crease], device=device)
+    for _ in range(cfg.crease_dilation):
         grown = wp.zeros(n, dtype=wp.int32, device=device)
         wp.launch(ks.dilate, dim=index.shape[0], inputs=[index, voxels.wp_grid, crease, origin, dense],
                   outputs=[grown], device=device)
@@ -65,12 +65,12 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
     cut = keep & (crease.numpy() != 0)
     if not cut.any():
         return root
-    crease_label = link_components(voxels, cut, 1.5 * voxels.leaf, grid, device)
-    cut &= ~_surface_creases(voxels, crease_label, max_crease_width)
+    crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
+    cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
     label = link_components(voxels, keep & ~cut, tolerance, grid, device)
-    small = np.bincount(np.compress(label >= 0, label), minlength=n) < min_piece
+    small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
     label[(label >= 0) & small[np.maximum(label, 0)]] = -1
-    label = grow_labels(voxels, label, root, origin, dense, grow_steps, device)
+    label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
     lost = np.flatnonzero(keep & (label < 0))
     if len(lost):
         # voxels no piece reached join the largest piece of their cluster, or keep the cluster if none survived
@@ -83,3 +83,25 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02
                 largest[cluster] = (size, piece)
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
     return np.where(keep, label, -1).astype(np.int32)
+
+
+def split_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[np.ndarray], root: np.ndarray,
+                  grid: tuple | None, tolerance: float, cfg: SplitConfig,
+                  max_dense_cells: int = ClusterConfig.max_dense_cells,
+                  device: str = "cpu") -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """The stage: split the objects (voxel index arrays; `root`: their cluster label per voxel) of at least
+    cfg.min_voxels voxels at creases. Returns the objects that stay whole with their extents, and the piece
+    label per voxel (-1 elsewhere) of those that fell apart, whose pieces go through the filters again."""
+    candidates = np.full(len(voxels), -1, dtype=np.int32)
+    for c in objects:
+        if len(c) >= cfg.min_voxels:
+            candidates[c] = root[c]
+    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid)
+    kept, kept_extents, cut = [], [], np.full(len(voxels), -1, dtype=np.int32)
+    for c, e in zip(objects, extents):
+        if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:
+            kept.append(c)  # not split: the filters' verdict stands
+            kept_extents.append(e)
+        else:
+            cut[c] = pieces[c]
+    return kept, kept_extents, cut

@@ -1,4 +1,4 @@
-"""`geomdet eval --suite DIR --model MODEL_DIR [--model ...]`: the paper's Table 1 on a synthetic scene suite.
+"""Recognition over a synthetic scene suite, the paper's Table 1 (`geomdet eval --suite DIR --model MODEL_DIR`).
 
 The suite mirrors the structure of the paper's appendix: scenes 1-20 on wooden / plain tables seen from a still
 camera, 21-25 on a white tablecloth, 26-30 on a dark table, 31-35 with the camera moving left to right, 36-40
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .modelfile import UNKNOWN
+from ..recognition.modelfile import UNKNOWN
 
 # (first scene, last scene, condition, table textures, camera motion, objects per scene)
 SUITE_GROUPS = (
@@ -171,9 +171,9 @@ def evaluate(suite: str | Path, classifiers: dict, cfg: EvalConfig = EvalConfig(
     spec = json.loads(spec_path.read_text())["scenes"]
     pipe = Pipeline(device=device)
     borders = {round(c.border, 4) for c in classifiers.values()}
-    if len(borders) > 1 or (borders and borders.pop() != round(pipe.config.border, 4)):
+    if len(borders) > 1 or (borders and borders.pop() != round(pipe.config.crops.border, 4)):
         print("geomdet eval: warning: a model was trained with a crop border other than the pipeline's "
-              f"{pipe.config.border}", file=sys.stderr)
+              f"{pipe.config.crops.border}", file=sys.stderr)
     n_frames = sum(len(list((suite / f"scene{s['scene']:02d}").glob("*-gt.json"))) for s in spec)
     bar = tqdm(total=n_frames, desc="eval", unit="frame", disable=not progress)
     per_scene = []
@@ -310,46 +310,3 @@ def classify_speed(clf, n_crops: int = 8, runs: int = 200, crop_side: int = 80, 
         times.append((time.perf_counter() - t0) * 1e3)
     return {"crops": n_crops, "median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)),
             "threads": clf.threads}
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--suite", required=True, help="suite folder (sceneNN/ frames + suite.json)")
-    p.add_argument("--model", action="append", default=None, metavar="[NAME=]MODEL_DIR",
-                   help="model directory, repeatable (default: the shipped model)")
-    p.add_argument("--render", action="store_true", help="render the suite into --suite first (geomdet.synth)")
-    p.add_argument("--frames", type=int, default=SuiteConfig().frames, help="--render: frames per scene "
-                                                                             "(default %(default)s)")
-    p.add_argument("--seed", type=int, default=SuiteConfig().seed, help="--render: seed (default %(default)s)")
-    p.add_argument("--no-open-set", action="store_true", help="--render: leave out scenes 41-48")
-    p.add_argument("--meshes", default=None, help="--render: mesh folder (default $GEOMDET_YCB or ../shared/data/ycb)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per model")
-    p.add_argument("--json", default=None, help="write the full result as JSON here")
-    p.add_argument("--markdown", default=None, help="write the table as Markdown here")
-    p.add_argument("--device", default="cpu", help="Warp device for proposals and rendering (default %(default)s)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-
-
-def run(args) -> int:
-    from .classifier import Classifier, default_model_dir
-    from .modelfile import ModelDirError
-
-    try:
-        if args.render:
-            render_suite(args.suite, SuiteConfig(frames=args.frames, seed=args.seed, open_set=not args.no_open_set),
-                         args.meshes, args.device, not args.no_progress)
-        models = {}
-        for item in args.model or [str(default_model_dir())]:
-            name, _, path = item.rpartition("=")
-            clf = Classifier.load(path, threads=args.threads)
-            models[name or clf.info.arch] = clf
-        result = evaluate(args.suite, models, device=args.device, progress=not args.no_progress)
-    except (FileNotFoundError, ModelDirError, ValueError) as e:
-        print(f"geomdet eval: {e}", file=sys.stderr)
-        return 2
-    text = markdown(result)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1))
-    if args.markdown:
-        Path(args.markdown).write_text(text)
-    return 0
