@@ -9,7 +9,7 @@ import sys
 COMMANDS = {
     "detect": ("geomdet.cli.detect", "detect objects in RGB-D frames (DESIGN.md contract)"),
     "bench": ("geomdet.cli.bench", "benchmark the proposal stages against Open3D"),
-    "synth": ("geomdet.synth", "render synthetic RGB-D tabletop frames with ground truth"),
+    "synth": ("geomdet.cli.synth", "render synthetic RGB-D tabletop frames with ground truth"),
     "collect": ("geomdet.recognition.collect", "store labelled crops of one known object (dataset acquisition)"),
     "train": ("geomdet.recognition.train", "train a classifier in JAX and export it to ONNX"),
     "eval": ("geomdet.cli.eval", "evaluate recognition over a scene suite"),

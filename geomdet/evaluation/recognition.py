@@ -89,8 +89,8 @@ def render_suite(out: str | Path, cfg: SuiteConfig = SuiteConfig(), meshes=None,
     scene numbers (the others keep their draws, so a subset matches the full suite)."""
     from tqdm import tqdm
 
-    from ..synth import Synthesizer, default_camera, rig_camera, write_frame
-    from ..synth_scene import MeshLibrary, SceneConfig, ViewConfig, camera_path, sample_scene
+    from ..synth import (MeshLibrary, SceneConfig, Synthesizer, ViewConfig, camera_path, default_camera, rig_camera,
+                         sample_scene, write_frame)
 
     out = Path(out)
     library = MeshLibrary(meshes)

@@ -120,8 +120,7 @@ def synth_frames(label: str, limit: int, seed: int = 0, meshes: str | Path | Non
     import numpy as np
 
     from ..frame import Frame
-    from ..synth import Synthesizer, default_camera, rig_camera
-    from ..synth_scene import MeshLibrary, SceneConfig
+    from ..synth import MeshLibrary, SceneConfig, Synthesizer, default_camera, rig_camera
 
     library = MeshLibrary(meshes)
     library.names_for(label)

@@ -13,9 +13,12 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .camera import Intrinsics
-from .kernels.raycast import RayCaster, RayJob
-from .synth_scene import TOP_TRIANGLE, Model, Scene, TextureBank, look_at
+from ..camera import Intrinsics
+from .camera_paths import look_at
+from .meshes import Model
+from .placement import TOP_TRIANGLE, Scene
+from .raycast import RayCaster, RayJob
+from .textures import TextureBank
 
 ENV_KEY = "__environment__"
 _SRGB_TO_LINEAR = ((np.arange(256) / 255.0) ** 2.2).astype(np.float32)
