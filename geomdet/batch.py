@@ -5,7 +5,8 @@ host waits on the device for two counts (voxels, objects) and then copies the re
 paper's stages only: voxel downsample of the points in the pass-through box, the dominant RANSAC plane refined
 by least squares, its inliers and whatever is outside the height band dropped, Euclidean clusters of min..max
 voxels, each with its centroid, 3D box and the image box of that 3D box projected into the colour image (paper
-eq. 1). None of `Pipeline`'s rules beyond the paper (the support among several planes, table-fragment and wall
+eq. 1). It is not `ProposalConfig.paper()` run through `Pipeline`, which measures objects from their pixels.
+None of `Pipeline`'s rules beyond the paper (the support among several planes, table-fragment and wall
 filters, crease split, occlusion merge, regrown bases, per-pixel measurements): where the table is the dominant
 plane it proposes what the paper's pipeline does; where the floor or a wall holds more points, that is taken
 for the table.
@@ -25,7 +26,7 @@ from .kernels.ransac import PLANES_PER_THREAD
 from .proposals.cluster import cell_reach, half_neighbourhood
 from .proposals.objects import grow_boxes, pixel_boxes
 from .proposals.voxels import VoxelTable
-from .result import DetectedObject, Detection, Plane
+from .result import BatchDetection, Plane, ProposedObject
 from .warp_arrays import to_warp
 
 LANES = 64  # threads per frame for the per-frame sums; the same on every device, so that sums agree exactly
@@ -37,8 +38,9 @@ MAX_SLOTS = 1 << 24  # hash table capacity the first-probe hash spreads over
 class BatchProposals:
     """The paper's proposals for batches of frames of one camera; buffers are reused across calls.
 
-    config: the `ProposalConfig` fields of the paper's stages apply (leaf, depth range, pixel stride,
-    workspace, RANSAC, height band, cluster tolerance and sizes, border, seed); the others are `Pipeline`'s.
+    config: the sub-configs of the paper's stages apply (voxels, workspace, plane, band, cluster, crops; of
+    support only min_plane_points and min_plane_density, which accept the dominant plane); the others are
+    `Pipeline`'s. Results are `BatchDetection`s of `ProposedObject`s, measured from voxels (geomdet.result).
     """
 
     def __init__(self, config: ProposalConfig | None = None, device: str = "cpu"):
@@ -50,7 +52,7 @@ class BatchProposals:
         self._run = 16 if self._cuda else 1 << 30  # pixels per thread along a row
         self._table = VoxelTable(self.device, 1 << 15, smallest=1 << 15, largest=MAX_SLOTS)
 
-    def __call__(self, frames: list[Frame]) -> list[Detection]:
+    def __call__(self, frames: list[Frame]) -> list[BatchDetection]:
         """Proposals for each frame (all of one camera and size), in order."""
         if not frames:
             return []
@@ -67,7 +69,7 @@ class BatchProposals:
         np.stack(depths, out=self._staging.numpy())
         return self.propose_depth(self._staging, camera)
 
-    def propose_depth(self, depth, camera: CameraModel) -> list[Detection]:
+    def propose_depth(self, depth, camera: CameraModel) -> list[BatchDetection]:
         """Proposals for a (B, H, W) stack of depth images in metres (numpy, or a Warp array: no copy when it
         is on the batch's device), 0 = invalid."""
         t_start = time.perf_counter()
@@ -226,7 +228,7 @@ class BatchProposals:
         return {name: a.numpy() for name, a in out.items()}
 
     def _detections(self, o: dict, planes: np.ndarray, inliers: np.ndarray, voxels: np.ndarray, camera: CameraModel,
-                    ms_per_frame: float) -> list[Detection]:
+                    ms_per_frame: float) -> list[BatchDetection]:
         """Per frame: its objects (largest first), plane and warnings; timing is the batch's time per frame."""
         cfg = self.config
         cw, ch = camera.color.width, camera.color.height
@@ -242,14 +244,14 @@ class BatchProposals:
                           o["hi"].astype(np.float64).tolist(), extents.tolist(), o["pixels"].tolist(),
                           o["size"].tolist())
             for f, box, crop, position, lo, hi, extent, n_points, n_voxels in columns:
-                per_frame[f].append(DetectedObject(box=box, crop=crop, position=position, box_min=lo, box_max=hi,
-                                                   extent=extent, n_points=n_points, n_voxels=n_voxels))
+                per_frame[f].append(ProposedObject(box=box, crop=crop, position=position, box_min=lo, box_max=hi,
+                                                    extent=extent, n_points=n_points, n_voxels=n_voxels))
         out = []
         for objects, q, n_inliers, n_voxels in zip(per_frame, planes.tolist(), inliers.tolist(), voxels.tolist()):
             plane = Plane(tuple(q[:3]), q[3], n_inliers) if any(q[:3]) else None
             warnings = (["no valid depth in range"] if n_voxels < 3 else ["no supporting plane found"] if plane is None
                         else [] if objects else ["nothing stands on the plane"])
-            out.append(Detection(objects, plane, {"total": ms_per_frame}, None, warnings))
+            out.append(BatchDetection(objects, plane, {"total": ms_per_frame}, warnings))
         return out
 
 

@@ -1,4 +1,19 @@
-"""Detection results and their JSON form (the `geomdet detect` contract in DESIGN.md)."""
+"""Detection results and their JSON form (the `geomdet detect` contract, docs/contracts.md).
+
+Two kinds of result, one type each, as their fields are measured differently:
+
+- `Detection` of `DetectedObject` (geomdet.pipeline.Pipeline, one frame): every object is measured from all
+  its valid depth pixels: ``box`` is the tight box of those pixels projected into the colour image,
+  ``position`` their mean, ``box_min``/``box_max`` their 3D box, ``extent`` the spans along the principal axes
+  of the object's feet on the table plus its height, ``n_points`` their count; ``labels`` is the instance image.
+- `BatchDetection` of `ProposedObject` (geomdet.batch.BatchProposals, the paper's stages for many frames at
+  once): objects are measured from their voxels: ``box`` is the 3D box projected into the colour image (paper
+  eq. 1), ``position`` the mean of the pixels hashed into the voxels (every ``pixel_stride``-th pixel),
+  ``box_min``/``box_max`` the box of the voxel centroids, ``extent`` the spans along the plane's fixed
+  in-plane axes (larger first) plus the height, ``n_points`` the hashed pixels; there is no instance image.
+
+Both write the same JSON keys.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -44,14 +59,43 @@ class DetectedObject:
     known: bool = False
 
     def to_dict(self) -> dict:
-        return {"label": self.label, "score": round(float(self.score), 4), "known": bool(self.known),
-                "box": [int(x) for x in self.box], "crop": [int(x) for x in self.crop],
-                "position": [round(float(x), 5) for x in self.position],
-                "box3d": {"min": [round(float(x), 5) for x in self.box_min],
-                          "max": [round(float(x), 5) for x in self.box_max]},
-                "extent": [round(float(x), 5) for x in self.extent],
-                "height": round(float(self.extent[2]), 5),
-                "n_points": int(self.n_points)}
+        return object_json(self)
+
+
+@dataclass
+class ProposedObject:
+    """One object of `BatchProposals`, measured from its voxels (see this module's docstring).
+
+    box: [u0, v0, u1, v1] colour-image box of the projected 3D box (u1, v1 exclusive); crop: box grown by the
+    border, clamped; position: mean of the hashed pixels (metres, depth frame); box_min/box_max: box of the voxel
+    centroids (metres, depth frame); extent: spans along the plane's in-plane axes, larger first, and height
+    (metres); n_points: hashed pixels; n_voxels: voxels."""
+
+    box: list[int]
+    crop: list[int]
+    position: list[float]
+    box_min: list[float]
+    box_max: list[float]
+    extent: list[float]
+    n_points: int
+    n_voxels: int
+    label: str = "object"
+    score: float = 0.0
+    known: bool = False
+
+    def to_dict(self) -> dict:
+        return object_json(self)
+
+
+def object_json(o: DetectedObject | ProposedObject) -> dict:
+    """An object's entry of the detect JSON."""
+    return {"label": o.label, "score": round(float(o.score), 4), "known": bool(o.known),
+            "box": [int(x) for x in o.box], "crop": [int(x) for x in o.crop],
+            "position": [round(float(x), 5) for x in o.position],
+            "box3d": {"min": [round(float(x), 5) for x in o.box_min], "max": [round(float(x), 5) for x in o.box_max]},
+            "extent": [round(float(x), 5) for x in o.extent],
+            "height": round(float(o.extent[2]), 5),
+            "n_points": int(o.n_points)}
 
 
 @dataclass
@@ -66,9 +110,28 @@ class Detection:
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        d = {"objects": [o.to_dict() for o in self.objects],
-             "plane": self.plane.to_dict() if self.plane is not None else None,
-             "timing_ms": {k: round(float(v), 3) for k, v in self.timing_ms.items()}}
-        if self.warnings:
-            d["warnings"] = list(self.warnings)
-        return d
+        return detection_json(self)
+
+
+@dataclass
+class BatchDetection:
+    """What `BatchProposals` found in one frame of a batch: `ProposedObject`s (see this module's docstring), the
+    dominant plane, the batch's time per frame and warnings; no instance image."""
+
+    objects: list[ProposedObject]
+    plane: Plane | None
+    timing_ms: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return detection_json(self)
+
+
+def detection_json(det: Detection | BatchDetection) -> dict:
+    """The detect JSON of one frame."""
+    d = {"objects": [o.to_dict() for o in det.objects],
+         "plane": det.plane.to_dict() if det.plane is not None else None,
+         "timing_ms": {k: round(float(v), 3) for k, v in det.timing_ms.items()}}
+    if det.warnings:
+        d["warnings"] = list(det.warnings)
+    return d

@@ -5,13 +5,13 @@ import pytest
 
 from geomdet import CameraModel, Frame, load_png_pair
 from geomdet.batch import BatchProposals, project_boxes
-from geomdet.bench import bundled_frames, load_frames
-from geomdet.pipeline import ProposalConfig
-from geomdet.plane import PlaneFit
-from geomdet.voxels import deproject
+from geomdet.cli.bench import bundled_frames, load_frames
+from geomdet.config import ProposalConfig, VoxelConfig, WorkspaceConfig
+from geomdet.proposals.plane import PlaneFit
+from geomdet.proposals.voxels import deproject
+from oracles import (BOXES, assert_boxes_found, assert_same_plane, brute_force_components, mosd_ground_truth,
+                     open3d_plane, partition, separated_single_part_frames, unique_oracle)
 from scenes import KINECT, Scene, render
-from test_pipeline import BOXES, assert_boxes_found, mosd_ground_truth, separated_single_part_frames
-from test_stages import assert_same_plane, brute_force_components, open3d_plane, partition, unique_oracle
 
 TABLE_VIEW = (0.0, -0.8, 0.7)
 BIG_TABLE = Scene(table=(3.0, 3.0), boxes=BOXES)  # the table holds more points than the floor, as the paper needs
@@ -35,14 +35,14 @@ def proposals(frames, batch):
 
 @pytest.mark.parametrize("stride", [1, 2, 3])
 def test_batch_voxels_equal_np_unique_per_frame(frames, stride):
-    cfg = ProposalConfig(pixel_stride=stride)
+    cfg = ProposalConfig(voxels=VoxelConfig(pixel_stride=stride))
     out = BatchProposals(cfg).downsample(np.stack([f.depth for f in frames[:3]]), frames[0].camera)
     for f, v in zip(frames[:3], out):
         pts = deproject(f.depth, f.camera.depth)
-        mask = (f.depth >= cfg.min_depth) & (f.depth <= cfg.max_depth)
+        mask = (f.depth >= cfg.voxels.min_depth) & (f.depth <= cfg.voxels.max_depth)
         sampled = np.zeros_like(mask)
         sampled[::stride, ::stride] = True
-        grid, counts, centroids = unique_oracle(pts[mask & sampled], cfg.leaf_size)
+        grid, counts, centroids = unique_oracle(pts[mask & sampled], cfg.voxels.leaf_size)
         np.testing.assert_array_equal(v["grid"], grid)  # in cell order already
         np.testing.assert_array_equal(v["counts"], counts)
         np.testing.assert_allclose(v["centroids"], centroids, atol=1e-6)
@@ -51,7 +51,7 @@ def test_batch_voxels_equal_np_unique_per_frame(frames, stride):
 def test_batch_workspace_passes_points_through(frames):
     lo, hi = (-0.2, -0.3, 0.5), (0.1, 0.2, 0.9)
     f = frames[0]
-    v = BatchProposals(ProposalConfig(workspace=(lo, hi))).downsample(f.depth[None], f.camera)[0]
+    v = BatchProposals(ProposalConfig(workspace=WorkspaceConfig((lo, hi)))).downsample(f.depth[None], f.camera)[0]
     pts = deproject(f.depth, f.camera.depth)[::2, ::2].reshape(-1, 3)
     inside = np.all((pts >= np.float32(lo)) & (pts <= np.float32(hi)), axis=1) & (pts[:, 2] >= 0.2)
     grid, counts, _ = unique_oracle(pts[inside], 0.01)
@@ -73,10 +73,9 @@ def test_batch_objects_are_brute_force_components(frames, batch, proposals):
     for det, v in zip(proposals, voxels):
         c = v["centroids"]
         h = c.astype(np.float64) @ np.asarray(det.plane.normal) + det.plane.d
-        keep = (np.abs(h) > cfg.distance_threshold) & (h > max(cfg.min_height, cfg.distance_threshold)) & (
-            h <= cfg.max_height)
-        idx, labels = brute_force_components(c, v["grid"], keep, cfg.cluster_tolerance, 2)
-        comps = [g for g in partition(zip(idx, labels)) if cfg.min_cluster_size <= len(g) <= cfg.max_cluster_size]
+        keep = (np.abs(h) > cfg.plane.distance_threshold) & (h > cfg.cut_height) & (h <= cfg.band.max_height)
+        idx, labels = brute_force_components(c, v["grid"], keep, cfg.cluster.tolerance, 2)
+        comps = [g for g in partition(zip(idx, labels)) if cfg.cluster.min_voxels <= len(g) <= cfg.cluster.max_voxels]
         comps.sort(key=lambda g: (-len(g), min(g)))
         assert [o.n_voxels for o in det.objects] == [len(g) for g in comps]
         for o, g in zip(det.objects, comps):
@@ -178,7 +177,7 @@ def test_batch_input_errors(frames, batch):
     with pytest.raises(ValueError, match="640x480"):
         batch.propose_depth(np.zeros((2, 240, 320), np.float32), cam)
     with pytest.raises(ValueError, match="cells"):
-        BatchProposals(ProposalConfig(leaf_size=0.0001)).propose_depth(frames[0].depth[None], cam)
+        BatchProposals(ProposalConfig(voxels=VoxelConfig(leaf_size=0.0001))).propose_depth(frames[0].depth[None], cam)
 
 
 def test_batch_mosd_separated_objects_found_once(mosd):
@@ -200,7 +199,7 @@ def test_batch_mosd_separated_objects_found_once(mosd):
 def test_batch_table_grows_to_its_limit_and_then_says_so(frames):
     """A batch whose voxels need more than the table's initial size grows it up to the limit, and past the limit
     the error names the cause (with a limit of 2^16 slots, at half load: 3 bundled frames fit, 7 do not)."""
-    from geomdet.voxels import VoxelTable
+    from geomdet.proposals.voxels import VoxelTable
 
     small = BatchProposals()
     small._table = VoxelTable("cpu", 1 << 10, smallest=1 << 10, largest=1 << 16)

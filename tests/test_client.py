@@ -156,7 +156,7 @@ def test_errors_carry_the_service_message(client, recorded):
 def test_info(client, service):
     info = client.info()
     assert info.instance == service[0].instance and info.camera_id == "cam0" and info.device == "cpu"
-    assert info.classes == () and info.model is None and "leaf_size" in info.params
+    assert info.classes == () and info.model is None and "leaf_size" in info.params["voxels"]
     assert {"queries", "replies", "errors", "busy"} <= set(info.counters) and "p50" in info.latency_ms
 
 

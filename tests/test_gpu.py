@@ -4,10 +4,10 @@ import pytest
 import warp as wp
 
 from geomdet import CameraModel, load_png_pair
-from geomdet.cluster import cluster_voxels
+from geomdet.proposals.cluster import cluster_voxels
 from geomdet.pipeline import Pipeline
-from geomdet.plane import segment_plane
-from geomdet.voxels import VoxelHasher
+from geomdet.proposals.plane import segment_plane
+from geomdet.proposals.voxels import VoxelHasher
 
 wp.init()
 pytestmark = pytest.mark.skipif(not wp.get_cuda_device_count(), reason="no CUDA device")
@@ -69,7 +69,7 @@ def test_batch_cuda_equals_cpu(samples):
     """geomdet.batch gives the same proposals on both devices: the same voxels, planes and objects, its sums being
     fixed point over the same lanes."""
     from geomdet.batch import BatchProposals
-    from geomdet.bench import load_frames
+    from geomdet.cli.bench import load_frames
 
     frames = load_frames(samples, CameraModel.load(samples / "camera.json"))
     cpu = BatchProposals(device="cpu")(frames)

@@ -1,43 +1,12 @@
 """The whole proposal pipeline on real mOSD frames (ground truth) and analytic box-world scenes."""
-import csv
-
 import cv2
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
-
 from geomdet import CameraModel, Frame, FrameError, Intrinsics, load_png_pair
+from geomdet.config import VoxelConfig, WorkspaceConfig
 from geomdet.pipeline import Pipeline, ProposalConfig
+from oracles import BOXES, assert_boxes_found, mosd_ground_truth, separated_single_part_frames
 from scenes import KINECT, Scene, look_at, render, world_to_camera
-
-TOUCH_GAP_M = 0.025  # objects closer than this (3D, from the ground-truth labels) count as touching
-
-
-def mosd_ground_truth(mosd):
-    gt = {}
-    for r in csv.DictReader(open(mosd / "gt_objects.csv")):
-        gt.setdefault(r["file"].split("/")[-1][:-4], []).append(r)
-    return gt
-
-
-def separated_single_part_frames(mosd, gt, camera):
-    """Learn frames whose objects are each one segment and lie > TOUCH_GAP_M apart, judged from the ground-truth
-    label image (independent of the pipeline)."""
-    out = []
-    for name, rows in sorted(gt.items(), key=lambda kv: int(kv[0][5:])):
-        if any(" " in r["part_labels"] for r in rows):
-            continue
-        lab = cv2.imread(str(mosd / "learn" / f"{name}-label.png"), cv2.IMREAD_ANYDEPTH)
-        dep = cv2.imread(str(mosd / "learn" / f"{name}-depth.png"), cv2.IMREAD_ANYDEPTH) * camera.depth_scale
-        v, u = np.nonzero(lab >= 20)
-        pts = camera.depth.deproject(np.stack([u, v], 1), dep[v, u])
-        ids = lab[v, u] // 10
-        trees = {o: cKDTree(pts[ids == o]) for o in np.unique(ids)}
-        gaps = [trees[a].query(pts[ids == b])[0].min() for a in trees for b in trees if a < b]
-        if min(gaps) > TOUCH_GAP_M:
-            out.append(name)
-    return out
-
 
 def match(det, gt_labels):
     """Ground-truth object id of each detection: the id most of its pixels carry (0 or 1 = table/none)."""
@@ -93,22 +62,8 @@ def test_detection_fields_are_consistent(samples, pipeline):
     assert set(d["objects"][0]) >= {"label", "score", "known", "box", "crop", "position", "box3d", "n_points"}
 
 
-BOXES = [((-0.3, -0.1, 0.0), (-0.2, 0.0, 0.12)), ((-0.05, -0.1, 0.0), (0.05, 0.0, 0.2)),
-         ((0.15, 0.05, 0.0), (0.3, 0.2, 0.08)), ((0.0, 0.15, 0.0), (0.06, 0.21, 0.25))]
-
-
 def camera_frame(depth, camera=None):
     return Frame.from_arrays(depth, None, camera or CameraModel(KINECT))
-
-
-def assert_boxes_found(det, boxes, eye, target):
-    """One detection per box, each centroid inside its box (camera frame), none extra."""
-    assert len(det.objects) == len(boxes), f"{len(det.objects)} detections for {len(boxes)} boxes"
-    R, c = look_at(eye, target)
-    world = [np.asarray(o.position) @ R.T + c for o in det.objects]
-    for lo, hi in boxes:
-        inside = [np.all(w >= np.array(lo) - 0.005) and np.all(w <= np.array(hi) + 0.005) for w in world]
-        assert sum(inside) == 1, f"box {lo}-{hi}: {sum(inside)} detections inside"
 
 
 @pytest.mark.parametrize("eye", [(0.0, -0.7, 0.5), (0.4, -0.6, 0.8), (-0.3, -0.9, 0.45)])
@@ -154,7 +109,7 @@ def test_object_cut_in_two_by_an_occluder_is_one_object(merge):
     while with merge_occluded off the parts stay separate, which shows the scene does cut it."""
     eye, target = (0.0, -0.9, 0.25), (0.0, 0.1, 0.03)
     depth = render(Scene(boxes=OCCLUDED), eye, target, KINECT, noise_m=0.0015)
-    det = Pipeline(ProposalConfig(merge_occluded=merge)).detect(camera_frame(depth))
+    det = Pipeline(ProposalConfig.from_dict({"merge_occluded": merge})).detect(camera_frame(depth))
     R, c = look_at(eye, target)
     behind = [o for o in det.objects if (np.asarray(o.position) @ R.T + c)[1] > 0.05]
     if merge:
@@ -183,7 +138,7 @@ def test_object_split_by_a_band_without_depth_is_one_object(pipeline):
     col = KINECT.fx * p[0, 0] / p[0, 2] + KINECT.cx
     band = np.abs(np.arange(KINECT.width) - col)[None, :] < 12  # ~4 cm of the box at 0.85 m
     depth[on_box & band] = 0.0
-    split = Pipeline(ProposalConfig(merge_occluded=False)).detect(camera_frame(depth))
+    split = Pipeline(ProposalConfig.from_dict({"merge_occluded": False})).detect(camera_frame(depth))
     assert len(split.objects) == 2, "the band should cut the box in two for this test to mean anything"
     assert_boxes_found(pipeline.detect(camera_frame(depth)), [box], eye, target)
 
@@ -204,8 +159,8 @@ def test_objects_one_behind_the_other_stay_apart(pipeline):
     (1.0, -1, False),   # at the gap's depth, but that surface is the table
 ])
 def test_gap_rule(seen, owner, rejoined):
-    """geomdet.occlusion.gap_unseen on a drawn depth image: a 10 cm gap at 1 m, across the image's middle row."""
-    from geomdet.occlusion import gap_unseen
+    """geomdet.proposals.merge.gap_unseen on a drawn depth image: a 10 cm gap at 1 m, across the image's middle row."""
+    from geomdet.proposals.merge import gap_unseen
 
     a, b = np.array([-0.05, 0.0, 1.0]), np.array([0.05, 0.0, 1.0])
     depth = np.full((KINECT.height, KINECT.width), seen, np.float32)
@@ -273,7 +228,7 @@ def test_workspace_box_restricts_objects(pipeline):
     eye = (0.0, -0.7, 0.5)
     frame = camera_frame(render(Scene(boxes=BOXES), eye, (0, 0, 0), KINECT))
     assert len(pipeline.detect(frame).objects) == 4
-    left = Pipeline(ProposalConfig(workspace=((-2.0, -2.0, 0.0), (-0.12, 2.0, 3.0)))).detect(frame)
+    left = Pipeline(ProposalConfig(workspace=WorkspaceConfig(((-2.0, -2.0, 0.0), (-0.12, 2.0, 3.0))))).detect(frame)
     assert_boxes_found(left, BOXES[:1], eye, (0, 0, 0))
 
 

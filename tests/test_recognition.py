@@ -18,6 +18,17 @@ MOSD = REPO / "geomdet" / "data" / "mosd"
 YCB_CLASSES = ["apple", "banana", "bleach", "bowl", "cup", "ground_coffee", "jello", "marbles", "mug", "mustard",
                "pear", "rubiks_cube", "soccer_ball", "softball", "soup", "spam", "toy", "wood_block"]
 
+
+def meshes() -> Path:
+    """The YCB mesh folder; the test is skipped where the data is not installed (a render error still fails)."""
+    from geomdet.synth import default_meshes_dir
+
+    folder = default_meshes_dir()
+    if not folder.is_dir():
+        pytest.skip(f"YCB meshes not found at {folder} (set GEOMDET_YCB)")
+    return folder
+
+
 # torch.save() of {"conv.weight": arange(24).reshape(2,3,2,2), "fc.weight": arange(6).reshape(2,3).t(),
 # "bn.num_batches_tracked": tensor(7), "half": tensor([1.5, -2.0], float16)}, zlib + base64, made once with torch
 # 2.13 in the legacy and the zip format.
@@ -370,7 +381,7 @@ def test_collect_from_frame_folder(tmp_path):
 
 
 def test_match_by_pixel_iou():
-    from geomdet.recognition.evaluate import match
+    from geomdet.evaluation.recognition import match
 
     gt = np.zeros((10, 10), np.uint16)
     gt[0:4, 0:4] = 1
@@ -384,7 +395,7 @@ def test_match_by_pixel_iou():
 
 
 def test_suite_spec_mirrors_the_paper_structure():
-    from geomdet.recognition.evaluate import suite_spec
+    from geomdet.evaluation.recognition import suite_spec
 
     spec = suite_spec(YCB_CLASSES)
     assert [s["scene"] for s in spec] == list(range(1, 49))
@@ -399,13 +410,9 @@ def test_suite_spec_mirrors_the_paper_structure():
 
 def test_eval_on_a_rendered_mini_suite(tmp_path):
     """Render scenes 1 and 41 (one frame each) and evaluate the shipped model end to end."""
-    pytest.importorskip("geomdet.synth")
-    from geomdet.recognition.evaluate import SuiteConfig, evaluate, markdown, render_suite
+    from geomdet.evaluation.recognition import SuiteConfig, evaluate, markdown, render_suite
 
-    try:
-        render_suite(tmp_path / "suite", SuiteConfig(frames=1), progress=False, scenes=[1, 41])
-    except ValueError as e:  # meshes not available here
-        pytest.skip(str(e))
+    render_suite(tmp_path / "suite", SuiteConfig(frames=1), meshes=meshes(), progress=False, scenes=[1, 41])
     res = evaluate(tmp_path / "suite", {"small": Classifier.load(threads=1)}, progress=False)
     assert [r["scene"] for r in res["scenes"]] == [1, 41] and res["frames"] == 2
     first = res["scenes"][0]
@@ -551,18 +558,14 @@ def test_shipped_effnet_names_rendered_objects(tmp_path):
     """`geomdet detect --model effnet` on rendered suite frames (seed 2024, scenes 1 and 41): every object the
     proposals find is named as its ground-truth class, the non-class mesh comes back unknown, no stray
     proposal is named a class."""
-    pytest.importorskip("geomdet.synth")
     import subprocess
     import sys
 
-    from geomdet.recognition.evaluate import SuiteConfig, evaluate, match, render_suite
+    from geomdet.evaluation.recognition import SuiteConfig, evaluate, match, render_suite
 
     clf = Classifier.load("effnet", threads=1)
     assert clf.info.arch == "effnet" and clf.classes == YCB_CLASSES and clf.input_size == 128
-    try:
-        render_suite(tmp_path / "suite", SuiteConfig(frames=1), progress=False, scenes=[1, 41])
-    except ValueError as e:  # meshes not available here
-        pytest.skip(str(e))
+    render_suite(tmp_path / "suite", SuiteConfig(frames=1), meshes=meshes(), progress=False, scenes=[1, 41])
     res = evaluate(tmp_path / "suite", {"effnet": clf}, progress=False)
     ours = res["overall"]["effnet"]
     assert ours["object_frames"]["confused"] == 0 and ours["false_positives"] == 0

@@ -227,7 +227,7 @@ def test_info_describes_the_instance(pipelines, frame):
         info, _ = get(s, "geomdet/kitchen/info")
     assert info["camera_id"] == "kitchen" and info["instance"] == svc.instance and info["device"] == "cpu"
     assert info["version"] and info["wire_version"] == wire.VERSION and info["model"] is None
-    assert info["classes"] == [] and info["params"]["leaf_size"] == ProposalConfig().leaf_size
+    assert info["classes"] == [] and info["params"] == ProposalConfig().to_dict()
     assert info["counters"]["queries"] == 1 and info["counters"]["replies"] == 1
     assert info["latency_ms"]["n"] == 1 and info["latency_ms"]["p50"] > 0
     assert info["cpu_s"] > 0 and info["workers"] == 1

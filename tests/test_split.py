@@ -1,9 +1,10 @@
-"""Splitting touching and stacked objects (geomdet.split) and the segmentation metric (geomdet.evalseg)."""
+"""Splitting touching and stacked objects (geomdet.proposals.split) and the segmentation metric
+(geomdet.evaluation.segmentation)."""
 import numpy as np
 import pytest
 
 from geomdet import CameraModel, Frame
-from geomdet.evalseg import overlap_prf
+from geomdet.evaluation.segmentation import overlap_prf
 from geomdet.pipeline import Pipeline, ProposalConfig
 from scenes import KINECT, Scene, look_at, render
 
@@ -12,7 +13,7 @@ EYE, TARGET = (0.05, -0.65, 0.55), (0.0, 0.0, 0.05)
 
 def detect(scene, split=True, noise_m=0.0015):
     depth = render(scene, EYE, TARGET, KINECT, noise_m=noise_m)
-    return Pipeline(ProposalConfig(split=split)).detect(Frame.from_arrays(depth, None, CameraModel(KINECT)))
+    return Pipeline(ProposalConfig.from_dict({"split": split})).detect(Frame.from_arrays(depth, None, CameraModel(KINECT)))
 
 
 def world(det):
@@ -58,12 +59,11 @@ YCB = ["025_mug", "024_bowl", "003_cracker_box", "006_mustard_bottle"]
 
 @pytest.fixture(scope="module")
 def synthesizer():
-    from conftest import ROOT
+    from geomdet.synth import MeshLibrary, Synthesizer, default_meshes_dir
 
-    meshes = ROOT.parent / "shared" / "data" / "ycb"
+    meshes = default_meshes_dir()
     if not meshes.is_dir():
         pytest.skip(f"YCB meshes not found at {meshes}")
-    from geomdet.synth import MeshLibrary, Synthesizer
 
     return Synthesizer(MeshLibrary(meshes, texture_size=256), light_shadows=False)
 

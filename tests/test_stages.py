@@ -2,14 +2,13 @@
 and a brute-force connected-components search."""
 import numpy as np
 import pytest
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from geomdet import CameraModel, load_png_pair
-from geomdet.cluster import cluster_voxels, components_to_clusters
-from geomdet.plane import PlaneFit, find_support, largest_patch, row_ends, segment_plane
-from geomdet.voxels import VoxelHasher, deproject
+from geomdet.config import PlaneConfig, SupportConfig
+from geomdet.proposals.cluster import cluster_voxels, components_to_clusters
+from geomdet.proposals.plane import PlaneFit, find_support, largest_patch, row_ends, segment_plane
+from geomdet.proposals.voxels import VoxelHasher, deproject
+from oracles import assert_same_plane, brute_force_components, open3d_plane, partition, unique_oracle
 from scenes import KINECT, Scene, look_at, render
 
 
@@ -17,15 +16,6 @@ from scenes import KINECT, Scene, look_at, render
 def frame(samples):
     cam = CameraModel.load(samples / "camera.json")
     return load_png_pair(samples / "learn0-color.png", samples / "learn0-depth.png", cam)
-
-
-def unique_oracle(points, leaf):
-    """Voxel keys, pixel counts and float64 centroids by np.unique over floor(p * (1 / leaf))."""
-    keys = np.floor(points * np.float32(1.0 / leaf)).astype(np.int64)
-    grid, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(grid), 3))
-    np.add.at(sums, inverse.ravel(), points.astype(np.float64))
-    return grid, counts, sums / counts[:, None]
 
 
 def sort_by_grid(grid, *arrays):
@@ -88,24 +78,6 @@ def noisy_plane(rng, normal, d, n=20000, noise=0.003, outliers=0.4):
     k = int(outliers * n)
     p[:k] = rng.uniform(p.min(0) - 0.2, p.max(0) + 0.3, size=(k, 3))
     return p.astype(np.float32)
-
-
-def open3d_plane(points, threshold):
-    import open3d as o3d
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    model, _ = pcd.segment_plane(threshold, 3, 2000, probability=1.0)
-    n, d = np.asarray(model[:3]), model[3]
-    s = np.linalg.norm(n)
-    n, d = n / s, d / s
-    return (n, d) if d >= 0 else (-n, -d)
-
-
-def assert_same_plane(ours, theirs):
-    n, d = theirs
-    angle = np.degrees(np.arccos(np.clip(abs(ours.normal @ n), -1, 1)))
-    assert angle < 1.0, f"normals differ by {angle:.2f} degrees"
-    assert abs(ours.d - d) < 0.003, f"offsets differ by {abs(ours.d - d) * 1000:.1f} mm"
 
 
 @pytest.mark.parametrize("seed, hypotheses", [(0, 256), (1, 256), (2, 256), (3, 37)])
@@ -226,7 +198,7 @@ def test_table_above_floor_needs_no_bases(objects, bases, table_at, support_at):
     """A table parallel to a supported floor, nearer the camera by more than the height band, wins as soon as
     objects stand over it, however few of their bases are seen."""
     pts = table_above_floor(objects, bases, table_at)
-    support, qualified = find_support(pts, np.ones(len(pts), np.int32), 0.015, 0.5, 0.01, max_planes=4)
+    support, qualified = find_support(pts, np.ones(len(pts), np.int32), 0.015, 0.5, 0.01, SupportConfig(), PlaneConfig())
     assert qualified
     assert support.fit.d == pytest.approx(support_at, abs=0.005)
     assert support.fit.normal @ [0, 0, -1] > 0.999
@@ -237,30 +209,10 @@ def test_table_above_unsupported_floor(objects, qualifies):
     """With nothing qualifying (one object showing no base, the floor's legs hidden), a loaded plane parallel to
     a farther one by more than the height band is the support; an empty table is not."""
     pts = table_above_floor(objects, 0, legs=False)
-    support, qualified = find_support(pts, np.ones(len(pts), np.int32), 0.015, 0.5, 0.01, max_planes=4)
+    support, qualified = find_support(pts, np.ones(len(pts), np.int32), 0.015, 0.5, 0.01, SupportConfig(), PlaneConfig())
     assert qualified is qualifies
     if qualifies:
         assert support.fit.d == pytest.approx(1.2, abs=0.005)
-
-
-def brute_force_components(centroids, grid, keep, tolerance, reach):
-    """Reference: pairs of kept voxels within `tolerance` metres and `reach` cells, via a k-d tree."""
-    idx = np.flatnonzero(keep)
-    tree = cKDTree(centroids[idx])
-    pairs = tree.query_pairs(tolerance, output_type="ndarray")
-    near = np.abs(grid[idx[pairs[:, 0]]] - grid[idx[pairs[:, 1]]]).max(axis=1) <= reach
-    pairs = pairs[near]
-    n = len(idx)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    return idx, labels
-
-
-def partition(labels_per_index):
-    groups = {}
-    for i, l in labels_per_index:
-        groups.setdefault(int(l), set()).add(int(i))
-    return sorted(map(frozenset, groups.values()), key=min)
 
 
 def box_scene_voxels(gaps_m=0.06):

@@ -9,10 +9,12 @@ import pytest
 
 from geomdet import CameraModel, Frame
 from geomdet.cli import main
-from geomdet.synth import SensorConfig, Synthesizer, default_camera, rig_camera
-from geomdet.synth_sensor import projector_shadow
-from geomdet.synth_scene import (MeshLibrary, SceneConfig, SynthError, ViewConfig, _polygon, _separation,
-                                 box_model, camera_path, default_meshes_dir)
+from geomdet.pipeline import Pipeline, ProposalConfig
+from geomdet.synth import (MeshLibrary, SceneConfig, SensorConfig, SynthError, Synthesizer, ViewConfig, camera_path,
+                           default_camera, default_meshes_dir, rig_camera)
+from geomdet.synth.meshes import box_model
+from geomdet.synth.placement import _polygon, _separation
+from geomdet.synth.sensor import projector_shadow
 
 YCB = default_meshes_dir()
 # upright, single-part objects of the paper's classes that stand well clear of the table's noise band
@@ -136,9 +138,6 @@ def test_colour_projection_of_a_point_lands_where_the_colour_ray_hits_it(ideal, 
 
 
 def test_pipeline_finds_every_object_on_noise_free_renders(ideal):
-    pytest.importorskip("geomdet.pipeline")
-    from geomdet.pipeline import Pipeline, ProposalConfig
-
     synth, frames = ideal
     pipeline = Pipeline(ProposalConfig(), device="cpu")
     for f in frames:
@@ -268,8 +267,8 @@ def test_clear_errors_for_bad_input(library, tmp_path, capsys):
 
 
 def test_analytic_environment_matches_casting_it(library):
-    from geomdet.kernels.raycast import RayJob
-    from geomdet.synth_sensor import ENV_KEY
+    from geomdet.synth.raycast import RayJob
+    from geomdet.synth.sensor import ENV_KEY
 
     synth = Synthesizer(library, scene=SceneConfig(objects=(0, 0)), view=ViewConfig(distance=(0.6, 1.2)))
     r = synth.renderer
@@ -286,7 +285,7 @@ def test_analytic_environment_matches_casting_it(library):
 
 
 def test_planar_textures_match_per_point_sampling(library):
-    from geomdet.synth_sensor import _plane_texels, _transform
+    from geomdet.synth.sensor import _plane_texels, _transform
 
     synth = Synthesizer(library, scene=SceneConfig(objects=(2, 3)))
     r = synth.renderer
