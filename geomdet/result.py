@@ -38,13 +38,8 @@ class Plane:
 
 
 @dataclass
-class DetectedObject:
-    """One object standing on the plane.
-
-    box: tight [u0, v0, u1, v1] in colour-image pixels (u1, v1 exclusive); crop: box grown by the border, clamped.
-    position: centroid (metres, depth-camera frame); box_min/box_max: axis-aligned 3D box (metres, depth frame);
-    extent: (width, depth, height) in the table frame (metres); n_points: valid depth pixels of the object.
-    """
+class _ObjectFields:
+    """The fields both kinds of object have, and their JSON; what each holds depends on the kind."""
 
     box: list[int]
     crop: list[int]
@@ -59,43 +54,37 @@ class DetectedObject:
     known: bool = False
 
     def to_dict(self) -> dict:
-        return object_json(self)
+        """The object's entry of the detect JSON."""
+        return {"label": self.label, "score": round(float(self.score), 4), "known": bool(self.known),
+                "box": [int(x) for x in self.box], "crop": [int(x) for x in self.crop],
+                "position": [round(float(x), 5) for x in self.position],
+                "box3d": {"min": [round(float(x), 5) for x in self.box_min],
+                          "max": [round(float(x), 5) for x in self.box_max]},
+                "extent": [round(float(x), 5) for x in self.extent],
+                "height": round(float(self.extent[2]), 5),
+                "n_points": int(self.n_points)}
 
 
 @dataclass
-class ProposedObject:
+class DetectedObject(_ObjectFields):
+    """One object standing on the plane, measured from its pixels (see this module's docstring).
+
+    box: tight [u0, v0, u1, v1] in colour-image pixels (u1, v1 exclusive); crop: box grown by the border, clamped.
+    position: centroid (metres, depth-camera frame); box_min/box_max: axis-aligned 3D box (metres, depth frame);
+    extent: (width, depth, height) in the table frame (metres); n_points: valid depth pixels of the object;
+    n_voxels: its voxels.
+    """
+
+
+@dataclass
+class ProposedObject(_ObjectFields):
     """One object of `BatchProposals`, measured from its voxels (see this module's docstring).
 
     box: [u0, v0, u1, v1] colour-image box of the projected 3D box (u1, v1 exclusive); crop: box grown by the
     border, clamped; position: mean of the hashed pixels (metres, depth frame); box_min/box_max: box of the voxel
     centroids (metres, depth frame); extent: spans along the plane's in-plane axes, larger first, and height
-    (metres); n_points: hashed pixels; n_voxels: voxels."""
-
-    box: list[int]
-    crop: list[int]
-    position: list[float]
-    box_min: list[float]
-    box_max: list[float]
-    extent: list[float]
-    n_points: int
-    n_voxels: int
-    label: str = "object"
-    score: float = 0.0
-    known: bool = False
-
-    def to_dict(self) -> dict:
-        return object_json(self)
-
-
-def object_json(o: DetectedObject | ProposedObject) -> dict:
-    """An object's entry of the detect JSON."""
-    return {"label": o.label, "score": round(float(o.score), 4), "known": bool(o.known),
-            "box": [int(x) for x in o.box], "crop": [int(x) for x in o.crop],
-            "position": [round(float(x), 5) for x in o.position],
-            "box3d": {"min": [round(float(x), 5) for x in o.box_min], "max": [round(float(x), 5) for x in o.box_max]},
-            "extent": [round(float(x), 5) for x in o.extent],
-            "height": round(float(o.extent[2]), 5),
-            "n_points": int(o.n_points)}
+    (metres); n_points: hashed pixels; n_voxels: voxels.
+    """
 
 
 @dataclass

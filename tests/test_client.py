@@ -6,12 +6,10 @@ import asyncio
 import contextlib
 import io
 import json
-import socket
 import subprocess
 import sys
 import threading
 from contextlib import contextmanager
-from pathlib import Path
 
 import pytest
 
@@ -23,15 +21,8 @@ from geomdet.clients.replay import load_frames, replay
 from geomdet.frame import Frame
 from geomdet.pipeline import Pipeline, ProposalConfig
 from geomdet.service.server import DetectService, ServiceConfig
+from loopback import MOSD, WAIT, free_endpoint
 
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
-WAIT = 20.0  # generous bound for what should happen soon; no test asserts on elapsed time
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture(scope="module")

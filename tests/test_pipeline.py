@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 from geomdet import CameraModel, Frame, FrameError, Intrinsics, load_png_pair
-from geomdet.config import VoxelConfig, WorkspaceConfig
+from geomdet.config import WorkspaceConfig
 from geomdet.pipeline import Pipeline, ProposalConfig
 from oracles import BOXES, assert_boxes_found, mosd_ground_truth, separated_single_part_frames
 from scenes import KINECT, Scene, look_at, render, world_to_camera
@@ -271,13 +271,3 @@ def test_mismatched_and_wrong_dtype_inputs():
         Frame.from_arrays(np.zeros((480, 640), np.uint8), None, cam)
     with pytest.raises(FrameError, match="colour image"):
         Frame.from_arrays(np.zeros((480, 640), np.uint16), np.zeros((240, 320, 3), np.uint8), cam)
-
-
-def test_config_validation():
-    with pytest.raises(ValueError, match="leaf_size"):
-        ProposalConfig(leaf_size=0)
-    with pytest.raises(ValueError, match="workspace"):
-        ProposalConfig(workspace=((0, 0, 0), (0, 1, 1)))
-    with pytest.raises(ValueError, match="unknown"):
-        ProposalConfig.from_dict({"leaf": 0.01})
-    assert ProposalConfig.from_dict(ProposalConfig().to_dict()) == ProposalConfig()

@@ -4,12 +4,10 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,16 +20,9 @@ from geomdet.frame import read_color, read_depth
 from geomdet.pipeline import Pipeline, ProposalConfig
 from geomdet.result import Detection
 from geomdet.service.server import DetectService, ServiceConfig
+from loopback import MOSD, WAIT, free_endpoint
 
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
 CAMERA = json.loads((MOSD / "camera.json").read_text())
-WAIT = 20.0  # generous bound for anything that should happen "soon"; never a measured time
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture(scope="module")
