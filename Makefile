@@ -1,11 +1,12 @@
 # Quick start:  make demo   (venv + install + detect on the bundled mOSD frames)
-#               make test   (venv + install + pytest)
+#               make test   (venv + install + pytest, everything)
+#               make quick  (the tests not marked slow: about a minute)
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: demo test install bench clean
+.PHONY: demo test quick install bench clean
 
 $(BIN)/geomdet: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -24,6 +25,9 @@ demo: install
 
 test: install
 	$(BIN)/python -m pytest tests
+
+quick: install
+	$(BIN)/python -m pytest -m "not slow" tests
 
 bench: install
 	$(BIN)/geomdet bench

@@ -180,6 +180,7 @@ def test_batch_input_errors(frames, batch):
         BatchProposals(ProposalConfig(voxels=VoxelConfig(leaf_size=0.0001))).propose_depth(frames[0].depth[None], cam)
 
 
+@pytest.mark.slow
 def test_batch_mosd_separated_objects_found_once(mosd):
     """The paper's stages alone pass the single-frame pipeline's ground-truth test on frames whose objects do
     not touch: each object found once, centroid within 1.5 cm, nothing else."""

@@ -11,6 +11,8 @@ import pytest
 from geomdet import CameraModel, load_png_pair
 from geomdet.pipeline import Pipeline
 
+pytestmark = pytest.mark.slow  # every test here runs `geomdet` in a subprocess
+
 
 def geomdet(*args, check=True):
     p = subprocess.run([sys.executable, "-m", "geomdet.cli", *map(str, args)], capture_output=True, text=True,

@@ -62,6 +62,7 @@ def client(service):
         yield c
 
 
+@pytest.mark.slow
 def test_importing_the_client_loads_no_heavy_module():
     code = ("import sys, geomdet.clients, geomdet.clients.client, geomdet.clients.wire, geomdet.clients.results\n"
             "heavy = ('jax', 'warp', 'open3d', 'onnxruntime', 'cv2', 'geomdet.pipeline', 'geomdet.kernels')\n"

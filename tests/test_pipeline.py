@@ -18,6 +18,7 @@ def match(det, gt_labels):
     return out
 
 
+@pytest.mark.slow
 def test_mosd_separated_objects_found_once(mosd, pipeline):
     cam = CameraModel.load(mosd / "camera.json")
     gt = mosd_ground_truth(mosd)

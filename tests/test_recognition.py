@@ -128,6 +128,7 @@ def _parity(layers, params, size, n_classes, rtol=1e-4):
     np.testing.assert_allclose(cos, cosines(feats, protos), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_onnx_matches_jax_small_cnn():
     import jax
 
@@ -137,6 +138,7 @@ def test_onnx_matches_jax_small_cnn():
     _parity(small_layers(5, cfg), small_init(jax.random.PRNGKey(0), 5, cfg), 40, 5)
 
 
+@pytest.mark.slow
 def test_onnx_matches_jax_mbconv_blocks():
     """Depthwise, stride 2 on an odd size (asymmetric SAME padding), ReLU6, residual, global pooling."""
     import jax
@@ -223,6 +225,7 @@ def toy_model(tmp_path_factory):
     return root / "model", report, data
 
 
+@pytest.mark.slow
 def test_train_small_writes_a_loadable_model(toy_model):
     model_dir, report, _ = toy_model
     assert report["onnx_max_abs_diff"] < 1e-4
@@ -237,6 +240,7 @@ def test_train_small_writes_a_loadable_model(toy_model):
     assert clf.info.open_set.extents["green"] == ((0.2, 0.1, 0.05), (0.2, 0.1, 0.05))
 
 
+@pytest.mark.slow
 def test_classify_batches_and_rejects(toy_model, monkeypatch):
     model_dir, _, data = toy_model
     clf = Classifier.load(model_dir, threads=1)
@@ -268,6 +272,7 @@ def test_classify_batches_and_rejects(toy_model, monkeypatch):
         clf.classify(color.astype(np.float32), [box])
 
 
+@pytest.mark.slow
 def test_open_set_rule_thresholds(toy_model):
     from dataclasses import replace
 
@@ -282,6 +287,7 @@ def test_open_set_rule_thresholds(toy_model):
 
 @pytest.mark.parametrize("breakage", ["no_dir", "no_labels", "bad_json", "no_onnx", "bad_onnx", "few_classes",
                                       "bad_size", "wrong_format"])
+@pytest.mark.slow
 def test_load_names_the_problem(toy_model, tmp_path, breakage):
     import shutil
 
@@ -314,6 +320,7 @@ def test_load_names_the_problem(toy_model, tmp_path, breakage):
         Classifier.load(d)
 
 
+@pytest.mark.slow
 @needs_lite0
 def test_train_effnet_tiny(tmp_path):
     from geomdet.recognition.train import TrainConfig, train
@@ -408,6 +415,7 @@ def test_suite_spec_mirrors_the_paper_structure():
     assert spec == suite_spec(YCB_CLASSES)
 
 
+@pytest.mark.slow
 def test_eval_on_a_rendered_mini_suite(tmp_path):
     """Render scenes 1 and 41 (one frame each) and evaluate the shipped model end to end."""
     from geomdet.evaluation.recognition import SuiteConfig, evaluate, markdown, render_suite
@@ -471,6 +479,7 @@ def _toy_crops(data: Path, classes, size: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(imgs).astype(np.float32), np.asarray(labels)
 
 
+@pytest.mark.slow
 def test_per_class_cosine_calibration_keeps_all_but_the_quantile(toy_model):
     """calibrate_per_class on the toy model's real outputs: each class's threshold rejects at most the quantile
     of the crops the rule names that class (q = 0: exactly their lowest cosine); rare classes are left out."""
@@ -554,6 +563,7 @@ def test_shipped_models_resolve_by_name(tmp_path, monkeypatch):
         Classifier.load("default")
 
 
+@pytest.mark.slow
 def test_shipped_effnet_names_rendered_objects(tmp_path):
     """`geomdet detect --model effnet` on rendered suite frames (seed 2024, scenes 1 and 41): every object the
     proposals find is named as its ground-truth class, the non-class mesh comes back unknown, no stray

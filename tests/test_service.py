@@ -224,6 +224,7 @@ def test_info_describes_the_instance(pipelines, frame):
     assert info["cpu_s"] > 0 and info["workers"] == 1
 
 
+@pytest.mark.slow
 def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
     color, depth = frame
     endpoint = free_endpoint()
@@ -245,6 +246,7 @@ def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
     assert "stopped after" in out, out
 
 
+@pytest.mark.slow
 def test_geomdet_serve_reports_a_missing_model(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "serve", "--listen", free_endpoint(),
                            "--model", str(tmp_path / "nope")], capture_output=True, text=True, timeout=120)

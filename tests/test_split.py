@@ -68,6 +68,7 @@ def synthesizer():
     return Synthesizer(MeshLibrary(meshes, texture_size=256), light_shadows=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mesh", YCB)
 def test_single_ycb_objects_are_not_split(synthesizer, mesh):
     """A mug with its handle, a bowl, textured boxes: each one object from three views (texture edges cannot

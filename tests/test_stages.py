@@ -247,6 +247,7 @@ def test_hash_and_dense_neighbour_lookup_agree(frame):
     np.testing.assert_array_equal(cluster_voxels(vox, keep, 0.02), cluster_voxels(vox, keep, 0.02, max_dense_cells=0))
 
 
+@pytest.mark.slow
 def test_clusters_equal_open3d_dbscan_on_separated_objects():
     import open3d as o3d
 

@@ -199,6 +199,7 @@ def test_camera_paths_keep_the_target_in_view(library):
             assert np.ptp(eyes[:, 2]) < 1e-9 and np.ptp(eyes[:, 0]) > 0.1
 
 
+@pytest.mark.slow
 def test_cli_writes_the_contract_and_is_reproducible(library, tmp_path):
     args = ["synth", "scenes", "--meshes", str(YCB), "--count", "2", "--seed", "5", "--objects", "2-3",
             "--texture-size", "256", "--no-progress"]
@@ -226,6 +227,7 @@ def test_cli_writes_the_contract_and_is_reproducible(library, tmp_path):
     assert other.read_bytes() != first.read_bytes()
 
 
+@pytest.mark.slow
 def test_objects_command_renders_one_object_of_the_class(library, tmp_path):
     assert main(["synth", "objects", "--label", "jello", "--meshes", str(YCB), "--out", str(tmp_path), "--count",
                  "2", "--motion", "high-low", "--frames-per-scene", "2", "--texture-size", "256", "--ideal",
@@ -239,6 +241,7 @@ def test_objects_command_renders_one_object_of_the_class(library, tmp_path):
         assert o["visible_fraction"] > 0.9
 
 
+@pytest.mark.slow
 def test_warp_and_open3d_backends_agree(ideal, library):
     synth, _ = ideal
     warp = Synthesizer(library, scene=synth.scene_cfg, view=synth.view_cfg, sensor=SensorConfig.ideal(),
@@ -309,6 +312,7 @@ def test_planar_textures_match_per_point_sampling(library):
             assert np.percentile(d, 99.9) < 0.01 and d.max() < 0.05
 
 
+@pytest.mark.slow
 def test_workers_write_the_same_files(library, tmp_path):
     args = ["synth", "scenes", "--meshes", str(YCB), "--count", "2", "--seed", "9", "--objects", "2-3",
             "--texture-size", "256", "--no-progress"]

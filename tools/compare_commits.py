@@ -33,9 +33,11 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 SYNTH_SETS = {  # name -> extra `geomdet synth scenes` arguments
-    "synth-plain": ["--seed", "3", "--count", "3", "--objects", "2-6"],
-    "synth-touching": ["--seed", "5", "--count", "3", "--objects", "3-6", "--touching"],
-    "synth-occluders": ["--seed", "7", "--count", "3", "--objects", "2-5", "--occluders", "1.0"],
+    "synth-plain": ["--seed", "3", "--count", "8", "--objects", "2-6"],
+    "synth-touching": ["--seed", "5", "--count", "6", "--objects", "3-6", "--touching"],
+    "synth-occluders": ["--seed", "7", "--count", "6", "--objects", "2-5", "--occluders", "1.0"],
+    "synth-motion": ["--seed", "9", "--count", "4", "--objects", "3-5", "--motion", "high-low",
+                     "--frames-per-scene", "2"],
 }
 
 

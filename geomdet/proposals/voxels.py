@@ -126,8 +126,9 @@ class VoxelHasher:
         self._shape = None
         self._table = VoxelTable(device, capacity)
 
-    def __call__(self, depth: np.ndarray, intrinsics: Intrinsics, leaf: float, min_depth: float = 0.1,
-                 max_depth: float = 4.0, stride: int = 1) -> VoxelCloud:
+    def __call__(self, depth: np.ndarray, intrinsics: Intrinsics, leaf: float,
+                 min_depth: float = VoxelConfig.min_depth, max_depth: float = VoxelConfig.max_depth,
+                 stride: int = 1) -> VoxelCloud:
         """Downsample a (H, W) metres depth image to one centroid per occupied leaf-sized voxel (metres)."""
         dev = self.device
         d = to_warp(np.ascontiguousarray(depth, dtype=np.float32), float, dev)
