@@ -297,11 +297,11 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: Suppo
 
 @dataclass(frozen=True)
 class Support:
-    """The table: its plane (inliers over all voxels), its footprint (None without the support rule) and whether
-    objects stand on it."""
+    """The table: its plane (inliers over all voxels), its footprint (the convex hull of its largest patch of
+    inliers) and whether objects stand on it."""
 
     fit: PlaneFit
-    footprint: Footprint | None
+    footprint: Footprint
     qualified: bool
 
 
@@ -321,7 +321,8 @@ def support_plane(points: np.ndarray, pixels: np.ndarray, in_workspace: np.ndarr
         fit = fit_plane(take(points, ws), ransac, ransac.seed, device)
         if fit is None or fit.inliers.sum() < cfg.min_plane_points:
             return None
-        footprint, qualified = None, True
+        footprint = largest_patch(take(points, ws), fit, cfg.footprint_cell)[1]  # for the filters, if they are on
+        qualified = True
     inliers = np.zeros(len(points), dtype=bool)
     inliers[np.compress(fit.inliers, ws)] = True
     return Support(PlaneFit(fit.normal, fit.d, inliers), footprint, qualified)
