@@ -57,14 +57,16 @@ def camera_of(frames: Path) -> Path:
     raise FileNotFoundError(f"no camera.json in {frames} or its parent")
 
 
-def detect(python: str, frames: Path, out: Path, model: str, reuse: bool, timeout: float) -> None:
+def detect(python: str, frames: Path, out: Path, model: str, config: str | None, reuse: bool,
+           timeout: float) -> None:
     """NAME.json and NAME-labels.png for every frame of `frames` into `out` (kept when complete and reuse)."""
     marker = out / ".complete"
     if reuse and marker.exists():
         return
     out.mkdir(parents=True, exist_ok=True)
+    extra = ["--config", str(Path(config).absolute())] if config else []
     geomdet(python, ["detect", "--frames", str(frames), "--out", str(out), "--camera", str(camera_of(frames)),
-                     "--model", model], timeout)
+                     "--model", model, *extra], timeout)
     marker.touch()
 
 
@@ -118,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--meshes", default=str(ROOT.parent / "shared" / "data" / "ycb"),
                    help="YCB mesh folder for the synthetic sets (default: ../shared/data/ycb beside the checkout)")
     p.add_argument("--model", default="default", help="--model for geomdet detect (default: the shipped CNN)")
+    p.add_argument("--config", help="--config file for geomdet detect on both sides (flat keys: both versions read them)")
     p.add_argument("--sets", default="bundled,mosd-learn," + ",".join(SYNTH_SETS),
                    help="comma-separated check sets (default all)")
     p.add_argument("--reuse", action="store_true", help="keep complete outputs already in --work")
@@ -145,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             raise SystemExit(f"unknown check set {name!r}")
         for side, python in (("base", args.base), ("new", args.new)):
-            detect(python, frames, work / "detect" / name / side, args.model, args.reuse, args.timeout)
+            detect(python, frames, work / "detect" / name / side, args.model, args.config, args.reuse, args.timeout)
         n, objects, diffs = compare(work / "detect" / name / "base", work / "detect" / name / "new")
         failed |= bool(diffs)
         print(f"{name:16s} {n:4d} frames {objects:5d} objects  {'identical' if not diffs else 'DIFFERENT'}")
