@@ -1,4 +1,6 @@
-"""`geomdet` command line: each subcommand lives in its own module, imported only when used."""
+"""`geomdet` command line: each subcommand's front end is its own module, imported only when used: the modules of
+this package, and for `serve` and `loadtest` geomdet.service.server and geomdet.clients.loadtest (they ship with
+the service and the light client library)."""
 from __future__ import annotations
 
 import argparse
@@ -7,11 +9,11 @@ import sys
 
 # name -> (module, one-line help). Each module defines add_arguments(parser) and run(args) -> int.
 COMMANDS = {
-    "detect": ("geomdet.cli.detect", "detect objects in RGB-D frames (DESIGN.md contract)"),
+    "detect": ("geomdet.cli.detect", "detect objects in RGB-D frames (the contract in docs/contracts.md)"),
     "bench": ("geomdet.cli.bench", "benchmark the proposal stages against Open3D"),
     "synth": ("geomdet.cli.synth", "render synthetic RGB-D tabletop frames with ground truth"),
-    "collect": ("geomdet.recognition.collect", "store labelled crops of one known object (dataset acquisition)"),
-    "train": ("geomdet.recognition.train", "train a classifier in JAX and export it to ONNX"),
+    "collect": ("geomdet.cli.collect", "store labelled crops of one known object (dataset acquisition)"),
+    "train": ("geomdet.cli.train", "train a classifier in JAX and export it to ONNX"),
     "eval": ("geomdet.cli.eval", "evaluate recognition over a scene suite"),
     "eval-seg": ("geomdet.cli.eval_seg", "evaluate segmentation against ground-truth masks"),
     "serve": ("geomdet.service.server", "serve detect queries over zenoh"),
