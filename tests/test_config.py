@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from geomdet import CameraModel, load_png_pair
-from geomdet.config import ProposalConfig, SplitConfig, VoxelConfig, WorkspaceConfig
+from geomdet.config import ProposalConfig, SplitConfig, SupportConfig, VoxelConfig, WorkspaceConfig
 from geomdet.pipeline import Pipeline
 from geomdet.proposals.cluster import cell_reach
 from geomdet.proposals.voxels import VoxelHasher
@@ -93,3 +93,18 @@ def test_paper_pipeline_objects_are_the_components_above_its_plane(samples):
                        reverse=True)
         assert [o.n_voxels for o in det.objects] == sizes, name
         assert det.objects and not det.warnings
+
+
+def test_without_the_support_rule_the_filters_still_apply(samples):
+    """Rule off, filters on: where the rule chose the dominant plane anyway (same plane), the objects are the
+    default pipeline's, footprint filters included."""
+    cam = CameraModel.load(samples / "camera.json")
+    default, no_rule = Pipeline(), Pipeline(ProposalConfig(support=SupportConfig(rule=False)))
+    same = 0
+    for name in ("learn0", "learn5", "learn12", "learn20", "learn28", "learn36", "learn42"):
+        frame = load_png_pair(samples / f"{name}-color.png", samples / f"{name}-depth.png", cam)
+        a, b = default.detect(frame), no_rule.detect(frame)
+        if a.plane == b.plane:
+            same += 1
+            assert [o.to_dict() for o in a.objects] == [o.to_dict() for o in b.objects], name
+    assert same >= 1
