@@ -1,5 +1,6 @@
 # Quick start:  make demo   (venv + install + detect on the bundled mOSD frames)
-#               make test   (venv + install + pytest)
+#               make test   (venv + install + pytest, everything)
+#               make quick  (the tests not marked slow: about a minute)
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -7,7 +8,7 @@ OUT ?= out
 # shared objects open3d loads (tools/check_syslibs.py names the apt packages); checked before anything is built
 OPEN3D_LIBS ?= libusb-1.0.so.0 libGL.so.1 libgomp.so.1
 
-.PHONY: demo test install bench clean syslibs
+.PHONY: demo test quick install bench clean syslibs
 
 syslibs:
 	@$(PY) tools/check_syslibs.py $(OPEN3D_LIBS)
@@ -29,6 +30,9 @@ demo: syslibs install
 
 test: syslibs install
 	$(BIN)/python -m pytest tests
+
+quick: syslibs install
+	$(BIN)/python -m pytest -m "not slow" tests
 
 bench: install
 	$(BIN)/geomdet bench

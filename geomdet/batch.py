@@ -5,7 +5,8 @@ host waits on the device for two counts (voxels, objects) and then copies the re
 paper's stages only: voxel downsample of the points in the pass-through box, the dominant RANSAC plane refined
 by least squares, its inliers and whatever is outside the height band dropped, Euclidean clusters of min..max
 voxels, each with its centroid, 3D box and the image box of that 3D box projected into the colour image (paper
-eq. 1). None of `Pipeline`'s rules beyond the paper (the support among several planes, table-fragment and wall
+eq. 1). It is not `ProposalConfig.paper()` run through `Pipeline`, which measures objects from their pixels.
+None of `Pipeline`'s rules beyond the paper (the support among several planes, table-fragment and wall
 filters, crease split, occlusion merge, regrown bases, per-pixel measurements): where the table is the dominant
 plane it proposes what the paper's pipeline does; where the floor or a wall holds more points, that is taken
 for the table.
@@ -18,14 +19,14 @@ import numpy as np
 import warp as wp
 
 from .camera import CameraModel
-from .cluster import cell_reach, half_neighbourhood
+from .config import ProposalConfig
 from .frame import Frame
 from .kernels import batch as kb
 from .kernels.ransac import PLANES_PER_THREAD
-from .objects import grow_boxes, pixel_boxes
-from .pipeline import ProposalConfig
-from .result import DetectedObject, Detection, Plane
-from .voxels import VoxelTable
+from .proposals.cluster import cell_reach, half_neighbourhood
+from .proposals.objects import grow_boxes, pixel_boxes
+from .proposals.voxels import VoxelTable
+from .result import BatchDetection, Plane, ProposedObject
 from .warp_arrays import to_warp
 
 LANES = 64  # threads per frame for the per-frame sums; the same on every device, so that sums agree exactly
@@ -37,8 +38,9 @@ MAX_SLOTS = 1 << 24  # hash table capacity the first-probe hash spreads over
 class BatchProposals:
     """The paper's proposals for batches of frames of one camera; buffers are reused across calls.
 
-    config: the `ProposalConfig` fields of the paper's stages apply (leaf, depth range, pixel stride,
-    workspace, RANSAC, height band, cluster tolerance and sizes, border, seed); the others are `Pipeline`'s.
+    config: the sub-configs of the paper's stages apply (voxels, workspace, plane, band, cluster, crops; of
+    support only min_plane_points and min_plane_density, which accept the dominant plane); the others are
+    `Pipeline`'s. Results are `BatchDetection`s of `ProposedObject`s, measured from voxels (geomdet.result).
     """
 
     def __init__(self, config: ProposalConfig | None = None, device: str = "cpu"):
@@ -50,7 +52,7 @@ class BatchProposals:
         self._run = 16 if self._cuda else 1 << 30  # pixels per thread along a row
         self._table = VoxelTable(self.device, 1 << 15, smallest=1 << 15, largest=MAX_SLOTS)
 
-    def __call__(self, frames: list[Frame]) -> list[Detection]:
+    def __call__(self, frames: list[Frame]) -> list[BatchDetection]:
         """Proposals for each frame (all of one camera and size), in order."""
         if not frames:
             return []
@@ -67,7 +69,7 @@ class BatchProposals:
         np.stack(depths, out=self._staging.numpy())
         return self.propose_depth(self._staging, camera)
 
-    def propose_depth(self, depth, camera: CameraModel) -> list[Detection]:
+    def propose_depth(self, depth, camera: CameraModel) -> list[BatchDetection]:
         """Proposals for a (B, H, W) stack of depth images in metres (numpy, or a Warp array: no copy when it
         is on the batch's device), 0 = invalid."""
         t_start = time.perf_counter()
@@ -115,7 +117,7 @@ class BatchProposals:
         if not 1 <= b <= MAX_FRAMES:
             raise ValueError(f"a batch holds 1 to {MAX_FRAMES} frames, got {b}")
         i = camera.depth
-        reach = cfg.max_depth / cfg.leaf_size * (1.0 + max(w, h) / min(i.fx, i.fy))
+        reach = cfg.voxels.max_depth / cfg.voxels.leaf_size * (1.0 + max(w, h) / min(i.fx, i.fy))
         if reach >= MAX_CELL:
             raise ValueError(f"max_depth / leaf_size spans {reach:.0f} cells; batch keys hold {MAX_CELL}")
         return d
@@ -124,15 +126,15 @@ class BatchProposals:
         """Fill the hash table with the batch's voxels; their number."""
         cfg, dev, i = self.config, self.device, camera.depth
         b, h, w = d.shape
-        lo, hi = (np.asarray(cfg.workspace, dtype=np.float32) if cfg.workspace is not None
+        lo, hi = (np.asarray(cfg.workspace.box, dtype=np.float32) if cfg.workspace.box is not None
                   else np.float32([[-1e30] * 3, [1e30] * 3]))
         table = self._table
         table.reserve(2 * b * 8192)
         run = min(self._run, w)
         return table.fill(lambda: wp.launch(
             kb.hash_frames, dim=b * h * -(-w // run),
-            inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / cfg.leaf_size, cfg.min_depth, cfg.max_depth,
-                    cfg.pixel_stride, run, wp.vec3(*lo), wp.vec3(*hi)],
+            inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / cfg.voxels.leaf_size, cfg.voxels.min_depth,
+                    cfg.voxels.max_depth, cfg.voxels.pixel_stride, run, wp.vec3(*lo), wp.vec3(*hi)],
             outputs=[table.keys, table.sums, table.counts, table.n_keys], device=dev))
 
     def _voxels(self, n: int, b: int) -> dict:
@@ -153,7 +155,8 @@ class BatchProposals:
     def _planes(self, v: dict, b: int) -> tuple[wp.array, wp.array]:
         """Each frame's dominant plane (zero where none) and its inlier count."""
         cfg, dev = self.config, self.device
-        s, nh = cfg.num_scored, cfg.num_hypotheses
+        s, nh = cfg.plane.num_scored, cfg.plane.num_hypotheses
+        seed, threshold = cfg.plane.seed, cfg.plane.distance_threshold
         padded = -(-nh // PLANES_PER_THREAD) * PLANES_PER_THREAD
         samples = wp.empty((b, s), dtype=wp.vec3, device=dev)
         count = wp.empty(b, dtype=wp.int32, device=dev)
@@ -164,13 +167,13 @@ class BatchProposals:
         planes = wp.empty(b, dtype=wp.vec4, device=dev)
         inliers = wp.zeros(b, dtype=wp.int32, device=dev)
         c, start, end = v["centroids"], v["start"], v["end"]
-        wp.launch(kb.sample_frames, dim=(b, s), inputs=[c, start, end, cfg.seed], outputs=[samples, count], device=dev)
-        wp.launch(kb.frame_hypotheses, dim=(b, nh), inputs=[samples, count, cfg.seed, cfg.distance_threshold],
+        wp.launch(kb.sample_frames, dim=(b, s), inputs=[c, start, end, seed], outputs=[samples, count], device=dev)
+        wp.launch(kb.frame_hypotheses, dim=(b, nh), inputs=[samples, count, seed, threshold],
                   outputs=[hypotheses], device=dev)
         wp.launch(kb.score_frame_planes, dim=(b, padded // PLANES_PER_THREAD),
-                  inputs=[hypotheses, samples, count, cfg.distance_threshold], outputs=[scores], device=dev)
+                  inputs=[hypotheses, samples, count, threshold], outputs=[scores], device=dev)
         wp.launch(kb.best_planes, dim=b, inputs=[hypotheses, scores, nh], outputs=[best], device=dev)
-        wp.launch(kb.inlier_moments, dim=(b, LANES), inputs=[c, start, end, best, cfg.distance_threshold, LANES],
+        wp.launch(kb.inlier_moments, dim=(b, LANES), inputs=[c, start, end, best, threshold, LANES],
                   outputs=[moments], device=dev)
         wp.launch(kb.refine_planes, dim=b, inputs=[c, start, best, moments], outputs=[planes], device=dev)
         v["keep"] = wp.zeros(max(v["n"], 1), dtype=wp.int32, device=dev)
@@ -178,11 +181,12 @@ class BatchProposals:
         lo = wp.full(b, wp.vec2(1e30, 1e30), dtype=wp.vec2, device=dev)
         hi = wp.full(b, wp.vec2(-1e30, -1e30), dtype=wp.vec2, device=dev)
         wp.launch(kb.above_planes, dim=(b, LANES),
-                  inputs=[c, start, end, planes, cfg.distance_threshold, cfg.cut_height, cfg.max_height, LANES],
+                  inputs=[c, start, end, planes, threshold, cfg.cut_height, cfg.band.max_height, LANES],
                   outputs=[v["keep"], v["parent"], inliers, lo, hi], device=dev)
         v["accepted"] = wp.empty(b, dtype=wp.int32, device=dev)
-        wp.launch(kb.accept_planes, dim=b, inputs=[inliers, lo, hi, cfg.min_plane_points, cfg.min_plane_density,
-                                                   cfg.leaf_size], outputs=[v["accepted"]], device=dev)
+        wp.launch(kb.accept_planes, dim=b, inputs=[inliers, lo, hi, cfg.support.min_plane_points,
+                                                   cfg.support.min_plane_density, cfg.voxels.leaf_size],
+                  outputs=[v["accepted"]], device=dev)
         return planes, inliers
 
     def _objects(self, v: dict, planes: wp.array, b: int) -> dict:
@@ -191,10 +195,10 @@ class BatchProposals:
         cfg, dev, n = self.config, self.device, v["n"]
         if n == 0:
             return {"frame": np.zeros(0, np.int32)}  # every frame empty
-        offsets = to_warp(half_neighbourhood(cell_reach(cfg.cluster_tolerance, cfg.leaf_size)), wp.vec3i, dev)
+        offsets = to_warp(half_neighbourhood(cell_reach(cfg.cluster.tolerance, cfg.voxels.leaf_size)), wp.vec3i, dev)
         wp.launch(kb.link_frame_voxels, dim=n,
                   inputs=[v["grid"], v["frame"], v["centroids"], v["keep"], self._table.keys, self._table.slot_voxel,
-                          offsets, cfg.cluster_tolerance], outputs=[v["parent"]], device=dev)
+                          offsets, cfg.cluster.tolerance], outputs=[v["parent"]], device=dev)
         root = wp.empty(n, dtype=wp.int32, device=dev)
         size = wp.zeros(n, dtype=wp.int32, device=dev)
         pixels = wp.zeros(n, dtype=wp.int32, device=dev)
@@ -208,8 +212,8 @@ class BatchProposals:
                           self._table.counts, planes], outputs=[root, size, pixels, point_sum, *boxes], device=dev)
         marks = wp.empty(n, dtype=wp.int32, device=dev)
         index = wp.empty(n, dtype=wp.int32, device=dev)
-        wp.launch(kb.mark_objects, dim=n, inputs=[root, size, v["frame"], v["accepted"], cfg.min_cluster_size,
-                                                  cfg.max_cluster_size],
+        wp.launch(kb.mark_objects, dim=n, inputs=[root, size, v["frame"], v["accepted"], cfg.cluster.min_voxels,
+                                                  cfg.cluster.max_voxels],
                   outputs=[marks], device=dev)
         wp.utils.array_scan(marks, index, inclusive=False)
         last = np.concatenate([index[n - 1:].numpy(), marks[n - 1:].numpy()])
@@ -224,7 +228,7 @@ class BatchProposals:
         return {name: a.numpy() for name, a in out.items()}
 
     def _detections(self, o: dict, planes: np.ndarray, inliers: np.ndarray, voxels: np.ndarray, camera: CameraModel,
-                    ms_per_frame: float) -> list[Detection]:
+                    ms_per_frame: float) -> list[BatchDetection]:
         """Per frame: its objects (largest first), plane and warnings; timing is the batch's time per frame."""
         cfg = self.config
         cw, ch = camera.color.width, camera.color.height
@@ -235,19 +239,19 @@ class BatchProposals:
             boxes = pixel_boxes(project_boxes(o["lo"], o["hi"], camera), cw, ch)
             spans = o["table"].astype(np.float64)
             extents = np.stack([spans[:, :2].max(axis=1), spans[:, :2].min(axis=1), np.maximum(spans[:, 2], 0.0)], 1)
-            columns = zip(o["frame"].tolist(), boxes.tolist(), grow_boxes(boxes, cfg.border, cw, ch).tolist(),
+            columns = zip(o["frame"].tolist(), boxes.tolist(), grow_boxes(boxes, cfg.crops.border, cw, ch).tolist(),
                           o["centroid"].astype(np.float64).tolist(), o["lo"].astype(np.float64).tolist(),
                           o["hi"].astype(np.float64).tolist(), extents.tolist(), o["pixels"].tolist(),
                           o["size"].tolist())
             for f, box, crop, position, lo, hi, extent, n_points, n_voxels in columns:
-                per_frame[f].append(DetectedObject(box=box, crop=crop, position=position, box_min=lo, box_max=hi,
-                                                   extent=extent, n_points=n_points, n_voxels=n_voxels))
+                per_frame[f].append(ProposedObject(box=box, crop=crop, position=position, box_min=lo, box_max=hi,
+                                                    extent=extent, n_points=n_points, n_voxels=n_voxels))
         out = []
         for objects, q, n_inliers, n_voxels in zip(per_frame, planes.tolist(), inliers.tolist(), voxels.tolist()):
             plane = Plane(tuple(q[:3]), q[3], n_inliers) if any(q[:3]) else None
             warnings = (["no valid depth in range"] if n_voxels < 3 else ["no supporting plane found"] if plane is None
                         else [] if objects else ["nothing stands on the plane"])
-            out.append(Detection(objects, plane, {"total": ms_per_frame}, None, warnings))
+            out.append(BatchDetection(objects, plane, {"total": ms_per_frame}, warnings))
         return out
 
 

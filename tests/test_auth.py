@@ -17,8 +17,7 @@ import zenoh
 from geomdet.clients import DetectClient, open_session
 from geomdet.clients.wire import encode_frame
 from geomdet.service.server import DetectService, ServiceConfig
-from test_reliability import SMALL_CAM, SMALL_DEPTH, Quick
-from test_service import WAIT, free_endpoint
+from loopback import SMALL_CAM, SMALL_DEPTH, WAIT, Quick, free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 from geomdet.clients import DetectClient, DetectError, DetectTimeout, open_session
 from geomdet.clients.wire import ERROR_CODES, PREFIX, encode_frame
 from geomdet.frame import read_color, read_depth
-from test_service import CAMERA, MOSD, WAIT, free_endpoint, rewrite
+from loopback import CAMERA, MOSD, WAIT, free_endpoint, rewrite
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]

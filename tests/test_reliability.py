@@ -22,29 +22,11 @@ import zenoh
 from geomdet.camera import CameraError, CameraModel, Intrinsics
 from geomdet.clients import AsyncDetectClient, DetectClient, DetectError, ServiceBusy, open_session, zenoh_config
 from geomdet.clients.wire import encode_frame
-from geomdet.plane import PlaneFit, largest_patch
-from geomdet.result import Detection
+from geomdet.proposals.plane import PlaneFit, largest_patch
 from geomdet.service.server import STALL_CLOSE_MS, DetectService, ServiceConfig
-from test_service import CAMERA, WAIT, Gate, free_endpoint, get, rewrite
+from loopback import CAMERA, SMALL_CAM, SMALL_DEPTH, WAIT, Gate, Quick, free_endpoint, get, rewrite
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL_CAM = {"width": 64, "height": 48, "fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}
-SMALL_DEPTH = np.full((48, 64), 800, np.uint16)
-
-
-class Quick:
-    """A pipeline stand-in that answers after ``delay`` seconds with no objects."""
-
-    device = "cpu"
-
-    def __init__(self, delay: float = 0.0, fail: Exception | None = None):
-        self.delay, self.fail = delay, fail
-
-    def detect(self, frame):
-        time.sleep(self.delay)
-        if self.fail is not None:
-            raise self.fail
-        return Detection([], None, {"total": 0.0})
 
 
 class Serving:

@@ -1,38 +1,23 @@
 """The zenoh service over real sessions on loopback: error replies, busy, shutdown, two instances, the CLI."""
 from __future__ import annotations
 
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
 from geomdet.clients import DetectClient, DetectError, ServiceBusy, open_session
 from geomdet.clients import wire
 from geomdet.clients.wire import WireLimits, encode_frame
 from geomdet.frame import read_color, read_depth
 from geomdet.pipeline import Pipeline, ProposalConfig
-from geomdet.result import Detection
 from geomdet.service.server import DetectService, ServiceConfig
-
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
-CAMERA = json.loads((MOSD / "camera.json").read_text())
-WAIT = 20.0  # generous bound for anything that should happen "soon"; never a measured time
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
+from loopback import CAMERA, MOSD, WAIT, Gate, free_endpoint, get, rewrite
 
 @pytest.fixture(scope="module")
 def frame():
@@ -66,39 +51,6 @@ def connected(*endpoints):
         yield session
     finally:
         session.close()
-
-
-class Gate:
-    """A pipeline stand-in that blocks every detect until released, then returns no objects."""
-
-    def __init__(self):
-        self.entered = threading.Semaphore(0)
-        self.release = threading.Event()
-        self.device = "cpu"
-
-    def detect(self, frame):
-        self.entered.release()
-        self.release.wait(WAIT)
-        return Detection([], None, {"total": 0.0})
-
-
-def get(session, key, payload=None, timeout=WAIT, **params):
-    """(ok JSON or None, error JSON or None) of the first reply; fails the test when there is none."""
-    sel = zenoh.Selector(key, {k: str(v) for k, v in params.items()}) if params else key
-    for reply in session.get(sel, payload=payload, timeout=timeout):
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes()), None
-        return None, json.loads(reply.err.payload.to_bytes())
-    pytest.fail(f"no reply on {key}")
-
-
-def rewrite(payload: bytes, edit, body: bytes | None = None) -> bytes:
-    """The message with its header JSON changed by ``edit(header)`` (and optionally another body)."""
-    _, _, _, hlen = wire.PREFIX.unpack_from(payload)
-    header = json.loads(payload[12:12 + hlen])
-    edit(header)
-    h = json.dumps(header).encode()
-    return wire.PREFIX.pack(wire.MAGIC, 1, 0, len(h)) + h + (payload[12 + hlen:] if body is None else body)
 
 
 def bad_payloads(color, depth):
@@ -227,12 +179,13 @@ def test_info_describes_the_instance(pipelines, frame):
         info, _ = get(s, "geomdet/kitchen/info")
     assert info["camera_id"] == "kitchen" and info["instance"] == svc.instance and info["device"] == "cpu"
     assert info["version"] and info["wire_version"] == wire.VERSION and info["model"] is None
-    assert info["classes"] == [] and info["params"]["leaf_size"] == ProposalConfig().leaf_size
+    assert info["classes"] == [] and info["params"] == ProposalConfig().to_dict()
     assert info["counters"]["queries"] == 1 and info["counters"]["replies"] == 1
     assert info["latency_ms"]["n"] == 1 and info["latency_ms"]["p50"] > 0
     assert info["cpu_s"] > 0 and info["workers"] == 1
 
 
+@pytest.mark.slow
 def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
     color, depth = frame
     endpoint = free_endpoint()
@@ -254,6 +207,7 @@ def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
     assert "stopped after" in out, out
 
 
+@pytest.mark.slow
 def test_geomdet_serve_reports_a_missing_model(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "serve", "--listen", free_endpoint(),
                            "--model", str(tmp_path / "nope")], capture_output=True, text=True, timeout=120)

@@ -1,0 +1,338 @@
+"""Stage 3: the supporting plane, by RANSAC (hypotheses scored in parallel by Warp) and least-squares refinement.
+
+The table is not always the largest plane: seen from afar, the floor or a wall can hold more points. So
+several planes are extracted in turn (each among the points the earlier ones left) and the support is chosen
+by this rule (see `choose_support`):
+
+1. a candidate is the largest connected patch of a plane's inliers, and must be a real surface big enough
+   for a table: its inliers cover at least ``min_plane_density`` of its footprint (the convex hull of their
+   feet), which spans at least ``min_plane_area``; scattered points that happen to fit a plane, the coplanar
+   fronts of boxes in a row, and the faces of most boxes do not qualify;
+2. a candidate that stands on another (over half of its inliers in the other's height band and over its
+   footprint if the two are parallel, over 80 % if not) is the face of an object on it, like the top of a
+   box or of a stack, and is dropped, unless the other also stands on it (a small table against a wall);
+3. of the rest, those with objects standing on them qualify: at least ``min_load`` voxels over the
+   footprint in the height band (its load), and at the bottom of the band (within ``base_band``: the bases of
+   objects resting on it) at least ``min_bases`` and ``min_base_share`` of the load. Bases on other
+   candidates that have objects on them and do not stand on this one do not count, so a wall does not qualify
+   by the table in front of it. A candidate parallel to a qualifying one and nearer the camera by more than
+   the height band (a table above the floor) needs no bases: steep views hide the bases of tall or round
+   objects. With none qualifying, a candidate with a load that is parallel to any other candidate farther by
+   more than the height band qualifies (a single ball on a table whose legs hide from view: neither shows
+   bases).
+4. The nearest qualifying candidate to the camera (smallest distance d) wins: the table lies between the camera
+   and the floor. With none, the largest plane is reported and nothing detected.
+
+The thresholds are the fields of geomdet.config.SupportConfig. Without the rule (``SupportConfig.rule`` off,
+the paper), the dominant plane is the table.
+"""
+from __future__ import annotations
+
+import math
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ..config import PlaneConfig, SupportConfig
+from ..kernels import ransac as kr
+from ..rows import columns, select, take
+from ..warp_arrays import to_warp
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """A plane n.p + d = 0 (unit normal toward the camera, metres) and its inlier mask over the input points."""
+
+    normal: np.ndarray
+    d: float
+    inliers: np.ndarray
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        """Signed height (metres) of (N, 3) points above the plane."""
+        return points @ self.normal.astype(points.dtype) + np.asarray(self.d, dtype=points.dtype)
+
+
+def fit_plane_lstsq(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane through (N, 3) points: unit normal and offset (metres)."""
+    q = columns(points).astype(np.float64)
+    c = q.mean(axis=1)
+    q -= c[:, None]
+    _, vecs = np.linalg.eigh(q @ q.T)
+    n = vecs[:, 0]
+    return n, float(-n @ c)
+
+
+def toward_camera(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
+    """Flip the plane so that the camera (the origin) lies on its positive side."""
+    return (normal, d) if d >= 0 else (-normal, -d)
+
+
+def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.distance_threshold,
+                  num_hypotheses: int = PlaneConfig.num_hypotheses, num_scored: int = PlaneConfig.num_scored,
+                  refine_iterations: int = PlaneConfig.refine_iterations, seed: int = PlaneConfig.seed,
+                  device: str = "cpu") -> PlaneFit | None:
+    """Dominant plane of (N, 3) points (metres) by RANSAC.
+
+    num_hypotheses planes through random triplets are scored in parallel against num_scored random points;
+    the best is refined by least squares on all its inliers (points within distance_threshold metres).
+    Deterministic for a given seed. Returns None when no plane can be formed (too few or degenerate points).
+    """
+    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    if len(pts) < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    sample = take(pts, rng.integers(0, len(pts), size=num_scored)) if len(pts) > num_scored else pts
+    wp_sample = to_warp(sample, wp.vec3, device)
+    blocks = -(-num_hypotheses // kr.PLANES_PER_THREAD)
+    planes = wp.zeros(blocks * kr.PLANES_PER_THREAD, dtype=wp.vec4, device=device)  # padding: degenerate
+    scores = wp.empty(blocks * kr.PLANES_PER_THREAD, dtype=wp.int32, device=device)
+    wp.launch(kr.score_planes, dim=blocks, inputs=[wp_sample, int(seed), int(num_hypotheses),
+                                                   float(distance_threshold)], outputs=[planes, scores], device=device)
+    s = scores.numpy()[:num_hypotheses]
+    best = int(np.argmax(s))
+    if s[best] < 3:
+        return None
+    q = planes.numpy()[best].astype(np.float64)
+    normal, d = q[:3], float(q[3])
+    inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+    for _ in range(refine_iterations):
+        if inliers.sum() < 3:
+            break
+        normal, d = fit_plane_lstsq(select(pts, inliers))
+        inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+    normal, d = toward_camera(normal, d)
+    return PlaneFit(normal=normal, d=d, inliers=inliers)
+
+
+def plane_basis(normal: np.ndarray) -> np.ndarray:
+    """(2, 3) orthonormal in-plane axes for a unit normal."""
+    x, y, z = (float(c) for c in normal)
+    e1 = np.array([0.0, z, -y]) if abs(x) < 0.9 else np.array([-z, 0.0, x])  # normal x (1,0,0) or x (0,1,0)
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([y * e1[2] - z * e1[1], z * e1[0] - x * e1[2], x * e1[1] - y * e1[0]])
+    return np.stack([e1, e2])
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Where a plane's surface lies: the convex hull of its inliers' feet rasterised on a 2-D grid in the plane
+    (cell in metres, origin in plane coordinates). The hull also covers the table behind objects, which they
+    occlude."""
+
+    basis: np.ndarray
+    origin: np.ndarray
+    cell: float
+    grid: np.ndarray
+
+    def grown(self, margin: float) -> "Footprint":
+        """The footprint grown by margin metres on every side (shrunk for a negative margin)."""
+        import cv2
+
+        k = int(np.ceil(abs(margin) / self.cell))
+        if k == 0:
+            return self
+        disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1))
+        grid = np.pad(self.grid.astype(np.uint8), k)
+        grid = cv2.dilate(grid, disc) if margin > 0 else cv2.erode(grid, disc)
+        return Footprint(self.basis, self.origin - k * self.cell, self.cell, grid.astype(bool))
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Whether each point's foot (its projection onto the plane) falls on the footprint."""
+        i, j = np.floor((self.basis @ np.asarray(points).T - self.origin[:, None]) / self.cell).astype(np.int64)
+        ok = (i >= 0) & (j >= 0) & (i < self.grid.shape[0]) & (j < self.grid.shape[1])
+        return self.grid[np.where(ok, i, 0), np.where(ok, j, 0)] & ok
+
+
+@dataclass(frozen=True)
+class SupportCandidate:
+    """A candidate supporting plane: its fit, footprint, pixel weight and the voxels standing on it."""
+
+    fit: PlaneFit
+    footprint: Footprint
+    pixels: int
+    density: float
+    on_top: np.ndarray
+    area: float
+    base: np.ndarray
+
+    @property
+    def support(self) -> int:
+        """Voxels standing on the plane (in its height band, over its footprint)."""
+        return int(self.on_top.sum())
+
+
+def largest_patch(points: np.ndarray, fit: PlaneFit, cell: float,
+                  bridge: np.ndarray | None = None, max_cells: int = 1 << 22) -> tuple[PlaneFit, Footprint]:
+    """The plane with only the inliers of its largest 8-connected patch on a grid of `cell` metres, and the
+    patch's footprint (the convex hull of its inliers' cells). `bridge` points (on the plane but claimed by
+    another) connect patches without becoming inliers or widening the footprint. A plane wider than max_cells
+    cells of `cell` metres gets coarser cells, so the grid's memory stays bounded whatever the points."""
+    import cv2
+
+    basis = plane_basis(fit.normal)
+    idx = np.flatnonzero(fit.inliers | bridge) if bridge is not None else np.flatnonzero(fit.inliers)
+    uv = basis @ take(points, idx).T
+    span = uv.max(axis=1) - uv.min(axis=1)
+    cell = max(cell, cell * math.sqrt(float(np.prod(span / cell + 5)) / max_cells))
+    while float(np.prod(span / cell + 5)) > max_cells:  # the 2-cell margins do not shrink with the cells
+        cell *= 1.1
+    origin = uv.min(axis=1) - 2 * cell
+    i, j = ((uv - origin[:, None]) / cell).astype(np.int32)
+    grid = np.zeros((i.max() + 3, j.max() + 3), dtype=np.uint8)
+    flat = i * grid.shape[1] + j
+    grid.ravel()[flat] = 1
+    _, labels = cv2.connectedComponents(grid, connectivity=8)
+    lab = np.take(labels, flat)
+    own = fit.inliers[idx]
+    best = int(np.argmax(np.bincount(np.compress(own, lab)))) if own.any() else 1
+    mine = own & (lab == best)
+    keep = np.zeros(len(points), dtype=bool)
+    keep[np.compress(mine, idx)] = True
+    patch = np.zeros_like(grid)
+    patch.ravel()[np.compress(mine, flat)] = 1
+    if mine.any():
+        cv2.fillConvexPoly(patch, cv2.convexHull(row_ends(patch)), 1)
+    return PlaneFit(fit.normal, fit.d, keep), Footprint(basis, origin, cell, patch.astype(bool))
+
+
+def row_ends(grid: np.ndarray) -> np.ndarray:
+    """(M, 1, 2) int32 (x, y) of the first and last set cell of every row that has one: the same convex hull as
+    all set cells, from far fewer points."""
+    rows = np.flatnonzero(grid.any(axis=1))
+    first = grid[rows].argmax(axis=1)
+    last = grid.shape[1] - 1 - grid[rows, ::-1].argmax(axis=1)
+    return np.stack([np.r_[first, last], np.r_[rows, rows]], axis=1).astype(np.int32)[:, None, :]
+
+
+def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height: float, max_height: float,
+              cell: float, leaf: float, base_band: float, bridge: np.ndarray | None = None,
+              max_cells: int = 1 << 22) -> SupportCandidate:
+    """Measure a plane as a support candidate: its largest connected patch of inliers (a surface, not the
+    coplanar faces of several objects), the patch's footprint, inlier density over it (fraction of footprint
+    cells of leaf size that hold an inlier), which points stand on it (heights in (min_height, max_height]
+    metres) and which of those are bases (within base_band metres of min_height); the footprint grid holds at
+    most max_cells cells (see largest_patch)."""
+    fit, footprint = largest_patch(points, fit, cell, bridge, max_cells)
+    area = footprint.grid.sum() * footprint.cell ** 2  # the grid's own cells: coarser on a huge plane
+    density = float(fit.inliers.sum() * leaf * leaf / max(area, 1e-9))
+    h = fit.height(points)
+    band = (h > min_height) & (h <= max_height) & ~fit.inliers
+    on_top = np.zeros(len(points), dtype=bool)
+    in_band = np.flatnonzero(band)
+    on_top[in_band] = footprint.contains(take(points, in_band))
+    base = on_top & (h <= min_height + base_band)
+    return SupportCandidate(fit, footprint, int(np.compress(fit.inliers, pixels).sum()), density, on_top,
+                            float(area), base)
+
+
+def fit_plane(points: np.ndarray, cfg: PlaneConfig, seed: int, device: str) -> PlaneFit | None:
+    """`segment_plane` with the parameters of `cfg` and the given seed."""
+    return segment_plane(points, cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored, cfg.refine_iterations,
+                         seed, device)
+
+
+def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
+                 cfg: SupportConfig, ransac: PlaneConfig,
+                 device: str = "cpu") -> tuple[SupportCandidate | None, bool]:
+    """The supporting plane of (N, 3) voxel centroids (metres; `pixels` per voxel) by the rule in this module's
+    docstring, and whether it qualified (has objects on it); the height band is (min_height, max_height]
+    metres. Planes are extracted in turn by `segment_plane`, each among the points that are no earlier plane's
+    inliers; where a plane crosses an earlier one, the points they share still connect its patches."""
+    remaining = np.ones(len(points), dtype=bool)
+    found: list[SupportCandidate] = []
+    for k in range(cfg.max_planes):
+        idx = np.flatnonzero(remaining)
+        if len(idx) < cfg.min_plane_points:
+            break
+        fit = fit_plane(take(points, idx) if found else points, ransac, ransac.seed + k, device)
+        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
+            break
+        full = np.zeros(len(points), dtype=bool)
+        full[np.compress(fit.inliers, idx)] = True
+        bridge = ~remaining & (np.abs(fit.height(points)) <= ransac.distance_threshold) if found else None
+        c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, cfg.footprint_cell,
+                      leaf, cfg.base_band, bridge, cfg.max_footprint_cells)
+        found.append(c)
+        remaining &= ~full
+    return choose_support(found, points, cfg, max_height)
+
+
+def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: SupportConfig,
+                   max_height: float) -> tuple[SupportCandidate | None, bool]:
+    """Apply the support rule to measured candidates: (the support, True), or (the largest real plane or None,
+    False) when no candidate has objects on it. max_height: the top of the height band (metres)."""
+    min_support, parallel = cfg.min_load, cfg.parallel_cosine
+    real = [c for c in found if c.density >= cfg.min_plane_density and c.area >= cfg.min_plane_area
+            and c.fit.inliers.sum() >= cfg.min_plane_points]
+
+    def stands_on(c, o):
+        share = np.compress(c.fit.inliers, o.on_top).mean()
+        return share > (cfg.face_share_parallel if abs(o.fit.normal @ c.fit.normal) > parallel else cfg.face_share)
+
+    free = [c for c in real if not any(o is not c and stands_on(c, o) and not stands_on(o, c) for o in real)]
+
+    def bases(c):
+        """c's bases, less those on other candidates that have objects on them and do not stand on c (the foot
+        of a wall behind a table is not the table's)."""
+        idx = np.flatnonzero(c.base)
+        near = np.zeros(len(idx), dtype=bool)
+        for o in real:
+            if o is not c and o.support >= min_support and not stands_on(o, c):
+                near |= np.abs(o.fit.height(take(points, idx))) <= cfg.base_band
+        return int((~near).sum())
+
+    counted = {id(c): bases(c) for c in free if c.support >= min_support}
+    candidates = [c for c in free if id(c) in counted]
+    supported = [c for c in candidates if counted[id(c)] >= max(cfg.min_bases, cfg.min_base_share * c.support)]
+    # a plane parallel to a supported one, between it and the camera and above its height band (a table
+    # above the floor) needs no bases: steep views hide the bases of tall or round objects, and a wall's
+    # confusion of fronts with bases cannot arise between parallel planes
+    supported += [c for c in candidates if all(c is not o for o in supported)
+                  and any(abs(c.fit.normal @ o.fit.normal) > parallel and c.fit.d < o.fit.d - max_height
+                          for o in supported)]
+    if not supported:
+        # with none qualified, a plane with a load, parallel to another plane farther by more than the height
+        # band (a table above the floor whose few objects, like a single ball, show no bases, and under which
+        # the floor's bases hide) is the support
+        supported = [c for c in candidates
+                     if any(abs(c.fit.normal @ o.fit.normal) > parallel and c.fit.d < o.fit.d - max_height
+                            for o in real)]
+    if supported:
+        return min(supported, key=lambda c: c.fit.d), True
+    return (max(free or real, key=lambda c: c.pixels) if real else None), False
+
+
+@dataclass(frozen=True)
+class Support:
+    """The table: its plane (inliers over all voxels), its footprint (the convex hull of its largest patch of
+    inliers) and whether objects stand on it."""
+
+    fit: PlaneFit
+    footprint: Footprint
+    qualified: bool
+
+
+def support_plane(points: np.ndarray, pixels: np.ndarray, in_workspace: np.ndarray, min_height: float,
+                  max_height: float, leaf: float, ransac: PlaneConfig, cfg: SupportConfig,
+                  device: str = "cpu") -> Support | None:
+    """The stage: the supporting plane among the workspace's voxels (centroids `points`, metres; `pixels` per
+    voxel), by the support rule (`find_support`) or, without it, the dominant plane; None when there is none."""
+    ws = np.flatnonzero(in_workspace)
+    if cfg.rule:
+        found, qualified = find_support(take(points, ws), np.take(pixels, ws), min_height, max_height, leaf, cfg,
+                                        ransac, device)
+        if found is None:
+            return None
+        fit, footprint = found.fit, found.footprint
+    else:
+        fit = fit_plane(take(points, ws), ransac, ransac.seed, device)
+        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
+            return None
+        # for the filters, if they are on
+        footprint = largest_patch(take(points, ws), fit, cfg.footprint_cell, max_cells=cfg.max_footprint_cells)[1]
+        qualified = True
+    inliers = np.zeros(len(points), dtype=bool)
+    inliers[np.compress(fit.inliers, ws)] = True
+    return Support(PlaneFit(fit.normal, fit.d, inliers), footprint, qualified)
