@@ -330,6 +330,9 @@ def test_two_instances_one_killed_and_a_restart_under_load():
             t_down = time.monotonic()
             b.stop(signal.SIGTERM)  # now nobody serves until b is back on its endpoint
             b2 = Serve(endpoint=b.endpoint)
+            deadline = time.monotonic() + WAIT  # the gap ends when the client's session has re-dialled b's endpoint
+            while b2.instance not in client.instances and time.monotonic() < deadline:
+                time.sleep(0.01)
             t_up = time.monotonic()
             time.sleep(3.0)
             stop.set()
