@@ -339,6 +339,10 @@ def test_two_instances_one_killed_and_a_restart_under_load():
             for t in loops:
                 t.join(WAIT)
             assert client.detect(COLOR, DEPTH, CAMERA).instance == b2.instance
+    except BaseException:
+        if b2 is not None:  # a failure above must not leave the restarted service running
+            b2.stop(signal.SIGKILL)
+        raise
     finally:
         stop.set()
         for s in (a, b):
