@@ -330,7 +330,10 @@ def test_two_instances_one_killed_and_a_restart_under_load():
             t_down = time.monotonic()
             b.stop(signal.SIGTERM)  # now nobody serves until b is back on its endpoint
             b2 = Serve(endpoint=b.endpoint)
-            t_up = time.monotonic()
+            deadline = time.monotonic() + WAIT  # zenoh re-dials the endpoint with its own backoff (1 s, 2 s, 4 s)
+            while b2.instance not in client.instances and time.monotonic() < deadline:
+                time.sleep(0.01)
+            t_up = time.monotonic()  # the client sees the restarted instance
             time.sleep(3.0)
             stop.set()
             for t in loops:
@@ -341,13 +344,14 @@ def test_two_instances_one_killed_and_a_restart_under_load():
         for s in (a, b):
             s.stop(signal.SIGKILL)
     assert b2.stop() == 0
-    serving = [e for e in events if e[0] < t_down or e[0] > t_up + 1.0]
-    gap = [e for e in events if t_down <= e[0] <= t_up + 1.0]
+    serving = [e for e in events if e[0] < t_down or e[0] - e[1] > t_up]  # ended before b stopped, or sent after
+    gap = [e for e in events if e not in serving]                           # the client saw b's successor
     by_instance: dict[str, int] = {}
     for e in serving:
         by_instance[e[3]] = by_instance.get(e[3], 0) + 1
     report("two instances, one killed, restart", answered=sum(e[2] == "ok" for e in events),
            lost_while_an_instance_lived=sum(e[2] != "ok" for e in serving),
+           failures_then=json.dumps(sorted({e[2] for e in serving if e[2] != "ok"})),
            gap_s=f"{t_up - t_down:.1f}", gap_outcomes=json.dumps(sorted({e[2] for e in gap})),
            longest_wait_in_gap_s=f"{max((e[1] for e in gap), default=0):.2f}", by_instance=json.dumps(by_instance))
     assert all(e[2] == "ok" for e in serving)  # a's death cost no query: they were retried on b
