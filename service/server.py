@@ -279,10 +279,10 @@ def run(args: argparse.Namespace) -> int:
         if args.replay and not args.replay_fps > 0:
             raise ValueError("--replay-fps must be positive")
         recorded = load_frames(args.replay) if args.replay else None
-        pipelines = build_pipelines(args.workers, args.device, args.model)
         if args.config and not os.path.isfile(args.config):
             raise FileNotFoundError(f"zenoh config file not found: {args.config}")
-        zconfig, listen, connect = session_config(args)
+        zconfig, listen, connect = session_config(args)  # before the slow part: endpoint mistakes end at once
+        pipelines = build_pipelines(args.workers, args.device, args.model)
         session = zenoh.open(zconfig)
     except (ValueError, OSError, ImportError, zenoh.ZError) as e:
         log.error("error: %s", re.sub(r" at /\S+\.rs:\d+\.?", "", str(e)))  # drop zenoh's Rust source locations
