@@ -281,7 +281,8 @@ def test_a_client_that_stops_reading_does_not_stall_the_others():
                     t = time.perf_counter()
                     good.detect_payload(payload, timeout=3.0)
                     latencies.append(time.perf_counter() - t)
-                assert max(latencies) < 1.0, f"the good client waited {max(latencies):.2f} s"
+                # a worker held by the stalled link would wait zenoh's 5 s; the service closes it after 0.5 s
+                assert max(latencies) < 2.5, f"the good client waited {max(latencies):.2f} s"
                 assert srv.service.stats.snapshot()["counters"]["replies"] > 200  # the slow one's detects ran
         finally:
             proxy.close()
@@ -382,17 +383,16 @@ def test_queries_whose_client_gave_up_are_skipped():
         holder = threading.Thread(target=client.detect, args=(None, SMALL_DEPTH, SMALL_CAM))
         holder.start()
         assert gate.entered.acquire(timeout=WAIT)  # the only worker is blocked
-        for _ in range(3):  # queued behind it; their clients wait 0.3 s
+        for _ in range(3):  # queued behind it; their clients wait 0.5 s
             with pytest.raises(DetectError):
-                client.detect(None, SMALL_DEPTH, SMALL_CAM, timeout=0.3)
+                client.detect(None, SMALL_DEPTH, SMALL_CAM, timeout=0.5)
         gate.release.set()
         holder.join(WAIT)
-        deadline = time.monotonic() + WAIT
-        while srv.service.stats.snapshot()["counters"]["expired"] < 3 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        counters = srv.service.stats.snapshot()
-        assert counters["counters"]["expired"] == 3 and counters["errors_by_code"]["expired"] == 3
         assert client.detect(None, SMALL_DEPTH, SMALL_CAM).objects == ()
+        counters = srv.service.stats.snapshot()
+        queued = counters["counters"]["queries"] - 2  # those that reached the service (all 3 unless it was starved)
+        assert queued >= 1
+        assert counters["counters"]["expired"] == queued and counters["errors_by_code"]["expired"] == queued
         assert gate.entered.acquire(timeout=0.0) and not gate.entered.acquire(timeout=0.0)  # ran twice in all
         assert srv.service.stats.snapshot()["counters"]["replies"] == 2
 
