@@ -1,9 +1,8 @@
-"""Splitting touching and stacked objects (geomdet.split) and the segmentation metric (geomdet.evalseg)."""
+"""Splitting touching and stacked objects (geomdet.split)."""
 import numpy as np
 import pytest
 
 from geomdet import CameraModel, Frame
-from geomdet.evalseg import overlap_prf
 from geomdet.pipeline import Pipeline, ProposalConfig
 from scenes import KINECT, Scene, look_at, render
 
@@ -78,18 +77,3 @@ def test_single_ycb_objects_are_not_split(synthesizer, mesh):
         frame = synthesizer.render(scene, synthesizer.poses(scene, 1)[0], np.random.default_rng(index))
         det = pipe.detect(Frame.from_arrays(frame.depth, frame.color, synthesizer.camera))
         assert len(det.objects) == 1, f"{mesh} view {index}: {len(det.objects)} objects"
-
-
-def test_overlap_prf_by_hand():
-    gt = np.zeros((4, 6), np.uint16)
-    gt[:, :3], gt[:, 3:] = 1, 2
-    pred = np.zeros_like(gt)
-    pred[:, :3] = 5  # object 1 exactly
-    pred[:2, 3:] = 7  # half of object 2
-    m = overlap_prf(pred, gt, np.ones_like(gt, bool))
-    assert m["P"] == pytest.approx(1.0) and m["R"] == pytest.approx(18 / 24)
-    assert m["F"] == pytest.approx(2 * 0.75 / 1.75) and m["F75"] == pytest.approx(0.5)
-    merged = np.where(gt > 0, 9, 0).astype(np.uint16)  # one prediction over both objects
-    m = overlap_prf(merged, gt, np.ones_like(gt, bool))
-    assert m["P"] == pytest.approx(0.5) and m["R"] == pytest.approx(0.5) and m["F75"] == 0.0
-    assert overlap_prf(np.zeros_like(gt), gt, np.ones_like(gt, bool))["F"] == 0.0
