@@ -45,6 +45,8 @@ def add_arguments(p):
     p.add_argument("--no-baseline", action="store_true",
                    help="skip the second run with the paper's plain clustering (split and merge off)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--overlay", help="folder for NAME-seg.png: the proposals (left) beside the ground truth "
+                                     "(right), each mask tinted, on the colour image")
 
 
 def boundary_map(mask: np.ndarray) -> np.ndarray:
@@ -221,6 +223,22 @@ def read_ground_truth(folder: Path, name: str) -> tuple[np.ndarray, dict]:
     return ids, gtc
 
 
+def draw_segmentation(background: np.ndarray, pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """The proposals (left) beside the ground truth (right): each mask tinted in its own colour with its boundary
+    drawn, on `background` (RGB on the masks' grid). RGB uint8, twice the width."""
+    rng = np.random.default_rng(0)
+    palette = rng.integers(60, 256, size=(4096, 3), dtype=np.uint8)
+    panels = []
+    for ids in (pred, gt):
+        img = (0.5 * background).astype(np.uint8)
+        for v in np.unique(ids[ids > 0]):
+            m = ids == v
+            img[m] = (0.5 * img[m] + 0.5 * palette[int(v) % len(palette)]).astype(np.uint8)
+            img[boundary_map(m)] = palette[int(v) % len(palette)]
+        panels.append(img)
+    return np.concatenate(panels, axis=1)
+
+
 def category(name: str) -> str:
     m = re.search(r"(\d+)$", name)
     if name.startswith("learn") and m:
@@ -231,8 +249,10 @@ def category(name: str) -> str:
     return "all"
 
 
-def evaluate(pipe, frames_dir: Path, gt_dir: Path, camera, gt_csv: Path | None, progress: bool = True) -> dict:
-    """Run the pipeline over a folder and score it; returns per-frame and aggregated metrics."""
+def evaluate(pipe, frames_dir: Path, gt_dir: Path, camera, gt_csv: Path | None, progress: bool = True,
+             overlay: Path | None = None) -> dict:
+    """Run the pipeline over a folder and score it; returns per-frame and aggregated metrics. `overlay`: a
+    folder for the NAME-seg.png pictures (draw_segmentation)."""
     from tqdm import tqdm
 
     from .frame import find_frames, load_png_pair
@@ -245,7 +265,14 @@ def evaluate(pipe, frames_dir: Path, gt_dir: Path, camera, gt_csv: Path | None, 
         det = pipe.detect(frame)
         ids, gtc = read_ground_truth(gt_dir, name)
         gtc = gtc or centroids.get(name) or {int(i): np.zeros(3) for i in np.unique(ids[ids >= 2])}
-        m = segmentation_metrics(det.labels, np.where(np.isin(ids, list(gtc)), ids, 0))
+        gt_ids = np.where(np.isin(ids, list(gtc)), ids, 0)
+        m = segmentation_metrics(det.labels, gt_ids)
+        if overlay is not None:
+            same_grid = frame.color is not None and frame.color.shape[:2] == gt_ids.shape
+            grey = np.repeat((255 * np.clip(frame.depth / max(float(frame.depth.max()), 1e-6), 0, 1)).astype(
+                np.uint8)[:, :, None], 3, axis=2)
+            picture = draw_segmentation(frame.color if same_grid else grey, det.labels, gt_ids)
+            cv2.imwrite(str(overlay / f"{name}-seg.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
         o = object_scores(det, ids, gtc)
         rows.append({"frame": name, "category": category(name), **m, "n_detected": len(det.objects),
                      "found": o.found, "false_positives": o.false_positives, "duplicates": o.duplicates,
@@ -315,12 +342,16 @@ def run(args) -> int:
         runs = {"geomdet": cfg}
         if (cfg.split or cfg.merge_occluded) and not args.no_baseline:
             runs["paper clustering (split and merge off)"] = replace(cfg, split=False, merge_occluded=False)
+        overlay = Path(args.overlay) if args.overlay else None
+        if overlay is not None:
+            overlay.mkdir(parents=True, exist_ok=True)
         results = {}
         for name, c in runs.items():
             pipe = Pipeline(c, device=args.device)
             pipe.warmup()
             results[name] = evaluate(pipe, frames, gt, camera, find_upwards(gt, "gt_objects.csv"),
-                                     progress=not args.json)["summary"]
+                                     progress=not args.json,
+                                     overlay=overlay if name == "geomdet" else None)["summary"]
     except (CameraError, FrameError, ValueError, OSError) as e:
         print(f"geomdet eval-seg: error: {e}", file=sys.stderr)
         return 2

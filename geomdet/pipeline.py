@@ -9,6 +9,7 @@ import warp as wp
 
 from .cluster import cluster_voxels, components_to_clusters, dense_grid, grow_objects
 from .frame import Frame
+from .masks import fill_label_holes
 from .objects import grow_boxes, object_pixels, pixel_boxes, table_extent
 from .occlusion import merge_occluded
 from .plane import find_support
@@ -92,6 +93,9 @@ class ProposalConfig:
     """rejoin the two parts of an object that the sensor sees as two, behind an occluder or across a band
     without depth (beyond the paper; geomdet.occlusion): tops at the same height, nearest voxels 2-20 cm
     apart, the gap between them nowhere seen through."""
+    fill_holes: bool = True
+    """fill the pinholes of each object's mask in the label image that are not seen through (beyond the paper;
+    geomdet.masks)."""
     border: float = 0.4
     """crop border: the image box grows by this fraction of its size (paper: 40 %)."""
     seed: int = 0
@@ -320,6 +324,8 @@ class Pipeline:
             objects_pts = grow_objects(voxels, objects_pts, base, BASE_STEPS, self.device, grid=grid)
         stats = object_pixels(frame.depth, frame.camera, voxels, objects_pts, cfg.min_depth, cfg.max_depth,
                               self.device)
+        if cfg.fill_holes:
+            stats.labels = fill_label_holes(stats.labels, frame.depth)
         cw, ch = frame.camera.color.width, frame.camera.color.height
         border = getattr(self.classifier, "border", cfg.border) if self.classifier is not None else cfg.border
         boxes = pixel_boxes(stats.image_extent, cw, ch)
