@@ -9,7 +9,7 @@ import warp as wp
 
 from .cluster import cluster_voxels, components_to_clusters, dense_grid, grow_objects
 from .frame import Frame
-from .masks import fill_label_holes
+from .masks import fill_object_holes
 from .objects import grow_boxes, object_pixels, pixel_boxes, table_extent
 from .occlusion import merge_occluded
 from .plane import find_support
@@ -325,7 +325,7 @@ class Pipeline:
         stats = object_pixels(frame.depth, frame.camera, voxels, objects_pts, cfg.min_depth, cfg.max_depth,
                               self.device)
         if cfg.fill_holes:
-            stats.labels = fill_label_holes(stats.labels, frame.depth)
+            stats = fill_object_holes(stats, frame.depth, frame.camera, cfg.min_depth, cfg.max_depth)
         cw, ch = frame.camera.color.width, frame.camera.color.height
         border = getattr(self.classifier, "border", cfg.border) if self.classifier is not None else cfg.border
         boxes = pixel_boxes(stats.image_extent, cw, ch)

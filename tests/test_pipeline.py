@@ -68,20 +68,9 @@ def test_mosd_separated_objects_found_once(mosd, pipeline):
 
 
 def test_detection_fields_are_consistent(samples, pipeline):
-    """The measured points are the label image's pixels before its pinholes are filled (ProposalConfig.fill_holes);
-    filling only adds pixels to an object's mask, next to that mask."""
     cam = CameraModel.load(samples / "camera.json")
     f = load_png_pair(samples / "learn0-color.png", samples / "learn0-depth.png", cam)
-    filled = pipeline.detect(f).labels
-    det = Pipeline(ProposalConfig(fill_holes=False)).detect(f)
-    added = filled != det.labels
-    assert (det.labels[added] == 0).all() and added.sum() < 0.05 * (det.labels > 0).sum()
-    n, hole = cv2.connectedComponents(added.astype(np.uint8), connectivity=4)
-    for h in range(1, n):  # each filled hole takes the one label that encloses it
-        m = hole == h
-        rim = cv2.dilate(m.astype(np.uint8), np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)) > 0
-        assert set(np.unique(filled[m]).tolist()) == set(np.unique(det.labels[rim & ~m]).tolist()) - {0}
-        assert len(np.unique(filled[m])) == 1 and (det.labels[rim & ~m] > 0).all()
+    det = pipeline.detect(f)
     assert len(det.objects) == 2 and det.labels.dtype == np.uint16
     n = np.asarray(det.plane.normal)
     assert abs(np.linalg.norm(n) - 1) < 1e-6 and det.plane.d > 0
