@@ -34,7 +34,7 @@ def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: fl
 
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float = 0.02, normal_reach: int = 2,
                    min_neighbours: int = 8, crease_depth: float = 0.002, crease_dilation: int = 1,
-                   max_crease_width: float = 0.1, min_piece: int = 40, grow_steps: int = 4,
+                   max_crease_width: float = 0.2, min_piece: int = 40, grow_steps: int = 4,
                    device: str = "cpu", max_dense_cells: int = 1 << 23, grid: tuple | None = None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within normal_reach cells) sit more than crease_depth metres in
