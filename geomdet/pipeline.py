@@ -314,6 +314,8 @@ class Pipeline:
             more, more_extents = self._objects_among(voxels, cut, fit, table, inner)
             objects_pts, extents = kept + more, kept_extents + more_extents
             t = lap("split", t)
+        whole = [k for k, e in enumerate(extents) if e[2] <= cfg.max_height - cfg.leaf_size]  # else cut by the band
+        objects_pts, extents = [objects_pts[k] for k in whole], [extents[k] for k in whole]  # (a robot arm)
         if cfg.merge_occluded and len(objects_pts) > 1:
             objects_pts, extents = self._merge_occluded(voxels, objects_pts, extents, fit, frame)
             t = lap("merge", t)
