@@ -42,6 +42,9 @@ def add_arguments(p):
     p.add_argument("--camera", help="camera.json (default: in --frames or its parent)")
     p.add_argument("--config", help="JSON file of ProposalConfig overrides")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N")
+    p.add_argument("--model", default="none",
+                   help="classifier for the stages that use recognition (geomdet.glue): default, effnet, a model "
+                        "folder, or none (default: none, geometry only)")
     p.add_argument("--no-baseline", action="store_true",
                    help="skip the second run with the paper's plain clustering (split and merge off)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -327,7 +330,7 @@ def run(args) -> int:
     from dataclasses import replace
 
     from .camera import CameraError, CameraModel
-    from .detect import load_config
+    from .detect import load_classifier, load_config
     from .frame import FrameError
     from .pipeline import Pipeline
 
@@ -339,6 +342,7 @@ def run(args) -> int:
             raise ValueError(f"no camera.json in {frames} or its parent; pass --camera")
         camera = CameraModel.load(cam_path)
         cfg = load_config(args.config)
+        classifier = load_classifier(args.model)
         runs = {"geomdet": cfg}
         if (cfg.split or cfg.merge_occluded) and not args.no_baseline:
             runs["paper clustering (split and merge off)"] = replace(cfg, split=False, merge_occluded=False)
@@ -347,7 +351,7 @@ def run(args) -> int:
             overlay.mkdir(parents=True, exist_ok=True)
         results = {}
         for name, c in runs.items():
-            pipe = Pipeline(c, device=args.device)
+            pipe = Pipeline(c, device=args.device, classifier=classifier)
             pipe.warmup()
             results[name] = evaluate(pipe, frames, gt, camera, find_upwards(gt, "gt_objects.csv"),
                                      progress=not args.json,

@@ -9,6 +9,7 @@ import warp as wp
 
 from .cluster import cluster_voxels, components_to_clusters, dense_grid, grow_objects
 from .frame import Frame
+from .glue import glue_recognised
 from .masks import fill_object_holes
 from .objects import grow_boxes, object_pixels, pixel_boxes, table_extent
 from .occlusion import merge_occluded
@@ -93,6 +94,10 @@ class ProposalConfig:
     """rejoin the two parts of an object that the sensor sees as two, behind an occluder or across a band
     without depth (beyond the paper; geomdet.occlusion): tops at the same height, nearest voxels 2-20 cm
     apart, the gap between them nowhere seen through."""
+    glue_recognised: bool = True
+    """with a classifier: rejoin two proposals within 2 cm, one named a class and the other unknown or the same
+    class, when the crop of both is named that class and their joint size fits it (beyond the paper;
+    geomdet.glue: the pieces the split cuts from an object with concave parts, like a toy airplane)."""
     fill_holes: bool = True
     """fill the pinholes of each object's mask in the label image that are not seen through (beyond the paper;
     geomdet.masks)."""
@@ -344,5 +349,9 @@ class Pipeline:
             for obj, (label, score, known) in zip(objects, names):
                 obj.label, obj.score, obj.known = label, float(score), bool(known)
             t = lap("classify", t)
+        det = Detection(objects, plane, timing, stats.labels, warnings)
+        if cfg.glue_recognised and self.classifier is not None and frame.color is not None:
+            det = glue_recognised(det, frame, self.classifier, border)
+            t = lap("glue", t)
         timing["total"] = (time.perf_counter() - t_start) * 1e3
-        return Detection(objects, plane, timing, stats.labels, warnings)
+        return det

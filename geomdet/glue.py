@@ -1,0 +1,90 @@
+"""Stage 8b (beyond the paper): rejoin the pieces of one recognised object.
+
+The crease split cuts an object with concave parts of its own (a toy airplane's wing roots) exactly as it cuts
+two touching objects, and an occluder can hide the middle of such an object; geometry alone cannot tell these
+pieces from separate objects. Recognition can: two proposals whose 3D boxes lie within `max_gap` metres of each
+other, one named a known class and the other named unknown or the same class, are one object when the crop of
+both together is named that class, the size check of the open-set rule passing for their joint table-frame
+extent. The joined object is measured from both proposals' pixels, as the objects stage measures one.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import CameraModel
+from .objects import grow_boxes, table_extent
+from .plane import PlaneFit
+from .result import DetectedObject, Detection
+
+
+def box_gap(a: DetectedObject, b: DetectedObject) -> float:
+    """Distance (metres) between the axis-aligned 3D boxes of two objects, 0 where they overlap."""
+    lo = np.maximum(np.subtract(a.box_min, b.box_max), np.subtract(b.box_min, a.box_max))
+    return float(np.linalg.norm(np.maximum(lo, 0.0)))
+
+
+def joined(det: Detection, group: list[int], depth: np.ndarray, camera: CameraModel, border: float,
+           name: tuple[str, float, bool]) -> tuple[DetectedObject, np.ndarray]:
+    """The object made of the objects `group` (indices into det.objects), named `name`, and its pixel mask."""
+    parts = [det.objects[k] for k in group]
+    mask = np.isin(det.labels, [k + 1 for k in group])
+    v, u = np.nonzero(mask)
+    points = camera.depth.deproject(np.stack([u, v], axis=1), depth[v, u].astype(np.float64))
+    n = np.array([p.n_points for p in parts], dtype=np.float64)
+    position = (np.array([p.position for p in parts]) * n[:, None]).sum(axis=0) / n.sum()
+    box = [min(p.box[0] for p in parts), min(p.box[1] for p in parts), max(p.box[2] for p in parts),
+           max(p.box[3] for p in parts)]
+    crop = grow_boxes(np.array([box]), border, camera.color.width, camera.color.height)[0].tolist()
+    plane = PlaneFit(np.asarray(det.plane.normal), det.plane.d, np.zeros(0, bool))
+    label, score, known = name
+    obj = DetectedObject(box=box, crop=crop, position=position.tolist(),
+                         box_min=np.min([p.box_min for p in parts], axis=0).tolist(),
+                         box_max=np.max([p.box_max for p in parts], axis=0).tolist(),
+                         extent=table_extent(points[::4], plane)[0].tolist(), n_points=int(n.sum()),
+                         n_voxels=sum(p.n_voxels for p in parts), label=label, score=float(score), known=bool(known))
+    return obj, mask
+
+
+def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: float = 0.02) -> Detection:
+    """`det` with the pieces of one recognised object rejoined by the rule of this module's docstring (the
+    objects renumbered in their first piece's order, the label image with them). `frame`: the Frame `det`
+    came from; `classifier`: geomdet.recognition.Classifier (or anything with its ``classify``)."""
+    objs = det.objects
+    if det.plane is None or frame.color is None or len(objs) < 2:
+        return det
+    camera = frame.camera
+    parent = list(range(len(objs)))
+
+    def root(k):
+        while parent[k] != k:
+            k = parent[k]
+        return k
+
+    for i in range(len(objs)):
+        for j in range(i + 1, len(objs)):
+            a, b = objs[root(i)], objs[root(j)]
+            if root(i) == root(j) or not (a.known or b.known) or (a.known and b.known and a.label != b.label):
+                continue
+            if box_gap(a, b) > max_gap:
+                continue
+            group = [k for k in range(len(objs)) if root(k) in (root(i), root(j))]
+            target = a.label if a.known else b.label
+            trial, _ = joined(det, group, frame.depth, camera, border, ("", 0.0, False))
+            name = classifier.classify(frame.color, [trial.crop], extents=[trial.extent])[0]
+            if name[2] and name[0] == target:
+                parent[max(root(i), root(j))] = min(root(i), root(j))
+                r = min(root(i), root(j))
+                merged, _ = joined(det, group, frame.depth, camera, border, name)
+                objs = list(objs)
+                objs[r] = merged  # the group's root holds the joined object from now on
+    groups: dict[int, list[int]] = {}
+    for k in range(len(objs)):
+        groups.setdefault(root(k), []).append(k)
+    if len(groups) == len(objs):
+        return det
+    labels = np.zeros_like(det.labels)
+    out = []
+    for r, group in groups.items():
+        out.append(objs[r])
+        labels[np.isin(det.labels, [k + 1 for k in group])] = len(out)
+    return Detection(out, det.plane, det.timing_ms, labels, det.warnings)
