@@ -1,0 +1,61 @@
+"""Rejoining the pieces of one recognised object (geomdet.glue) with the shipped classifier on rendered YCB
+scenes, scored against their instance masks."""
+import numpy as np
+import pytest
+
+from geomdet import Frame
+from geomdet.evalseg import segmentation_metrics
+from geomdet.pipeline import Pipeline
+
+
+@pytest.fixture(scope="module")
+def synthesizer():
+    from conftest import ROOT
+
+    meshes = ROOT.parent / "shared" / "data" / "ycb"
+    if not meshes.is_dir():
+        pytest.skip(f"YCB meshes not found at {meshes}")
+    from geomdet.synth import MeshLibrary, Synthesizer
+
+    return Synthesizer(MeshLibrary(meshes, texture_size=256), light_shadows=False)
+
+
+@pytest.fixture(scope="module")
+def pipelines():
+    from geomdet.detect import load_classifier
+
+    return Pipeline(), Pipeline(classifier=load_classifier("default"))
+
+
+def frame(synthesizer, seed, index, names=None):
+    scene = synthesizer.scene(seed=seed, index=index, names=names)
+    f = synthesizer.render(scene, synthesizer.poses(scene, 1)[0], np.random.default_rng(index))
+    return f, Frame.from_arrays(f.depth, f.color, synthesizer.camera)
+
+
+@pytest.mark.parametrize("seed,index", [(0, 3), (0, 4), (0, 5), (1, 0), (1, 2), (1, 5)])
+def test_the_toy_airplane_is_one_object(synthesizer, pipelines, seed, index):
+    """Views in which the crease split cuts the airplane at its wing roots: named, its pieces are one again."""
+    geometry, recognition = pipelines
+    synth, f = frame(synthesizer, seed, index, ["072-a_toy_airplane"])
+    assert len(geometry.detect(f).objects) >= 2, "the crease split cuts it (else this view tests nothing)"
+    det = recognition.detect(f)
+    assert [o.label for o in det.objects] == ["toy"]
+    m = segmentation_metrics(det.labels, synth.mask)
+    assert m["once"] == 1 and m["split"] == 0
+    v, u = np.nonzero(det.labels == 1)
+    assert det.objects[0].n_points == len(v)
+    pts = synthesizer.camera.depth.deproject(np.stack([u, v], 1), f.depth[v, u].astype(np.float64))
+    np.testing.assert_allclose(det.objects[0].position, pts.mean(0), atol=1e-5)
+    np.testing.assert_allclose(det.objects[0].box_min, pts.min(0), atol=1e-5)
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_separate_objects_stay_apart(synthesizer, pipelines, index):
+    """Scenes of several objects, known and unknown: every object found once by geometry stays found once."""
+    geometry, recognition = pipelines
+    synth, f = frame(synthesizer, 7, index)
+    before = segmentation_metrics(geometry.detect(f).labels, synth.mask)
+    after = segmentation_metrics(recognition.detect(f).labels, synth.mask)
+    assert after["once"] >= before["once"] and after["merging"] <= before["merging"]
+    assert after["n_pred"] >= before["n_pred"] - before["split"]
