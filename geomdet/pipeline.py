@@ -90,6 +90,8 @@ class ProposalConfig:
     geomdet.split). On mOSD it lifts the overlap F-measure from 0.86 to 0.91."""
     crease_depth: float = 0.002
     """a voxel whose neighbours sit this far (metres) in front of its tangent plane lies in a crease."""
+    max_crease_width: float = 0.2
+    """a crease wider than this (metres) is a concave surface (a bowl's inside), not a junction: it does not cut."""
     merge_occluded: bool = True
     """rejoin the two parts of an object that the sensor sees as two, behind an occluder or across a band
     without depth (beyond the paper; geomdet.occlusion): tops at the same height, nearest voxels 2-20 cm
@@ -308,7 +310,8 @@ class Pipeline:
                 if len(c) >= 2 * cfg.min_cluster_size:  # room for two objects
                     candidates[c] = root[c]
             pieces = split_clusters(voxels, candidates, cfg.cluster_tolerance, crease_depth=cfg.crease_depth,
-                                    min_piece=cfg.min_cluster_size, device=self.device, grid=grid)
+                                    max_crease_width=cfg.max_crease_width, min_piece=cfg.min_cluster_size,
+                                    device=self.device, grid=grid)
             kept, kept_extents, cut = [], [], np.full(len(pts), -1, dtype=np.int32)
             for c, e in zip(objects_pts, extents):
                 if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:
