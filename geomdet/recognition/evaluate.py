@@ -153,6 +153,26 @@ def match(det_labels: np.ndarray, n_det: int, gt_mask: np.ndarray, gt_ids: list[
     return out
 
 
+def glued(det, names: list, frame, classifier, config, gt_mask: np.ndarray, gt_ids: list[int], min_iou: float,
+          matching: tuple) -> tuple[list, dict, set]:
+    """The names, object matching and matched detections after rejoining the pieces of recognised objects
+    (geomdet.glue, as the Pipeline does with this classifier); `matching`: (pairs, matched) before it."""
+    from dataclasses import replace
+
+    from ..glue import glue_recognised
+    from ..result import Detection
+
+    if not config.glue_recognised or frame.color is None:
+        return names, *matching
+    named = Detection([replace(o, label=n[0], score=n[1], known=n[2]) for o, n in zip(det.objects, names)],
+                      det.plane, det.timing_ms, det.labels, det.warnings)
+    out = glue_recognised(named, frame, classifier, getattr(classifier, "border", config.border))
+    if out is named:
+        return names, *matching
+    pairs = match(out.labels, len(out.objects), gt_mask, gt_ids, min_iou)
+    return [(o.label, o.score, o.known) for o in out.objects], pairs, set(pairs.values())
+
+
 def evaluate(suite: str | Path, classifiers: dict, cfg: EvalConfig = EvalConfig(), device: str = "cpu",
              progress: bool = True) -> dict:
     """Run the proposals once per frame and every classifier on the crops; return per-scene and overall metrics
@@ -185,6 +205,7 @@ def evaluate(suite: str | Path, classifiers: dict, cfg: EvalConfig = EvalConfig(
         ok = {m: {} for m in classifiers}
         why = {m: {"missed": 0, "rejected": 0, "confused": 0, "right": 0} for m in classifiers}
         fp = {m: 0 for m in classifiers}
+        fp_pieces = {m: 0 for m in classifiers}
         fp_proposals = 0
         cerr: list[float] = []
         found = 0
@@ -217,16 +238,20 @@ def evaluate(suite: str | Path, classifiers: dict, cfg: EvalConfig = EvalConfig(
                 t0 = time.perf_counter()
                 res = clf.classify(frame.color, crops, extents)
                 t_classify[m].append((time.perf_counter() - t0) * 1e3)
+                res, pairs_m, matched_m = glued(det, res, frame, clf, pipe.config, mask, list(objs), cfg.min_iou,
+                                                (pairs, matched_dets))
+                fp_pieces[m] += len(res) - len(matched_m)
                 for k, (label, _, known) in enumerate(res):
-                    if k not in matched_dets and known:
+                    if k not in matched_m and known:
                         fp[m] += 1
                 for g in vis:
                     want = objs[g]["class"]
-                    right = g in pairs and (res[pairs[g]][0] == want if want != UNKNOWN else not res[pairs[g]][2])
+                    right = g in pairs_m and (res[pairs_m[g]][0] == want if want != UNKNOWN else
+                                              not res[pairs_m[g]][2])
                     ok[m][g] = ok[m].get(g, True) and right
                     if want != UNKNOWN:
-                        why[m]["right" if right else "missed" if g not in pairs else
-                               "rejected" if not res[pairs[g]][2] else "confused"] += 1
+                        why[m]["right" if right else "missed" if g not in pairs_m else
+                               "rejected" if not res[pairs_m[g]][2] else "confused"] += 1
             bar.update(1)
         row = {"scene": sc["scene"], "condition": sc["condition"], "objects": len(seen),
                "classes": [seen[g] for g in sorted(seen)], "found_rate": found / visible_total if visible_total else None,
@@ -237,7 +262,8 @@ def evaluate(suite: str | Path, classifiers: dict, cfg: EvalConfig = EvalConfig(
             unk_ids = [g for g in seen if seen[g] == UNKNOWN]
             row["models"][m] = {"correct": sum(ok[m][g] for g in known_ids), "known": len(known_ids),
                                 "unknown_flagged": sum(ok[m][g] for g in unk_ids), "unknown": len(unk_ids),
-                                "false_positives": fp[m], "object_frames": why[m],
+                                "false_positives": fp[m], "false_proposals": fp_pieces[m],
+                                "object_frames": why[m],
                                 "accuracy": sum(ok[m][g] for g in known_ids) / len(known_ids) if known_ids else None}
         per_scene.append(row)
     bar.close()
@@ -253,6 +279,7 @@ def evaluate(suite: str | Path, classifiers: dict, cfg: EvalConfig = EvalConfig(
             "known_accuracy_all": correct / known if known else None,
             "unknown_flagged": (sum(r["models"][m]["unknown_flagged"] for r in per_scene) / unk) if unk else None,
             "false_positives": sum(r["models"][m]["false_positives"] for r in per_scene),
+            "false_proposals": sum(r["models"][m]["false_proposals"] for r in per_scene),
             "object_frames": {k: sum(r["models"][m]["object_frames"][k] for r in per_scene)
                               for k in ("right", "missed", "rejected", "confused")},
             "classify_ms_median": float(np.median(t_classify[m])) if t_classify[m] else None}
@@ -283,7 +310,8 @@ def markdown(result: dict) -> str:
         unk = f"{100 * o['unknown_flagged']:.0f} %" if o["unknown_flagged"] is not None else "-"
         lines.append(f"- **{m}**: scenes 1-40 accuracy {100 * o['accuracy_scenes_1_40']:.1f} %, known accuracy "
                      f"(all scenes) {100 * (o['known_accuracy_all'] or 0):.1f} %, unknown flagged {unk}, false "
-                     f"positives {o['false_positives']}, classification {o['classify_ms_median']:.2f} ms/frame "
+                     f"positives {o['false_positives']}, proposals matching no object after the glue "
+                     f"{o['false_proposals']}, classification {o['classify_ms_median']:.2f} ms/frame "
                      f"(median); known object-frames: " + ", ".join(f"{v} {k}" for k, v in o["object_frames"].items()))
     ce = result["centroid_error_mm_mean"]
     lines.append(f"- proposals matching no object: {result['false_proposals']} (counted as false positives "
