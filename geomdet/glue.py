@@ -5,7 +5,9 @@ two touching objects, and an occluder can hide the middle of such an object; geo
 pieces from separate objects. Recognition can: two proposals whose 3D boxes lie within `max_gap` metres of each
 other, one named a known class and the other named unknown or the same class, are one object when the crop of
 both together is named that class, the size check of the open-set rule passing for their joint table-frame
-extent. The joined object is measured from both proposals' pixels, as the objects stage measures one.
+extent. A fragment (fewer than `max_fragment` of its neighbour's pixels) is too small a crop for its own name
+to count: it joins its neighbour by the same test whatever it was named. The joined object is measured from
+both proposals' pixels, as the objects stage measures one.
 """
 from __future__ import annotations
 
@@ -45,7 +47,8 @@ def joined(det: Detection, group: list[int], depth: np.ndarray, camera: CameraMo
     return obj, mask
 
 
-def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: float = 0.02) -> Detection:
+def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: float = 0.02,
+                    max_fragment: float = 0.25) -> Detection:
     """`det` with the pieces of one recognised object rejoined by the rule of this module's docstring (the
     objects renumbered in their first piece's order, the label image with them). `frame`: the Frame `det`
     came from; `classifier`: geomdet.recognition.Classifier (or anything with its ``classify``)."""
@@ -63,7 +66,11 @@ def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: f
     for i in range(len(objs)):
         for j in range(i + 1, len(objs)):
             a, b = objs[root(i)], objs[root(j)]
-            if root(i) == root(j) or not (a.known or b.known) or (a.known and b.known and a.label != b.label):
+            if a.n_points < b.n_points:
+                a, b = b, a
+            fragment = b.n_points < max_fragment * a.n_points
+            if root(i) == root(j) or not (a.known or b.known) or (
+                    a.known and b.known and a.label != b.label and not fragment):
                 continue
             if box_gap(a, b) > max_gap:
                 continue

@@ -98,8 +98,9 @@ class ProposalConfig:
     apart, the gap between them nowhere seen through."""
     glue_recognised: bool = True
     """with a classifier: rejoin two proposals within 2 cm, one named a class and the other unknown or the same
-    class, when the crop of both is named that class and their joint size fits it (beyond the paper;
-    geomdet.glue: the pieces the split cuts from an object with concave parts, like a toy airplane)."""
+    class (or a fragment under a quarter of its neighbour, whatever its name), when the crop of both is named
+    that class and their joint size fits it (beyond the paper; geomdet.glue: the pieces the split cuts from an
+    object with concave parts, like a toy airplane)."""
     fill_holes: bool = True
     """fill the pinholes of each object's mask in the label image that are not seen through (beyond the paper;
     geomdet.masks)."""
