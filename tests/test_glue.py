@@ -59,3 +59,39 @@ def test_separate_objects_stay_apart(synthesizer, pipelines, index):
     after = segmentation_metrics(recognition.detect(f).labels, synth.mask)
     assert after["once"] >= before["once"] and after["merging"] <= before["merging"]
     assert after["n_pred"] >= before["n_pred"] - before["split"]
+
+
+def test_a_fragment_joins_whatever_it_was_named(synthesizer, pipelines):
+    """A piece of the airplane under a quarter of its pixels, named another class: the union is named toy, so the
+    fragment joins (the rule for fragments); a piece of 45 % named another class stays apart."""
+    from geomdet.glue import glue_recognised
+    from geomdet.objects import grow_boxes
+    from geomdet.result import DetectedObject, Detection
+
+    _, recognition = pipelines
+    synth, f = frame(synthesizer, 1, 3, ["072-a_toy_airplane"])
+    det = recognition.detect(f)
+    assert [o.label for o in det.objects] == ["toy"]
+    v, u = np.nonzero(det.labels == 1)
+    cam = synthesizer.camera
+
+    def piece(sel, label):
+        p = cam.depth.deproject(np.stack([u[sel], v[sel]], 1), f.depth[v[sel], u[sel]].astype(np.float64))
+        uv = cam.project_to_color(p)
+        box = [int(np.floor(uv[:, 0].min() + 0.5)), int(np.floor(uv[:, 1].min() + 0.5)),
+               int(np.floor(uv[:, 0].max() + 0.5)) + 1, int(np.floor(uv[:, 1].max() + 0.5)) + 1]
+        crop = grow_boxes(np.array([box]), 0.4, cam.color.width, cam.color.height)[0].tolist()
+        return DetectedObject(box=box, crop=crop, position=p.mean(0).tolist(), box_min=p.min(0).tolist(),
+                              box_max=p.max(0).tolist(), extent=list(det.objects[0].extent), n_points=int(sel.sum()),
+                              n_voxels=1, label=label, score=1.0, known=True)
+
+    for share, expect in ((0.15, 1), (0.45, 2)):
+        cut = u >= np.quantile(u, 1 - share)  # the right-hand share of the airplane's pixels
+        labels = det.labels.copy()
+        labels[v[cut], u[cut]] = 2
+        split = Detection([piece(~cut, "toy"), piece(cut, "marbles")], det.plane, {}, labels, [])
+        out = glue_recognised(split, f, recognition.classifier, 0.4)
+        assert len(out.objects) == expect, f"share {share}: {[o.label for o in out.objects]}"
+        if expect == 1:
+            assert out.objects[0].label == "toy" and out.objects[0].n_points == len(v)
+            assert (out.labels == (det.labels > 0)).all()
