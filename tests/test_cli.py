@@ -111,3 +111,17 @@ def test_eval_seg_on_bundled_samples(samples):
     assert ours["frames"] == paper["frames"] == 7 and ours["false_positives"] == 0 and 0.5 < ours["F"] <= 1.0
     assert ours["centroid_median_cm"] < 1.5
     assert r["geomdet"]["stacked"]["F"] > r["paper clustering (split and merge off)"]["stacked"]["F"]  # learn20: a box on a box
+
+
+@pytest.mark.slow
+def test_eval_seg_boundary_measures_and_overlays(samples, tmp_path):
+    """eval-seg reports the UOIS boundary measures and the split/merge counts, and draws one picture per frame."""
+    r = json.loads(geomdet("eval-seg", "--frames", samples, "--json", "--no-baseline", "--overlay",
+                           tmp_path / "ov").stdout)["overall"]
+    assert r["frames"] == 7 and 0.5 < r["BF"] <= 1.0 and 0.5 < r["BP"] <= 1.0 and 0.5 < r["BR"] <= 1.0
+    assert r["once"] <= r["objects"] and r["split"] >= 0 and r["merging"] >= 0 and r["proposals"] >= r["once"]
+    pictures = sorted((tmp_path / "ov").glob("*-seg.png"))
+    assert len(pictures) == 7
+    assert cv2.imread(str(pictures[0])).shape == (480, 1280, 3)
+    p = geomdet("eval-seg", "--frames", samples, "--model", tmp_path / "nothing", check=False)
+    assert p.returncode == 2 and "nothing" in p.stderr
