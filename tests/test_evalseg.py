@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from geomdet.evalseg import boundary_map, boundary_tolerance_px, read_ground_truth, segmentation_metrics
+from geomdet.evaluation.segmentation import boundary_map, boundary_tolerance_px, read_ground_truth, segmentation_metrics
 
 
 def test_boundary_map_of_a_square_by_hand():

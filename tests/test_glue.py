@@ -1,10 +1,10 @@
-"""Rejoining the pieces of one recognised object (geomdet.glue) with the shipped classifier on rendered YCB
+"""Rejoining the pieces of one recognised object (geomdet.recognition.glue) with the shipped classifier on rendered YCB
 scenes, scored against their instance masks."""
 import numpy as np
 import pytest
 
 from geomdet import Frame
-from geomdet.evalseg import segmentation_metrics
+from geomdet.evaluation.segmentation import segmentation_metrics
 from geomdet.pipeline import Pipeline
 
 
@@ -22,7 +22,7 @@ def synthesizer():
 
 @pytest.fixture(scope="module")
 def pipelines():
-    from geomdet.detect import load_classifier
+    from geomdet.cli.detect import load_classifier
 
     return Pipeline(), Pipeline(classifier=load_classifier("default"))
 
@@ -64,8 +64,8 @@ def test_separate_objects_stay_apart(synthesizer, pipelines, index):
 def test_a_fragment_joins_whatever_it_was_named(synthesizer, pipelines):
     """A piece of the airplane under a quarter of its pixels, named another class: the union is named toy, so the
     fragment joins (the rule for fragments); a piece of 45 % named another class stays apart."""
-    from geomdet.glue import glue_recognised
-    from geomdet.objects import grow_boxes
+    from geomdet.recognition.glue import glue_recognised
+    from geomdet.proposals.objects import grow_boxes
     from geomdet.result import DetectedObject, Detection
 
     _, recognition = pipelines

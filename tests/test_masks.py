@@ -1,10 +1,10 @@
-"""Pinholes of the label image (geomdet.masks) on hand-built label and depth images, and the measurements of the
+"""Pinholes of the label image (geomdet.proposals.masks) on hand-built label and depth images, and the measurements of the
 pixels that fill them."""
 import numpy as np
 
 from geomdet import CameraModel, Intrinsics
-from geomdet.masks import fill_object_holes, hole_pixels
-from geomdet.objects import ObjectPixels
+from geomdet.proposals.masks import fill_object_holes, hole_pixels
+from geomdet.proposals.objects import ObjectPixels
 
 
 def scene():

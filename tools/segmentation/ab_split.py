@@ -8,12 +8,12 @@ import numpy as np
 
 from geomdet import CameraModel, load_png_pair
 from geomdet.frame import find_frames
-from geomdet.masks import hole_pixels
+from geomdet.proposals.masks import hole_pixels
 from geomdet.pipeline import Pipeline, ProposalConfig
 
 cam = CameraModel.load("geomdet/data/mosd/camera.json")
 frames = [load_png_pair(c, d, cam) for _, c, d in find_frames("geomdet/data/mosd")]
-new, old = Pipeline(), Pipeline(ProposalConfig(max_crease_width=0.1))
+new, old = Pipeline(), Pipeline(ProposalConfig.from_dict({"split": {"max_crease_width": 0.1}}))
 new.warmup()
 res = {"split (20 cm)": [], "split (10 cm)": [], "merge": [], "split+merge": [], "fill": [], "total": []}
 for rep in range(int(os.environ.get("REPS", 10))):
