@@ -17,7 +17,8 @@ def add_arguments(p):
     p.add_argument("--depth", help="depth PNG, uint16 in camera.json's depth_scale units")
     p.add_argument("--frames", help="folder of NAME-color.png / NAME-depth.png pairs (use with --out)")
     p.add_argument("--out", help="output folder for --frames: NAME.json and NAME-labels.png")
-    p.add_argument("--camera", required=True, help="camera.json (see DESIGN.md)")
+    p.add_argument("--bag", help="ROS bag (rosbag2 folder / .mcap / .db3, ROS 1 .bag) to read frames from (with --out)")
+    p.add_argument("--camera", help="camera.json (see DESIGN.md); with --bag, overrides the bag's CameraInfo")
     p.add_argument("--model", default="default",
                    help="classifier folder (ONNX + labels.json), or the name of a shipped model: 'default' (the "
                         "default; the small CNN) or 'effnet' (EfficientNet-Lite0); 'none' for geometry only (every "
@@ -28,6 +29,10 @@ def add_arguments(p):
     p.add_argument("--overlay", help="write the colour image with boxes, ids and heights (PNG); with --frames, a "
                                      "folder for NAME-overlay.png")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
+    from .io import bag, rerun_view
+
+    bag.add_arguments(p)
+    rerun_view.add_arguments(p)
 
 
 def load_config(path: str | None):
@@ -93,19 +98,35 @@ def write_overlay(path: str | Path, color, det: Detection, camera: CameraModel) 
 
 
 def run(args) -> int:
+    from .io.bag import BagError
+    from .io.rerun_view import ViewerError, open_viewer
     from .pipeline import Pipeline
 
+    def make_pipeline():
+        pipe = Pipeline(load_config(args.config), device=args.device, classifier=load_classifier(args.model))
+        pipe.warmup()
+        return pipe
+
+    viewer = None
     try:
+        viewer = open_viewer(args, "geomdet detect")
+        if args.bag is not None:
+            from .io.bag_detect import run_bag
+
+            return run_bag(args, make_pipeline, write_labels, write_overlay, viewer)
+        if args.camera is None:
+            raise ValueError("--camera camera.json is required (except with --bag)")
         if args.frames is None and (args.color is None or args.depth is None):
             raise ValueError("give --color and --depth for one frame, or --frames DIR --out OUTDIR")
         if args.frames is not None and args.out is None:
             raise ValueError("--frames needs --out OUTDIR")
         camera = CameraModel.load(args.camera)
-        pipe = Pipeline(load_config(args.config), device=args.device, classifier=load_classifier(args.model))
-        pipe.warmup()
+        pipe = make_pipeline()
         if args.frames is None:
             frame = load_png_pair(args.color, args.depth, camera)
             det = pipe.detect(frame)
+            if viewer is not None:
+                viewer.log_frame(frame, det, seq=0)
             text = json.dumps(det.to_dict(), indent=1)
             if args.json:
                 Path(args.json).write_text(text + "\n")
@@ -124,14 +145,19 @@ def run(args) -> int:
         frames = find_frames(args.frames)
         from tqdm import tqdm
 
-        for name, color, depth in tqdm(frames, desc="detect", unit="frame", file=sys.stderr):
+        for i, (name, color, depth) in enumerate(tqdm(frames, desc="detect", unit="frame", file=sys.stderr)):
             frame = load_png_pair(color, depth, camera)
             det = pipe.detect(frame)
+            if viewer is not None:
+                viewer.log_frame(frame, det, seq=i)
             (out / f"{name}.json").write_text(json.dumps(det.to_dict(), indent=1) + "\n")
             write_labels(out / f"{name}-labels.png", det)
             if overlays is not None:
                 write_overlay(overlays / f"{name}-overlay.png", frame.color, det, camera)
         return 0
-    except (CameraError, FrameError, ValueError, OSError) as e:
+    except (CameraError, FrameError, BagError, ViewerError, ValueError, OSError) as e:
         print(f"geomdet detect: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        if viewer is not None:
+            viewer.close()

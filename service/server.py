@@ -28,6 +28,8 @@ from geomdet.clients.session import DEFAULT_ENDPOINT, open_session
 from geomdet.clients.wire import VERSION as WIRE_VERSION
 from geomdet.clients.wire import Keys, WireError, WireLimits, decode_frame, encode_error
 
+from geomdet.io.rerun_view import ViewerError, open_viewer
+
 from .handling import LatestFrame, RequestError, Stats, detect_reply, parse_params, to_frame
 
 log = logging.getLogger("geomdet.service")
@@ -231,10 +233,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="detect queries processed at once (default 2)")
     parser.add_argument("--queue", type=int, default=4, help="queries that may wait for a worker (default 4)")
     parser.add_argument("--max-payload-mb", type=float, default=32.0, help="largest accepted frame message (MiB)")
-    parser.add_argument("--replay", metavar="DIR", help="also act as a camera driver: publish the NAME-color.png / "
-                                                        "NAME-depth.png frames of DIR on geomdet/<id>/frames")
+    parser.add_argument("--replay", metavar="PATH", help="also act as a camera driver: publish the NAME-color.png / "
+                                                         "NAME-depth.png frames of folder PATH, or the colour/depth "
+                                                         "pairs of ROS bag PATH, on geomdet/<id>/frames")
     parser.add_argument("--replay-fps", type=float, default=5.0, help="frames per second for --replay (default 5)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    from geomdet.io import bag, rerun_view
+
+    bag.add_arguments(parser.add_argument_group("--replay of a ROS bag"))
+    rerun_view.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -248,14 +255,17 @@ def run(args: argparse.Namespace) -> int:
         calibration = CameraModel.load(args.camera) if args.camera else None
         if args.replay and not args.replay_fps > 0:
             raise ValueError("--replay-fps must be positive")
-        recorded = load_frames(args.replay) if args.replay else None
+        recorded = load_recorded(args) if args.replay else None
         pipelines = build_pipelines(args.workers, args.device, args.model)
         if args.config and not os.path.isfile(args.config):
             raise FileNotFoundError(f"zenoh config file not found: {args.config}")
         listen = args.listen if args.listen is not None else ([] if args.config else [DEFAULT_ENDPOINT])
         session = open_session(listen=listen, connect=args.connect, multicast=args.multicast,
                                config_file=args.config)
-    except (ValueError, OSError, ImportError, zenoh.ZError) as e:
+        viewer = open_viewer(args, "geomdet serve")
+        if viewer is not None:
+            pipelines = [ViewedPipeline(p, viewer) for p in pipelines]
+    except (ValueError, OSError, ImportError, zenoh.ZError, ViewerError) as e:
         log.error("error: %s", re.sub(r" at /\S+\.rs:\d+\.?", "", str(e)))  # drop zenoh's Rust source locations
         return 2
     stop = threading.Event()
@@ -278,9 +288,36 @@ def run(args: argparse.Namespace) -> int:
         replayer.join()
     service.close()
     session.close()
+    if viewer is not None:
+        viewer.close()
     snap = service.stats.snapshot()
     log.info("stopped after %d queries (%d errors)", snap["counters"]["queries"], snap["counters"]["errors"])
     return 0
+
+
+def load_recorded(args) -> tuple[dict, list]:
+    """The frames --replay publishes: a ROS bag's colour/depth pairs or a folder's PNG pairs."""
+    from geomdet.io.bag import is_bag, load_recorded as load_bag
+
+    if is_bag(args.replay):
+        camera = CameraModel.load(args.camera) if args.camera else None
+        return load_bag(args.replay, color_topic=args.color_topic, depth_topic=args.depth_topic,
+                        info_topic=args.info_topic, camera=camera, tolerance_s=args.tolerance)
+    return load_frames(args.replay)
+
+
+class ViewedPipeline:
+    """A pipeline whose every detection is also logged to a Rerun viewer (``serve --rerun``)."""
+
+    def __init__(self, pipeline, viewer):
+        self.pipeline, self.viewer = pipeline, viewer
+        self.device, self.config = pipeline.device, pipeline.config
+        self.classifier = getattr(pipeline, "classifier", None)
+
+    def detect(self, frame):
+        det = self.pipeline.detect(frame)
+        self.viewer.log_frame(frame, det, stamp=time.time())
+        return det
 
 
 def build_pipelines(n: int, device: str, model: str | None) -> list:
