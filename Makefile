@@ -1,5 +1,6 @@
 # Quick start:  make demo   (venv + install + detect on the bundled mOSD frames)
 #               make test   (venv + install + pytest)
+# Both install every extra (training, synthesis, bench, ROS bags, Rerun); a robot needs only `pip install .`
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -10,7 +11,7 @@ OUT ?= out
 $(BIN)/geomdet: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e ".[test,plot]"
+	$(BIN)/pip install -q -e ".[all,test]"
 	touch $(BIN)/geomdet
 
 install: $(BIN)/geomdet
