@@ -15,7 +15,8 @@ import pytest
 from bags import COLOR, DEPTH, INFO, T0_NS, write_rgbd_bag
 from geomdet.camera import CameraModel
 from geomdet.frame import Frame, read_color, read_depth
-from geomdet.io.bag import BagError, BagSource, PairStats, is_bag, pair_by_stamp
+from geomdet.io.bag import BagError, BagSource, is_bag
+from geomdet.io.pairing import PairStats, pair_by_stamp
 from geomdet.io.ros_images import (ImageError, decode_compressed_depth, encode_compressed_depth, image_to_array,
                                    to_rgb)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -17,6 +17,7 @@ import numpy as np
 
 from geomdet.camera import CameraModel
 
+from .pairing import PairStats, pair_by_stamp
 from .ros_images import ImageError, camera_from_info, color_image, depth_image, info_distortion, stamp_seconds
 
 log = logging.getLogger("geomdet.io.bag")
@@ -53,27 +54,6 @@ class BagFrame:
     color_stamp: float | None
     color: np.ndarray | None
     depth: np.ndarray
-
-
-@dataclass
-class PairStats:
-    """Messages seen and paired; unpaired ones are counted, never silently dropped."""
-
-    color: int = 0
-    depth: int = 0
-    paired: int = 0
-    unpaired_color: int = 0
-    unpaired_depth: int = 0
-    worst_gap_s: float = 0.0
-    smallest_miss_s: float | None = None
-    notes: list[str] = field(default_factory=list)
-
-    def summary(self, tolerance_s: float) -> str:
-        s = f"{self.paired} frames from {self.depth} depth and {self.color} colour messages"
-        if self.unpaired_color or self.unpaired_depth:
-            s += (f"; {self.unpaired_depth} depth and {self.unpaired_color} colour messages had no partner within "
-                  f"{tolerance_s * 1e3:g} ms")
-        return s
 
 
 def is_bag(path: str | Path) -> bool:
@@ -227,40 +207,6 @@ def read_camera(reader, topics: BagTopics) -> CameraModel:
 def _stamp(msg, log_time_ns: int) -> float:
     s = stamp_seconds(msg.header)
     return s if s > 0 else log_time_ns * 1e-9
-
-
-def pair_by_stamp(stream, tolerance_s: float, stats: PairStats) -> Iterator[tuple]:
-    """Pair ("color" | "depth", stamp, item) events arriving in log order: a new event takes the other kind's
-    pending event nearest in stamp within ``tolerance_s``; older pending ones of that kind can no longer pair
-    and are counted unpaired. Yields (depth_stamp, depth_item, color_stamp, color_item)."""
-    pending = {"color": deque(), "depth": deque()}
-    latest = {"color": -np.inf, "depth": -np.inf}
-    for kind, stamp, item in stream:
-        other = "depth" if kind == "color" else "color"
-        setattr(stats, kind, getattr(stats, kind) + 1)
-        latest[kind] = max(latest[kind], stamp)
-        queue = pending[other]
-        best = min(range(len(queue)), key=lambda i: abs(queue[i][0] - stamp), default=None)
-        if best is not None and abs(queue[best][0] - stamp) <= tolerance_s:
-            for _ in range(best):
-                queue.popleft()
-                setattr(stats, f"unpaired_{other}", getattr(stats, f"unpaired_{other}") + 1)
-            o_stamp, o_item = queue.popleft()
-            stats.paired += 1
-            stats.worst_gap_s = max(stats.worst_gap_s, abs(o_stamp - stamp))
-            yield (stamp, item, o_stamp, o_item) if kind == "depth" else (o_stamp, o_item, stamp, item)
-            continue
-        if best is not None:
-            gap = abs(queue[best][0] - stamp)
-            stats.smallest_miss_s = gap if stats.smallest_miss_s is None else min(stats.smallest_miss_s, gap)
-        pending[kind].append((stamp, item))
-        for k in ("color", "depth"):  # events the other stream has passed by more than the tolerance
-            q, o = pending[k], latest["depth" if k == "color" else "color"]
-            while q and q[0][0] < o - tolerance_s:
-                q.popleft()
-                setattr(stats, f"unpaired_{k}", getattr(stats, f"unpaired_{k}") + 1)
-    stats.unpaired_color += len(pending["color"])
-    stats.unpaired_depth += len(pending["depth"])
 
 
 class BagSource:
