@@ -238,10 +238,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                          "pairs of ROS bag PATH, on geomdet/<id>/frames")
     parser.add_argument("--replay-fps", type=float, default=5.0, help="frames per second for --replay (default 5)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    from geomdet.io import bag, rerun_view
+    from geomdet.io import bag, rerun_view, ros2_bridge
 
     bag.add_arguments(parser.add_argument_group("--replay of a ROS bag"))
     rerun_view.add_arguments(parser)
+    ros2_bridge.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -265,6 +266,7 @@ def run(args: argparse.Namespace) -> int:
         viewer = open_viewer(args, "geomdet serve")
         if viewer is not None:
             pipelines = [ViewedPipeline(p, viewer) for p in pipelines]
+        ros2 = start_ros2(args, session, calibration, viewer) if args.ros2 else None
     except (ValueError, OSError, ImportError, zenoh.ZError, ViewerError) as e:
         log.error("error: %s", re.sub(r" at /\S+\.rs:\d+\.?", "", str(e)))  # drop zenoh's Rust source locations
         return 2
@@ -286,6 +288,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("stopping: withdrawing the token, answering accepted queries")
     if replayer is not None:
         replayer.join()
+    if ros2 is not None:
+        ros2.close()
+        log.info("ROS 2: %s", ros2.stats())
     service.close()
     session.close()
     if viewer is not None:
@@ -304,6 +309,22 @@ def load_recorded(args) -> tuple[dict, list]:
         return load_bag(args.replay, color_topic=args.color_topic, depth_topic=args.depth_topic,
                         info_topic=args.info_topic, camera=camera, tolerance_s=args.tolerance)
     return load_frames(args.replay)
+
+
+def start_ros2(args, session, calibration, viewer):
+    """The --ros2 node on the service's session, with a pipeline of its own."""
+    from geomdet.io.ros2 import default_domain
+    from geomdet.io.ros2_bridge import Ros2Detector, Ros2Topics
+
+    (pipeline,) = build_pipelines(1, args.device, args.model)
+    domain = default_domain() if args.domain is None else args.domain
+    topics = Ros2Topics(args.ros2_color, args.ros2_depth, args.ros2_info, args.ros2_output)
+    hook = (lambda frame, det: viewer.log_frame(frame, det, stamp=time.time())) if viewer is not None else None
+    node = Ros2Detector(session, pipeline, topics=topics, domain=domain, camera=calibration,
+                        on_detection=hook).start()
+    log.info("ROS 2 node geomdet on domain %d: %s + %s + %s -> %s/{detections_3d,detections_2d,markers}", domain,
+             topics.color, topics.depth, topics.info, topics.output)
+    return node
 
 
 class ViewedPipeline:
