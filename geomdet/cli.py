@@ -16,6 +16,7 @@ COMMANDS = {
     "eval-seg": ("geomdet.evalseg", "evaluate segmentation against ground-truth masks"),
     "serve": ("geomdet.service.server", "serve detect queries over zenoh"),
     "loadtest": ("geomdet.clients.loadtest", "load-test a running detect service"),
+    "camera": ("geomdet.io.realsense", "publish a live RGB-D camera (RealSense) on geomdet/<id>/frames"),
 }
 
 
