@@ -229,3 +229,71 @@ def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objec
             proc.kill()
         out = proc.communicate()[0]
     assert "3 frames from 3 depth and 3 colour messages" in out and "stopped after" in out, out
+
+
+def _tf(ts, parent, child, xyz, quat):
+    T = ts.types
+    return T["geometry_msgs/msg/TransformStamped"](
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id=parent),
+        child_frame_id=child,
+        transform=T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](x=xyz[0], y=xyz[1],
+                                                                                                z=xyz[2]),
+                                                   rotation=T["geometry_msgs/msg/Quaternion"](x=quat[0], y=quat[1],
+                                                                                              z=quat[2], w=quat[3])))
+
+
+@pytest.mark.parametrize("with_tf", [True, False])
+def test_unaligned_depth_takes_its_own_info_and_the_tf_static_chain(tmp_path, frames, with_tf):
+    from scipy.spatial.transform import Rotation
+    from bags import _store
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    ts = _store("mcap")
+    optical = (-0.5, 0.5, -0.5, 0.5)  # REP 103 body frame -> optical frame
+    tree = [("camera_link", "camera_color_frame", (0.0, 0.015, 0.0), (0, 0, 0.0087265, 0.9999619)),
+            ("camera_color_frame", "camera_color_optical_frame", (0, 0, 0), optical),
+            ("camera_link", "camera_depth_frame", (0, 0, 0), (0, 0, 0, 1)),
+            ("camera_depth_frame", "camera_depth_optical_frame", (0, 0, 0), optical)]
+    dcam = {**CAM, "fx": 520.0, "fy": 521.0, "cx": 318.0, "cy": 241.0}
+    path = tmp_path / "unaligned"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        tf = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
+        w.write(tf, T0_NS, ts.serialize_cdr(ts.types["tf2_msgs/msg/TFMessage"](
+            transforms=[_tf(ts, *t) for t in (tree if with_tf else tree[:2])]), "tf2_msgs/msg/TFMessage"))
+        conns = {}
+        for topic, typ in (("/camera/color/image_raw", "sensor_msgs/msg/Image"),
+                           ("/camera/color/camera_info", "sensor_msgs/msg/CameraInfo"),
+                           ("/camera/depth/image_rect_raw", "sensor_msgs/msg/Image"),
+                           ("/camera/depth/camera_info", "sensor_msgs/msg/CameraInfo")):
+            conns[topic] = w.add_connection(topic, typ, typestore=ts)
+        from bags import image_msg, info_msg
+        c, d = frames[0]
+        for topic, msg, typ in (
+                ("/camera/color/camera_info", info_msg(ts, "mcap", T0_NS, "camera_color_optical_frame", CAM),
+                 "sensor_msgs/msg/CameraInfo"),
+                ("/camera/depth/camera_info", info_msg(ts, "mcap", T0_NS, "camera_depth_optical_frame", dcam),
+                 "sensor_msgs/msg/CameraInfo"),
+                ("/camera/depth/image_rect_raw", image_msg(ts, "mcap", T0_NS, "camera_depth_optical_frame", d,
+                                                           "16UC1"), "sensor_msgs/msg/Image"),
+                ("/camera/color/image_raw", image_msg(ts, "mcap", T0_NS + 1000, "camera_color_optical_frame", c,
+                                                      "rgb8"), "sensor_msgs/msg/Image")):
+            w.write(conns[topic], T0_NS, ts.serialize_cdr(msg, typ))
+    if not with_tf:  # the depth optical frame is not connected to the colour one
+        with pytest.raises(BagError, match="different cameras and no depth->colour transform"):
+            BagSource(path)
+        return
+    with BagSource(path) as bag:
+        assert bag.topics.depth_info == "/camera/depth/camera_info" and bag.topics.info == "/camera/color/camera_info"
+        cam = bag.camera
+        (f,) = list(bag)
+    assert not cam.registered and (cam.depth.fx, cam.depth.cy) == (520.0, 241.0) and cam.color.fx == 525.0
+    pose = {}  # frame -> 4x4 pose in camera_link, from scipy's quaternion convention (x, y, z, w)
+    pose["camera_link"] = np.eye(4)
+    for parent, child, xyz, q in tree:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = Rotation.from_quat(q).as_matrix(), xyz
+        pose[child] = pose[parent] @ T
+    want = np.linalg.inv(pose["camera_color_optical_frame"]) @ pose["camera_depth_optical_frame"]
+    assert np.allclose(cam.depth_to_color, want, atol=1e-6)
+    assert not np.allclose(want, np.eye(4), atol=1e-3)
+    assert f.depth.shape == (480, 640)
