@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -109,6 +110,7 @@ def main(argv=None) -> int:
         key = f"0/geomdet/detections_3d/vision_msgs::msg::dds_::Detection3DArray_/{ts.hash_rihs01(rm.DETECTION_3D)}"
         sub = s.declare_subscriber(key, lambda sample: received.append(time.monotonic()))
         with Ros2Detector(s, pipeline) as node:
+            t_cpu, t_wall = os.times(), time.monotonic()
             cam = subprocess.run([sys.executable, "-m", "geomdet.io.ros2_bench", "--publish", endpoint, "--rate",
                                   str(args.rate), "--seconds", str(args.seconds)], capture_output=True, text=True,
                                  timeout=args.seconds + 120)
@@ -118,6 +120,7 @@ def main(argv=None) -> int:
             sent = int(cam.stdout.split()[-1])
             time.sleep(1.0)
             st = node.stats()
+            end, wall = os.times(), time.monotonic() - t_wall
         sub.undeclare()
     span = (received[-1] - received[0]) if len(received) > 1 else float("nan")
     out = {"rate_hz": args.rate, "seconds": args.seconds, "frames_sent": sent, "depth_in": st["depth"],
@@ -127,7 +130,13 @@ def main(argv=None) -> int:
            "output_hz": round((len(received) - 1) / span, 2) if len(received) > 1 else 0.0,
            "latency_ms_p50": st["latency_ms_p50"], "latency_ms_p95": st["latency_ms_p95"],
            "pipeline_alone_ms_median": round(base, 2),
-           "kept_fraction": round(st["processed"] / max(1, sent), 3)}
+           "kept_fraction": round(st["processed"] / max(1, sent), 3),
+           "detector_cpu_cores": round((end.user + end.system - t_cpu.user - t_cpu.system) / wall, 2),
+           "detector_cpu_ms_per_processed_frame": round((end.user + end.system - t_cpu.user - t_cpu.system) * 1e3
+                                                        / max(1, st["processed"]), 1),
+           "camera_cpu_cores": round((end.children_user + end.children_system - t_cpu.children_user
+                                      - t_cpu.children_system) / wall, 2),
+           "load_average_1min": round(os.getloadavg()[0], 2)}
     print(json.dumps(out, indent=1))
     return 0
 
