@@ -19,6 +19,10 @@ COMMANDS = {
     "camera": ("geomdet.io.realsense", "publish a live RGB-D camera (RealSense) on geomdet/<id>/frames"),
 }
 
+# optional module -> the extra that installs it (pyproject.toml)
+EXTRAS = {"jax": "train", "jaxlib": "train", "onnx": "train", "open3d": "synth", "rosbags": "ros", "rerun": "viz",
+          "pyrealsense2": "realsense", "matplotlib": "plot"}
+
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
@@ -30,11 +34,21 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help() if not argv or argv[0] in ("-h", "--help") else parser.error(f"unknown command {argv[0]!r}")
         return 0
     name = argv[0]
-    module = importlib.import_module(COMMANDS[name][0])
-    cmd = argparse.ArgumentParser(prog=f"geomdet {name}", description=COMMANDS[name][1])
-    module.add_arguments(cmd)
-    args = cmd.parse_args(argv[1:])
-    return int(module.run(args) or 0)
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        cmd = argparse.ArgumentParser(prog=f"geomdet {name}", description=COMMANDS[name][1])
+        module.add_arguments(cmd)
+        args = cmd.parse_args(argv[1:])
+        return int(module.run(args) or 0)
+    except ModuleNotFoundError as e:
+        extra = EXTRAS.get((e.name or "").split(".")[0])
+        if extra == "synth" and name == "bench":
+            extra = "bench"
+        if extra is None:
+            raise
+        print(f"geomdet {name}: error: this needs {e.name}, which the lean install leaves out: "
+              f"pip install 'geomdet[{extra}]'", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

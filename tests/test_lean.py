@@ -59,6 +59,8 @@ def test_extras_name_themselves_when_missing(tmp_path):
     p = lean("detect", "--color", MOSD / "learn0-color.png", "--depth", MOSD / "learn0-depth.png",
              "--camera", MOSD / "camera.json", "--model", "none", "--rerun-save", tmp_path / "x.rrd")
     assert p.returncode == 2 and "pip install 'geomdet[viz]'" in p.stderr, p.stderr
+    p = lean("train", "--help")
+    assert p.returncode == 2 and "needs jax" in p.stderr and "pip install 'geomdet[train]'" in p.stderr, p.stderr
     p = lean("camera", "realsense", "--camera-id", "cam0")
     assert p.returncode == 2 and "pip install 'geomdet[realsense]'" in p.stderr, p.stderr
 
