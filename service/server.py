@@ -263,17 +263,22 @@ def run(args: argparse.Namespace) -> int:
         listen = args.listen if args.listen is not None else ([] if args.config else [DEFAULT_ENDPOINT])
         session = open_session(listen=listen, connect=args.connect, multicast=args.multicast,
                                config_file=args.config)
-        viewer = open_viewer(args, "geomdet serve")
-        if viewer is not None:
-            pipelines = [ViewedPipeline(p, viewer) for p in pipelines]
-        ros2 = start_ros2(args, session, calibration, viewer) if args.ros2 else None
+        try:
+            viewer = open_viewer(args, "geomdet serve")
+            if viewer is not None:
+                pipelines = [ViewedPipeline(p, viewer) for p in pipelines]
+            service = DetectService(session, pipelines, config, calibration)
+            ros2 = start_ros2(args, session, calibration, viewer, service.latest.put) if args.ros2 else None
+        except BaseException:
+            session.close()
+            raise
     except (ValueError, OSError, ImportError, zenoh.ZError, ViewerError) as e:
         log.error("error: %s", re.sub(r" at /\S+\.rs:\d+\.?", "", str(e)))  # drop zenoh's Rust source locations
         return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    service = DetectService(session, pipelines, config, calibration).start()
+    service.start()
     log.info("serving %s/{detect,frames,info} as instance %s on %s (peer, multicast %s); %d workers, queue %d, "
              "device %s, model %s", f"geomdet/{config.camera_id}", service.instance, listen or args.connect,
              "on" if args.multicast else "off", args.workers, args.queue, pipelines[0].device, args.model or "none")
@@ -311,8 +316,9 @@ def load_recorded(args) -> tuple[dict, list]:
     return load_frames(args.replay)
 
 
-def start_ros2(args, session, calibration, viewer):
-    """The --ros2 node on the service's session, with a pipeline of its own."""
+def start_ros2(args, session, calibration, viewer, on_frame):
+    """The --ros2 node on the service's session, with a pipeline of its own; ``on_frame(WireFrame)`` gets every
+    colour/depth pair (the service's latest frame, for detect_latest queries)."""
     from geomdet.io.ros2 import default_domain
     from geomdet.io.ros2_bridge import Ros2Detector, Ros2Topics
 
@@ -321,7 +327,7 @@ def start_ros2(args, session, calibration, viewer):
     topics = Ros2Topics(args.ros2_color, args.ros2_depth, args.ros2_info, args.ros2_output)
     hook = (lambda frame, det: viewer.log_frame(frame, det, stamp=time.time())) if viewer is not None else None
     node = Ros2Detector(session, pipeline, topics=topics, domain=domain, camera=calibration,
-                        on_detection=hook).start()
+                        on_detection=hook, on_frame=on_frame).start()
     log.info("ROS 2 node geomdet on domain %d: %s + %s + %s -> %s/{detections_3d,detections_2d,markers}", domain,
              topics.color, topics.depth, topics.info, topics.output)
     return node

@@ -159,10 +159,15 @@ def test_detector_end_to_end_over_rmw_zenoh_keys(ts, pipeline):
 
 
 @pytest.mark.slow
-def test_serve_ros2_starts_announces_and_stops_on_sigterm():
+def test_serve_ros2_announces_detects_answers_detect_latest_and_stops_on_sigterm(ts, pipeline):
+    from geomdet.clients import DetectClient
+
+    color, depth = read_color(MOSD / "learn5-color.png"), read_depth(MOSD / "learn5-depth.png")
+    want = pipeline.detect(Frame.from_arrays(depth, color, CameraModel.from_dict(CAM))).objects
     endpoint = free_endpoint()
     proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "serve", "--listen", endpoint, "--workers", "1",
-                             "--ros2", "--domain", "7"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                             "--ros2", "--domain", "7", "--ros2-color", "/cam/color", "--ros2-depth", "/cam/depth",
+                             "--ros2-info", "/cam/info"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         with open_session(connect=[endpoint]) as s:
             deadline, tokens = time.monotonic() + 120, []
@@ -170,6 +175,25 @@ def test_serve_ros2_starts_announces_and_stops_on_sigterm():
                 time.sleep(0.5)
                 tokens = [str(r.ok.key_expr) for r in s.liveliness().get("@ros2_lv/7/**", timeout=2.0)]
             assert len(tokens) == 7 and any("/NN/%/%/geomdet" in t for t in tokens), tokens
+            out = queue.Queue()
+            sub = s.declare_subscriber(f"7/geomdet/detections_3d/{dds_type_name(rm.DETECTION_3D)}/{DET3D_HASH}",
+                                       lambda sample: out.put(sample.payload.to_bytes()))
+            t_ns = 1_700_000_001_000_000_000
+            _put(s, f"7/cam/info/sensor_msgs::msg::dds_::CameraInfo_/{ts.hash_rihs01(rm.CAMERA_INFO)}", ts,
+                 info_msg(ts, "ros2", t_ns, "cam", CAM), rm.CAMERA_INFO, 1)
+            time.sleep(0.5)
+            _put(s, f"7/cam/depth/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}", ts,
+                 image_msg(ts, "ros2", t_ns, "cam", depth, "16UC1"), rm.IMAGE, 1)
+            _put(s, f"7/cam/color/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}", ts,
+                 image_msg(ts, "ros2", t_ns, "cam", color, "rgb8"), rm.IMAGE, 1)
+            msg = ts.deserialize_cdr(out.get(timeout=WAIT), rm.DETECTION_3D)
+            assert [d.bbox.size.z for d in msg.detections] == pytest.approx(
+                [o.box_max[2] - o.box_min[2] for o in want])
+            with DetectClient("cam0", session=s) as client:  # the ROS camera's frame, over geomdet's own keys
+                client.wait_for_service(timeout=WAIT)
+                r = client.detect_latest(timeout=WAIT, max_age=60.0)
+            assert [list(o.box) for o in r.objects] == [o.box for o in want] and r.frame_id == "cam"
+            sub.undeclare()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 0
     finally:

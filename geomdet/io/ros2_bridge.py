@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geomdet.camera import CameraModel
+from geomdet.clients.wire import WireFrame
 from geomdet.frame import Frame, FrameError
 
 from . import ros2_messages as rm
@@ -50,17 +51,19 @@ class Ros2Detector:
 
     pipeline: ``detect(Frame) -> Detection``, used by this object's one worker thread only; camera: a fixed
     camera model (otherwise built from CameraInfo, depth aligned to colour); on_detection(frame, det): optional
-    hook (e.g. a Rerun viewer).
+    hook (e.g. a Rerun viewer); on_frame(WireFrame): optional hook given every pair once a camera is known (e.g.
+    the zenoh service's latest frame, so ``detect_latest`` answers on the ROS camera), on zenoh's thread.
     """
 
     def __init__(self, session, pipeline, *, topics: Ros2Topics = Ros2Topics(), domain: int = 0,
                  camera: CameraModel | None = None, tolerance_s: float = 0.02, node_name: str = "geomdet",
-                 on_detection=None):
+                 on_detection=None, on_frame=None):
         self.session, self.pipeline, self.topics, self.domain = session, pipeline, topics, domain
         self.ts = rm.typestore()
         self.fixed_camera = camera
         self.camera = camera
         self.on_detection = on_detection
+        self.on_frame = on_frame
         self.node = Node(session, self.ts, name=node_name, domain=domain)
         self.pair_stats = PairStats()
         self._pairer = StampPairer(tolerance_s, self.pair_stats)
@@ -68,7 +71,7 @@ class Ros2Detector:
         self._wake = threading.Condition(self._lock)
         self._latest = None
         self._closing = False
-        self.counts = {"processed": 0, "dropped": 0, "no_camera": 0, "bad_frames": 0}
+        self.counts = {"processed": 0, "dropped": 0, "no_camera": 0, "bad_frames": 0, "bad_latest": 0}
         self.latency_ms: list[float] = []
         self._worker = threading.Thread(target=self._work, name="geomdet-ros2", daemon=True)
 
@@ -108,6 +111,14 @@ class Ros2Detector:
             self._latest = (pairs[-1], time.perf_counter())
             self.counts["dropped"] += len(pairs) - 1
             self._wake.notify()
+        camera = self.camera
+        if self.on_frame is not None and camera is not None:
+            d_stamp, d_msg, _, c_msg = pairs[-1]
+            try:
+                self.on_frame(WireFrame(depth_image(d_msg), color_image(c_msg), camera, d_msg.header.frame_id,
+                                        d_stamp))
+            except ImageError:
+                self.counts["bad_latest"] += 1  # not handed on; the worker reports the message if it takes it
 
     # -- the worker ----------------------------------------------------------------------------------------
 
