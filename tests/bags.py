@@ -3,6 +3,7 @@ RealSense driver records them: colour on /camera/color/image_raw, depth aligned 
 /camera/aligned_depth_to_color/image_raw, CameraInfo on /camera/color/camera_info."""
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import cv2
@@ -92,7 +93,6 @@ def write_rgbd_bag(path: Path, frames: list[tuple[np.ndarray, np.ndarray]], cam:
                 dmsg = image_msg(ts, storage, t, fid, dep.astype(np.float32) * np.float32(0.001), "32FC1")
             else:
                 ok, png = cv2.imencode(".png", dep)
-                import struct
                 dmsg = compressed_msg(ts, storage, t, fid, "16UC1; compressedDepth png",
                                       struct.pack("<iff", 1, 0.0, 0.0) + png.tobytes())
             writer.write(dc, t, ser(dmsg, D))
@@ -103,7 +103,8 @@ def write_rgbd_bag(path: Path, frames: list[tuple[np.ndarray, np.ndarray]], cam:
                 arr = {"rgb8": rgb, "bgr8": rgb[:, :, ::-1], "mono8": cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)}[color]
                 cmsg = image_msg(ts, storage, tc, fid, arr, color)
             else:
-                ok, buf = cv2.imencode("." + ("jpg" if color == "jpeg" else "png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+                ok, buf = cv2.imencode("." + ("jpg" if color == "jpeg" else "png"), bgr)
                 cmsg = compressed_msg(ts, storage, tc, fid, f"rgb8; {color} compressed bgr8", buf.tobytes())
             writer.write(cc, tc, ser(cmsg, C))
     return path

@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from bags import write_rgbd_bag
 from geomdet.cli import main

@@ -273,8 +273,8 @@ class BagSource:
             yield BagFrame(f"frame{i:06d}", d_stamp, c_stamp, color, depth)
         if self.stats.paired == 0:
             near = self.stats.smallest_miss_s
-            raise BagError(f"{self.path}: no colour/depth pair within {self.tolerance_s * 1e3:g} ms ({self.stats.depth} "
-                           f"depth, {self.stats.color} colour messages"
+            raise BagError(f"{self.path}: no colour/depth pair within {self.tolerance_s * 1e3:g} ms "
+                           f"({self.stats.depth} depth, {self.stats.color} colour messages"
                            + (f"; the nearest stamps differ by {near * 1e3:.1f} ms" if near is not None else "")
                            + "); raise --tolerance or check the topics")
 
