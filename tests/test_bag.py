@@ -297,3 +297,38 @@ def test_unaligned_depth_takes_its_own_info_and_the_tf_static_chain(tmp_path, fr
     assert np.allclose(cam.depth_to_color, want, atol=1e-6)
     assert not np.allclose(want, np.eye(4), atol=1e-3)
     assert f.depth.shape == (480, 640)
+
+
+REAL_DEV = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-dev"
+
+
+def _real_sets(mosd: Path) -> list[tuple[str, Path, Path, str]]:
+    """(name, frame folder, camera.json, bag storage)"""
+    return [("mosd-learn", mosd / "learn", mosd / "camera.json", "mcap"),
+            ("posecnn-nv", REAL_DEV / "posecnn-nv", REAL_DEV / "posecnn-nv" / "camera.json", "ros1"),
+            ("m2t2", REAL_DEV / "m2t2", REAL_DEV / "m2t2" / "camera.json", "sqlite3"),
+            ("single", REAL_DEV / "single", REAL_DEV / "single" / "camera.json", "mcap")]
+
+
+@pytest.mark.slow
+def test_real_frames_through_bags_give_their_png_objects(tmp_path, mosd, pipeline):
+    """The real Kinect (mOSD learn split) and RealSense / Franka-cell (real-dev) frames, written to bags of each
+    format, come back with exactly the objects their PNG files give."""
+    from geomdet.frame import find_frames
+
+    if not REAL_DEV.is_dir():
+        pytest.skip(f"real-dev frames not found at {REAL_DEV}")
+    compared = 0
+    for name, folder, cam_file, storage in _real_sets(mosd):
+        cam = json.loads(cam_file.read_text())
+        camera = CameraModel.from_dict(cam)
+        frames = [(read_color(c), read_depth(d)) for _, c, d in find_frames(folder)]
+        want = [[o.to_dict() for o in pipeline.detect(Frame.from_arrays(d, c, camera)).objects] for c, d in frames]
+        path = write_rgbd_bag(tmp_path / (name + (".bag" if storage == "ros1" else "")), frames, cam, storage)
+        with BagSource(path) as bag:
+            assert bag.camera == camera
+            got = [[o.to_dict() for o in pipeline.detect(Frame.from_arrays(f.depth, f.color, bag.camera)).objects]
+                   for f in bag]
+        assert got == want, name
+        compared += len(frames)
+    assert compared >= 45 + 5
