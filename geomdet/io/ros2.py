@@ -1,7 +1,7 @@
 """ROS 2 over zenoh with no ROS install: rmw_zenoh_cpp's wire format on a plain zenoh session.
 
-What goes on the wire (rmw_zenoh ``docs/design.md``, rmw_zenoh_cpp 0.2.x as shipped for ROS 2 Jazzy; Kilted's
-rmw_zenoh uses the same keys and attachment):
+What goes on the wire (ros2/rmw_zenoh ``docs/design.md`` at commit 2feea92; aimed at rmw_zenoh_cpp as released
+for ROS 2 Jazzy and later, whose type hashes these are; not run against a ROS 2 install here):
 
 - data key ``<domain>/<fully qualified topic, no leading '/'>/<DDS type>/<type hash>``, e.g.
   ``0/chatter/std_msgs::msg::dds_::String_/RIHS01_df668c74...``; the hash is RIHS01 (REP 2011), computed by
