@@ -284,10 +284,11 @@ def run(args: argparse.Namespace) -> int:
              "on" if args.multicast else "off", args.workers, args.queue, pipelines[0].device, args.model or "none")
     replayer = None
     if recorded is not None:
-        replayer = threading.Thread(target=replay, name="geomdet-replay", daemon=True,
-                                    args=(session, service.keys.frames, *recorded, args.replay_fps, stop))
+        count, publish = recorded
+        replayer = threading.Thread(target=publish, name="geomdet-replay", daemon=True,
+                                    args=(session, service.keys.frames, args.replay_fps, stop))
         replayer.start()
-        log.info("replaying %d frames of %s at %g fps on %s", len(recorded[1]), args.replay, args.replay_fps,
+        log.info("replaying %d frames of %s at %g fps on %s", count, args.replay, args.replay_fps,
                  service.keys.frames)
     stop.wait()
     log.info("stopping: withdrawing the token, answering accepted queries")
@@ -305,15 +306,18 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def load_recorded(args) -> tuple[dict, list]:
-    """The frames --replay publishes: a ROS bag's colour/depth pairs or a folder's PNG pairs."""
-    from geomdet.io.bag import is_bag, load_recorded as load_bag
+def load_recorded(args):
+    """(frame count, publish(session, key, fps, stop)) for --replay: a ROS bag's colour/depth pairs, streamed from
+    the bag, or a folder's PNG pairs."""
+    from geomdet.io import bag
 
-    if is_bag(args.replay):
+    if bag.is_bag(args.replay):
         camera = CameraModel.load(args.camera) if args.camera else None
-        return load_bag(args.replay, color_topic=args.color_topic, depth_topic=args.depth_topic,
-                        info_topic=args.info_topic, camera=camera, tolerance_s=args.tolerance)
-    return load_frames(args.replay)
+        source = bag.BagSource(args.replay, args.color_topic, args.depth_topic, args.info_topic, camera,
+                               args.tolerance)
+        return len(source), lambda session, key, fps, stop: bag.replay(source, session, key, fps, stop)
+    camera, frames = load_frames(args.replay)
+    return len(frames), lambda session, key, fps, stop: replay(session, key, camera, frames, fps, stop)
 
 
 def start_ros2(args, session, calibration, viewer, on_frame):

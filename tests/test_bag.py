@@ -200,11 +200,20 @@ def test_geomdet_detect_bag_cli_matches_detect_frames(tmp_path, samples, frames)
 
 
 @pytest.mark.slow
-def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objects):
+@pytest.mark.parametrize("source", ["bag", "folder"])
+def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objects, source):
     from geomdet.clients import DetectClient
     from test_service import free_endpoint
 
-    path = write_rgbd_bag(tmp_path / "r.bag", frames, CAM, "ros1")
+    if source == "bag":
+        path = write_rgbd_bag(tmp_path / "r.bag", frames, CAM, "ros1")
+    else:  # the PNG folder replay it extends
+        path = tmp_path / "pngs"
+        path.mkdir()
+        (path / "camera.json").write_text(json.dumps(CAM))
+        for i, (c, d) in enumerate(frames):
+            cv2.imwrite(str(path / f"frame{i:06d}-color.png"), cv2.cvtColor(c, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(path / f"frame{i:06d}-depth.png"), d)
     endpoint = free_endpoint()
     proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "serve", "--listen", endpoint, "--workers", "1",
                              "--replay", str(path), "--replay-fps", "20"],
@@ -228,7 +237,9 @@ def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objec
         if proc.poll() is None:
             proc.kill()
         out = proc.communicate()[0]
-    assert "3 frames from 3 depth and 3 colour messages" in out and "stopped after" in out, out
+    assert "stopped after" in out and "replaying 3 frames" in out, out
+    if source == "bag":
+        assert "3 frames from 3 depth and 3 colour messages" in out, out
 
 
 def _tf(ts, parent, child, xyz, quat):

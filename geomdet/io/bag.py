@@ -288,12 +288,33 @@ class BagSource:
                            f"camera's colour is {cam.color.width}x{cam.color.height}")
 
 
-def load_recorded(path: str | Path, **kwargs) -> tuple[dict, list]:
-    """A bag as `geomdet.clients.replay.load_frames` gives a folder: (camera.json dict, [(name, colour, depth)])."""
-    with BagSource(path, **kwargs) as bag:
-        frames = [(f.name, f.color, f.depth) for f in bag]
-        log.info("%s: %s", path, bag.stats.summary(bag.tolerance_s))
-        return bag.camera.to_dict(), frames
+def replay(bag: BagSource, session, key: str, fps: float, stop, loop: bool = True) -> int:
+    """Publish the bag's pairs on ``key`` in geomdet's wire format at ``fps`` (stamped with the publish time), read
+    from the bag as they go out (nothing held in memory), until ``stop`` is set (or once through without
+    ``loop``); closes the bag. Returns the frames published."""
+    import time
+
+    from geomdet.clients.wire import encode_frame
+
+    camera, n, passes, t_next = bag.camera.to_dict(), 0, 0, time.monotonic()
+    try:
+        while not stop.is_set():
+            for f in bag:
+                session.put(key, encode_frame(f.color, f.depth, camera, frame_id=f.name, stamp=time.time()))
+                n += 1
+                t_next += 1.0 / fps
+                if stop.wait(max(0.0, t_next - time.monotonic())):
+                    break
+            else:
+                passes += 1
+                if passes == 1:
+                    log.info("%s: %s", bag.path, bag.stats.summary(bag.tolerance_s))
+                if loop:
+                    continue
+            break
+    finally:
+        bag.close()
+    return n
 
 
 def add_arguments(p) -> None:
