@@ -3,9 +3,11 @@ frame, boxes and points that match the detect JSON."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from bags import write_rgbd_bag
 from geomdet.cli import main
@@ -106,3 +108,20 @@ def test_serve_rerun_logs_each_answered_query(tmp_path, pipeline):
     boxes = ents["/world/objects/boxes"]
     assert column(boxes, "frame") == [0, 1]
     assert [len(c) for c in column(boxes, "Boxes3D:centers")] == [len(r.objects) for r in results]
+
+
+@pytest.mark.slow
+def test_rerun_without_a_reachable_viewer_exits_on_its_own(tmp_path):
+    """Headless: --rerun spawns rerun-sdk's viewer, which cannot open a window; detect still writes its result
+    and exits within a deadline, reporting the frames it could not deliver."""
+    import subprocess
+    import sys
+
+    js = tmp_path / "r.json"
+    p = subprocess.run([sys.executable, "-m", "geomdet.cli", "detect", "--color", str(MOSD / "learn0-color.png"),
+                        "--depth", str(MOSD / "learn0-depth.png"), "--camera", str(MOSD / "camera.json"),
+                        "--model", "none", "--json", str(js), "--rerun"],
+                       capture_output=True, text=True, timeout=120, env={**os.environ, "PATH": "/usr/bin:/bin", "DISPLAY": "",
+                                                                     "WAYLAND_DISPLAY": ""})
+    assert p.returncode == 0, p.stderr
+    assert json.loads(js.read_text())["objects"]

@@ -13,6 +13,7 @@ Timelines: ``frame`` (sequence) and, when known, ``stamp`` (seconds since the ep
 """
 from __future__ import annotations
 
+import logging
 import threading
 
 import numpy as np
@@ -20,9 +21,23 @@ import numpy as np
 from geomdet.frame import Frame
 from geomdet.result import Detection
 
+FLUSH_S = 10.0  # longest wait for the viewer / file to take the last frames at close
 MAX_POINTS = 60_000  # object points logged per frame (evenly subsampled beyond)
+log = logging.getLogger("geomdet.io.rerun")
 PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
                     [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212]], np.uint8)
+
+
+def _viewer_on_path() -> None:
+    """rerun-sdk installs the viewer (``rerun``) beside this interpreter; make spawn find it in an unactivated
+    virtualenv."""
+    import os
+    import shutil
+    import sysconfig
+
+    scripts = sysconfig.get_path("scripts")
+    if shutil.which("rerun") is None and shutil.which("rerun", path=scripts):
+        os.environ["PATH"] = scripts + os.pathsep + os.environ.get("PATH", "")
 
 
 class ViewerError(RuntimeError):
@@ -64,6 +79,7 @@ class RerunViewer:
             elif connect is not None:
                 self.rec.connect_grpc(connect)
             elif spawn:
+                _viewer_on_path()
                 self.rec.spawn()
             else:
                 raise ViewerError("give spawn, save or connect")
@@ -122,9 +138,13 @@ class RerunViewer:
                 self.rec.log(f"timing/{stage}", rr.Scalars(float(ms)))
 
     def close(self) -> None:
-        """Flush everything to the viewer or file."""
+        """Flush everything to the viewer or file (waiting at most FLUSH_S); a viewer that went away is reported,
+        not raised."""
         with self._lock:
-            self.rec.flush()
+            try:
+                self.rec.flush(timeout_sec=FLUSH_S)
+            except RuntimeError as e:
+                log.warning("Rerun: could not deliver the last logged frames (%s)", str(e).splitlines()[0])
             self.rec.disconnect()
 
     def __enter__(self) -> "RerunViewer":
