@@ -343,3 +343,34 @@ def test_real_frames_through_bags_give_their_png_objects(tmp_path, mosd, pipelin
         assert got == want, name
         compared += len(frames)
     assert compared >= 45 + 5
+
+
+def test_azure_kinect_topic_names_pick_the_registered_depth(tmp_path, frames):
+    from bags import _store, image_msg, info_msg
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    ts = _store("mcap")
+    c, d = frames[0]
+    path = tmp_path / "k4a"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        msgs = [("/rgb/image_raw", image_msg(ts, "mcap", T0_NS, "rgb_camera_link", c[:, :, ::-1], "bgr8"),
+                 "sensor_msgs/msg/Image"),
+                ("/rgb/camera_info", info_msg(ts, "mcap", T0_NS, "rgb_camera_link", CAM), "sensor_msgs/msg/CameraInfo"),
+                ("/depth/image_raw", image_msg(ts, "mcap", T0_NS, "depth_camera_link", d, "16UC1"),
+                 "sensor_msgs/msg/Image"),
+                ("/depth/camera_info", info_msg(ts, "mcap", T0_NS, "depth_camera_link", {**CAM, "fx": 504.0}),
+                 "sensor_msgs/msg/CameraInfo"),
+                ("/depth_to_rgb/image_raw", image_msg(ts, "mcap", T0_NS, "rgb_camera_link", d, "16UC1"),
+                 "sensor_msgs/msg/Image"),
+                ("/depth_to_rgb/camera_info", info_msg(ts, "mcap", T0_NS, "rgb_camera_link", CAM),
+                 "sensor_msgs/msg/CameraInfo")]
+        for topic, msg, typ in msgs:
+            w.write(w.add_connection(topic, typ, typestore=ts), T0_NS, ts.serialize_cdr(msg, typ))
+    with BagSource(path) as bag:
+        assert (bag.topics.color, bag.topics.depth, bag.topics.info) == ("/rgb/image_raw", "/depth_to_rgb/image_raw",
+                                                                         "/rgb/camera_info")
+        assert bag.camera.registered and bag.camera == CameraModel.from_dict(CAM)
+        (f,) = list(bag)
+        assert np.array_equal(f.color, c) and np.array_equal(f.depth, d)
+    with pytest.raises(BagError, match="different cameras and no depth->colour transform"):
+        BagSource(path, depth_topic="/depth/image_raw")  # the unregistered one, and no /tf_static

@@ -2,8 +2,9 @@
 
 Colour (sensor_msgs/Image or CompressedImage) and depth (Image 16UC1/32FC1 or compressedDepth) messages are
 paired by header stamp within a tolerance; CameraInfo becomes the camera model (camera.json). An aligned-depth
-topic (``.../aligned_depth_to_color/...``, or a depth topic without its own CameraInfo) is taken as registered
-to colour. Topics left out are chosen when the bag holds one plausible candidate.
+topic (RealSense ``aligned_depth_to_color``, Azure Kinect ``depth_to_rgb``, OpenNI ``depth_registered``, or a
+depth topic without its own CameraInfo) is taken as registered to colour. Topics left out are chosen when the
+bag holds one plausible candidate.
 """
 from __future__ import annotations
 
@@ -100,6 +101,14 @@ def _sibling_info(topic: str, infos: list[str]) -> str | None:
     return None
 
 
+ALIGNED_HINTS = ("aligned", "depth_to_rgb", "depth_to_color", "depth_registered")  # RealSense, Azure Kinect, OpenNI
+
+
+def _aligned(topic: str) -> bool:
+    """A depth topic registered to the colour camera, by the names common drivers give it."""
+    return any(h in topic.lower() for h in ALIGNED_HINTS)
+
+
 def _pick(kind: str, given: str | None, candidates: list[str], available: list[str]) -> str:
     if given is not None:
         if given not in available:
@@ -121,8 +130,8 @@ def choose_topics(reader, color: str | None = None, depth: str | None = None, in
     infos = _topics_of(reader, (INFO,))
     raw = set(_topics_of(reader, (IMAGE,)))
     deps = [t for t in images if "depth" in t.lower()]
-    if len(deps) > 1 and any("aligned" in t for t in deps):
-        deps = [t for t in deps if "aligned" in t]
+    if len(deps) > 1 and any(_aligned(t) for t in deps):
+        deps = [t for t in deps if _aligned(t)]
     if len(deps) > 1 and any(t in raw for t in deps):
         deps = [t for t in deps if t in raw]
     depth = _pick("depth", depth, deps, images)
@@ -143,13 +152,13 @@ def choose_topics(reader, color: str | None = None, depth: str | None = None, in
     depth_info = _sibling_info(depth, infos)
     if info is None:
         info = _sibling_info(color, infos) if color is not None else depth_info
-    aligned = "aligned" in depth or color is None or depth_info is None or depth_info == info
+    aligned = _aligned(depth) or color is None or depth_info is None or depth_info == info
     return BagTopics(depth=depth, color=color, info=info, depth_info=None if aligned else depth_info)
 
 
 def _first_message(reader, topic: str):
     conns = [c for c in reader.connections if c.topic == topic]
-    for conn, _, raw in reader.messages(connections=conns):
+    for conn, _, raw in reader.messages(connections=conns) if conns else ():
         return reader.deserialize(raw, conn.msgtype)
     raise BagError(f"topic {topic!r} holds no message")
 
@@ -158,6 +167,8 @@ def static_transform(reader, source: str, target: str) -> np.ndarray | None:
     """4x4 transform taking points in frame ``source`` to frame ``target`` (metres) from /tf_static, chaining
     transforms through the tree; None when the bag does not connect the two frames."""
     conns = [c for c in reader.connections if c.msgtype == TF_STATIC and c.topic.endswith("tf_static")]
+    if not conns:  # rosbags reads every connection when given none
+        return None
     edges: dict[str, list[tuple[str, np.ndarray]]] = {}
     for conn, _, raw in reader.messages(connections=conns):
         for t in reader.deserialize(raw, conn.msgtype).transforms:
