@@ -201,3 +201,22 @@ def test_serve_ros2_announces_detects_answers_detect_latest_and_stops_on_sigterm
             proc.kill()
         out = proc.communicate()[0]
     assert "ROS 2 node geomdet on domain 7" in out and "stopped after" in out, out
+
+
+def test_subscription_takes_humble_keys_and_counts_what_it_cannot_decode(ts):
+    """Humble's rmw_zenoh puts `TypeHashNotSupported` where the hash goes: still received and decoded, counted as a
+    foreign hash; a payload that is not CDR of the type is counted as rejected, and the next one still arrives."""
+    got = queue.Queue()
+    with open_session(listen=[free_endpoint()]) as s:
+        node = Node(s, ts, name="listener")
+        sub = node.create_subscription("/chatter", "std_msgs/msg/String", lambda m, a: got.put((m.data, a)))
+        key = "0/chatter/std_msgs::msg::dds_::String_/TypeHashNotSupported"
+        msg = ts.types["std_msgs/msg/String"](data="hello from humble")
+        _put(s, key, ts, msg, "std_msgs/msg/String", 5)
+        data, att = got.get(timeout=WAIT)
+        assert data == "hello from humble" and att.sequence == 5 and att.gid == b"\x11" * 16
+        s.put(key, b"\x00\x01\x00\x00\xff\xff\xff\x7f", attachment=struct.pack("<qqB", 6, 0, 16) + bytes(16))
+        _put(s, f"0/chatter/std_msgs::msg::dds_::String_/{STRING_HASH}", ts, msg, "std_msgs/msg/String", 7)
+        assert got.get(timeout=WAIT)[1].sequence == 7
+        assert (sub.received, sub.rejected, sub.foreign_hash) == (3, 1, 2)
+        node.close()
