@@ -326,11 +326,13 @@ def start_ros2(args, session, calibration, viewer, on_frame):
     from geomdet.io.ros2 import default_domain
     from geomdet.io.ros2_bridge import Ros2Detector, Ros2Topics
 
-    (pipeline,) = build_pipelines(1, args.device, args.model)
+    if args.ros2_workers < 1:
+        raise ValueError("--ros2-workers must be at least 1")
+    pipelines = build_pipelines(args.ros2_workers, args.device, args.model)
     domain = default_domain() if args.domain is None else args.domain
     topics = Ros2Topics(args.ros2_color, args.ros2_depth, args.ros2_info, args.ros2_output)
     hook = (lambda frame, det: viewer.log_frame(frame, det, stamp=time.time())) if viewer is not None else None
-    node = Ros2Detector(session, pipeline, topics=topics, domain=domain, camera=calibration,
+    node = Ros2Detector(session, pipelines, topics=topics, domain=domain, camera=calibration,
                         on_detection=hook, on_frame=on_frame).start()
     log.info("ROS 2 node geomdet on domain %d: %s + %s + %s -> %s/{detections_3d,detections_2d,markers}", domain,
              topics.color, topics.depth, topics.info, topics.output)

@@ -131,6 +131,9 @@ def test_detector_end_to_end_over_rmw_zenoh_keys(ts, pipeline):
             got3, att3 = outputs["3d"].get(timeout=WAIT)
             got2, _ = outputs["2d"].get(timeout=WAIT)
             gotm, _ = outputs["markers"].get(timeout=WAIT)
+            deadline = time.monotonic() + WAIT  # the worker counts a frame after publishing it
+            while node.stats()["processed"] < 1 and time.monotonic() < deadline:
+                time.sleep(0.05)
             stats = node.stats()
         for s in subs:
             s.undeclare()

@@ -1,9 +1,9 @@
 """`geomdet serve --ros2`: a ROS 2 node over rmw_zenoh that detects objects in a camera's topics.
 
 Subscribes to a colour Image (or CompressedImage, for topics ending in ``/compressed``), a depth Image (16UC1 mm,
-32FC1 m, or compressedDepth) and the colour CameraInfo; pairs colour and depth by stamp; one worker detects on
-the newest pair (a pair replaced before the worker took it is counted as dropped) and publishes, under the
-output namespace (default ``/geomdet``):
+32FC1 m, or compressedDepth) and the colour CameraInfo; pairs colour and depth by stamp; workers (one per
+pipeline) detect on the newest pair (a pair replaced before a worker took it is counted as dropped) and publish,
+under the output namespace (default ``/geomdet``):
 
     detections_3d   vision_msgs/Detection3DArray  (depth camera frame, metres)
     detections_2d   vision_msgs/Detection2DArray  (colour image, pixels)
@@ -49,7 +49,8 @@ def _image_type(topic: str) -> str:
 class Ros2Detector:
     """Detect on a ROS 2 camera's topics and publish vision_msgs / MarkerArray, on an open zenoh session.
 
-    pipeline: ``detect(Frame) -> Detection``, used by this object's one worker thread only; camera: a fixed
+    pipeline: ``detect(Frame) -> Detection``, or a list of them: one worker thread each, each taking the newest
+    pair when it is free (results may then go out slightly out of stamp order); camera: a fixed
     camera model (otherwise built from CameraInfo, depth aligned to colour); on_detection(frame, det): optional
     hook (e.g. a Rerun viewer); on_frame(WireFrame): optional hook given every pair once a camera is known (e.g.
     the zenoh service's latest frame, so ``detect_latest`` answers on the ROS camera), on zenoh's thread.
@@ -58,7 +59,10 @@ class Ros2Detector:
     def __init__(self, session, pipeline, *, topics: Ros2Topics = Ros2Topics(), domain: int = 0,
                  camera: CameraModel | None = None, tolerance_s: float = 0.02, node_name: str = "geomdet",
                  on_detection=None, on_frame=None):
-        self.session, self.pipeline, self.topics, self.domain = session, pipeline, topics, domain
+        self.session, self.topics, self.domain = session, topics, domain
+        self.pipelines = list(pipeline) if isinstance(pipeline, (list, tuple)) else [pipeline]
+        if not self.pipelines:
+            raise ValueError("Ros2Detector needs at least one pipeline")
         self.ts = rm.typestore()
         self.fixed_camera = camera
         self.camera = camera
@@ -73,7 +77,8 @@ class Ros2Detector:
         self._closing = False
         self.counts = {"processed": 0, "dropped": 0, "no_camera": 0, "bad_frames": 0, "bad_latest": 0}
         self.latency_ms: list[float] = []
-        self._worker = threading.Thread(target=self._work, name="geomdet-ros2", daemon=True)
+        self._workers = [threading.Thread(target=self._work, args=(p,), name=f"geomdet-ros2-{i}", daemon=True)
+                         for i, p in enumerate(self.pipelines)]
 
     def start(self) -> "Ros2Detector":
         t, n = self.topics, self.node
@@ -81,7 +86,8 @@ class Ros2Detector:
         self.pub_3d = n.create_publisher(f"{out}/detections_3d", rm.DETECTION_3D)
         self.pub_2d = n.create_publisher(f"{out}/detections_2d", rm.DETECTION_2D)
         self.pub_markers = n.create_publisher(f"{out}/markers", rm.MARKERS)
-        self._worker.start()
+        for w in self._workers:
+            w.start()
         self.sub_info = n.create_subscription(t.info, rm.CAMERA_INFO, self._on_info)
         self.sub_color = n.create_subscription(t.color, _image_type(t.color), lambda m, a: self._on_image("color", m))
         self.sub_depth = n.create_subscription(t.depth, _image_type(t.depth), lambda m, a: self._on_image("depth", m))
@@ -118,11 +124,16 @@ class Ros2Detector:
                 self.on_frame(WireFrame(depth_image(d_msg), color_image(c_msg), camera, d_msg.header.frame_id,
                                         d_stamp))
             except ImageError:
-                self.counts["bad_latest"] += 1  # not handed on; the worker reports the message if it takes it
+                self._count("bad_latest")  # not handed on; the worker reports the message if it takes it
 
     # -- the worker ----------------------------------------------------------------------------------------
 
-    def _work(self) -> None:
+    def _count(self, name: str) -> int:
+        with self._lock:
+            self.counts[name] += 1
+            return self.counts[name]
+
+    def _work(self, pipeline) -> None:
         while True:
             with self._lock:
                 while self._latest is None and not self._closing:
@@ -131,35 +142,35 @@ class Ros2Detector:
                     return
                 job, self._latest = self._latest, None
             try:
-                self._detect(*job)
+                self._detect(pipeline, *job)
             except Exception:  # a bug must cost one frame, never the worker
                 log.exception("ROS 2 frame failed")
-                self.counts["bad_frames"] += 1
+                self._count("bad_frames")
 
-    def _detect(self, pair, t_arrival: float) -> None:
+    def _detect(self, pipeline, pair, t_arrival: float) -> None:
         d_stamp, d_msg, _c_stamp, c_msg = pair
         camera = self.camera
         if camera is None:
-            self.counts["no_camera"] += 1
-            if self.counts["no_camera"] == 1:
+            if self._count("no_camera") == 1:
                 log.warning("no CameraInfo yet on %s; frames wait for it", self.topics.info)
             return
         try:
             frame = Frame.from_arrays(depth_image(d_msg), color_image(c_msg), camera)
         except (ImageError, FrameError) as e:
-            self.counts["bad_frames"] += 1
-            if self.counts["bad_frames"] == 1 or self.counts["bad_frames"] % 100 == 0:
-                log.warning("rejected frame (%d so far): %s", self.counts["bad_frames"], e)
+            bad = self._count("bad_frames")
+            if bad == 1 or bad % 100 == 0:
+                log.warning("rejected frame (%d so far): %s", bad, e)
             return
-        det = self.pipeline.detect(frame)
+        det = pipeline.detect(frame)
         ts = self.ts
         h3 = rm.header(ts, d_stamp, d_msg.header.frame_id)
         h2 = rm.header(ts, d_stamp, c_msg.header.frame_id)
         self.pub_3d.publish(rm.detection3d_array(ts, det, h3))
         self.pub_2d.publish(rm.detection2d_array(ts, det, h2))
         self.pub_markers.publish(rm.marker_array(ts, det, h3))
-        self.counts["processed"] += 1
-        self.latency_ms.append((time.perf_counter() - t_arrival) * 1e3)
+        with self._lock:
+            self.counts["processed"] += 1
+            self.latency_ms.append((time.perf_counter() - t_arrival) * 1e3)
         if self.on_detection is not None:
             self.on_detection(frame, det)
 
@@ -175,12 +186,13 @@ class Ros2Detector:
                     "latency_ms_p95": float(np.percentile(lat, 95)) if len(lat) else None}
 
     def close(self) -> None:
-        """Stop the worker (after its current frame) and withdraw the node's topics and tokens."""
+        """Stop the workers (after their current frames) and withdraw the node's topics and tokens."""
         with self._lock:
             self._closing = True
             self._wake.notify_all()
-        if self._worker.is_alive():
-            self._worker.join(timeout=30)
+        for w in self._workers:
+            if w.is_alive():
+                w.join(timeout=30)
         self.node.close()
 
     def __enter__(self) -> "Ros2Detector":
@@ -201,3 +213,4 @@ def add_arguments(p) -> None:
     g.add_argument("--ros2-depth", default=d.depth, help=f"depth Image topic, aligned to colour (default {d.depth})")
     g.add_argument("--ros2-info", default=d.info, help=f"colour CameraInfo topic (default {d.info})")
     g.add_argument("--ros2-output", default=d.output, help=f"namespace of the published topics (default {d.output})")
+    g.add_argument("--ros2-workers", type=int, default=1, help="frames detected at once (default 1)")
