@@ -29,7 +29,7 @@ def add_arguments(p):
     p.add_argument("--overlay", help="write the colour image with boxes, ids and heights (PNG); with --frames, a "
                                      "folder for NAME-overlay.png")
     p.add_argument("--device", default="cpu", help="Warp device: cpu or cuda:N (default cpu)")
-    from .io import bag, rerun_view
+    from geomdet.io import bag, rerun_view
 
     bag.add_arguments(p)
     rerun_view.add_arguments(p)
@@ -98,8 +98,8 @@ def write_overlay(path: str | Path, color, det: Detection, camera: CameraModel) 
 
 
 def run(args) -> int:
-    from .io.bag import BagError
-    from .io.rerun_view import ViewerError, open_viewer
+    from geomdet.io.bag import BagError
+    from geomdet.io.rerun_view import ViewerError, open_viewer
     from .pipeline import Pipeline
 
     def make_pipeline():
@@ -111,7 +111,7 @@ def run(args) -> int:
     try:
         viewer = open_viewer(args, "geomdet detect")
         if args.bag is not None:
-            from .io.bag_detect import run_bag
+            from geomdet.io.bag_detect import run_bag
 
             return run_bag(args, make_pipeline, write_labels, write_overlay, viewer)
         if args.camera is None:
