@@ -223,3 +223,45 @@ def test_subscription_takes_humble_keys_and_counts_what_it_cannot_decode(ts):
         assert got.get(timeout=WAIT)[1].sequence == 7
         assert (sub.received, sub.rejected, sub.foreign_hash) == (3, 1, 2)
         node.close()
+
+
+@pytest.mark.slow
+def test_detector_takes_compressed_colour_and_compressed_depth(ts, pipeline):
+    import cv2
+
+    from bags import compressed_msg
+    from geomdet.io.ros_images import encode_compressed_depth
+
+    color, depth = read_color(MOSD / "learn12-color.png"), read_depth(MOSD / "learn12-depth.png")
+    want = pipeline.detect(Frame.from_arrays(depth, color, CameraModel.from_dict(CAM))).objects
+    topics = Ros2Topics(color="/cam/color/image_raw/compressed", depth="/cam/depth/image_raw/compressedDepth",
+                        info="/cam/color/camera_info")
+    cam_end = free_endpoint()
+    with open_session(listen=[cam_end]) as camera_s, open_session(connect=[cam_end]) as det_s:
+        out = queue.Queue()
+        sub = camera_s.declare_subscriber(f"0/geomdet/detections_3d/{dds_type_name(rm.DETECTION_3D)}/{DET3D_HASH}",
+                                          lambda s: out.put(s.payload.to_bytes()))
+        with Ros2Detector(det_s, pipeline, topics=topics) as node:
+            deadline = time.monotonic() + WAIT
+            while time.monotonic() < deadline and len(list(camera_s.liveliness().get("@ros2_lv/0/**",
+                                                                                      timeout=5.0))) < 7:
+                time.sleep(0.2)
+            comp = f"sensor_msgs::msg::dds_::CompressedImage_/{ts.hash_rihs01(rm.COMPRESSED)}"
+            t_ns = 1_700_000_002_000_000_000
+            _put(camera_s, f"0/cam/color/camera_info/sensor_msgs::msg::dds_::CameraInfo_/"
+                           f"{ts.hash_rihs01(rm.CAMERA_INFO)}", ts, info_msg(ts, "ros2", t_ns, "c", CAM),
+                 rm.CAMERA_INFO, 1)
+            time.sleep(0.5)
+            fmt, data = encode_compressed_depth(depth)
+            _put(camera_s, f"0/cam/depth/image_raw/compressedDepth/{comp}", ts,
+                 compressed_msg(ts, "ros2", t_ns, "c", fmt, data), rm.COMPRESSED, 1)
+            jpeg = cv2.imencode(".jpg", cv2.cvtColor(color, cv2.COLOR_RGB2BGR))[1].tobytes()
+            _put(camera_s, f"0/cam/color/image_raw/compressed/{comp}", ts,
+                 compressed_msg(ts, "ros2", t_ns, "c", "rgb8; jpeg compressed bgr8", jpeg), rm.COMPRESSED, 1)
+            msg = ts.deserialize_cdr(out.get(timeout=WAIT), rm.DETECTION_3D)
+            assert node.stats()["bad_frames"] == 0
+        sub.undeclare()
+    assert len(msg.detections) == len(want) > 0
+    for d, o in zip(msg.detections, want):  # lossless depth: the same boxes; JPEG colour changes no geometry
+        size = d.bbox.size
+        assert np.allclose([size.x, size.y, size.z], np.array(o.box_max) - np.array(o.box_min))
