@@ -1,12 +1,13 @@
 # Quick start:  make demo   (venv + install + detect on the bundled mOSD frames)
-#               make test   (venv + install + pytest)
-# Both install every extra (training, synthesis, bench, ROS bags, Rerun); a robot needs only `pip install .`
+#               make test   (venv + install + pytest, everything)
+#               make quick  (the tests not marked slow: about a minute)
+# All three install every extra (training, synthesis, bench, ROS bags, RealSense, Rerun); a robot needs only `pip install .`
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: demo test install bench clean
+.PHONY: demo test quick install bench clean
 
 $(BIN)/geomdet: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -25,6 +26,9 @@ demo: install
 
 test: install
 	$(BIN)/python -m pytest tests
+
+quick: install
+	$(BIN)/python -m pytest -m "not slow" tests
 
 bench: install
 	$(BIN)/geomdet bench

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from bags import COLOR, DEPTH, INFO, T0_NS, write_rgbd_bag
+from loopback import MOSD, free_endpoint
 from geomdet.camera import CameraModel
 from geomdet.frame import Frame, read_color, read_depth
 from geomdet.io.bag import BagError, BagSource, is_bag
@@ -20,7 +21,6 @@ from geomdet.io.pairing import PairStats, pair_by_stamp
 from geomdet.io.ros_images import (ImageError, decode_compressed_depth, encode_compressed_depth, image_to_array,
                                    to_rgb)
 
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
 CAM = json.loads((MOSD / "camera.json").read_text())
 NAMES = ("learn0", "learn5", "learn12")
 
@@ -203,7 +203,6 @@ def test_geomdet_detect_bag_cli_matches_detect_frames(tmp_path, samples, frames)
 @pytest.mark.parametrize("source", ["bag", "folder"])
 def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objects, source):
     from geomdet.clients import DetectClient
-    from test_service import free_endpoint
 
     if source == "bag":
         path = write_rgbd_bag(tmp_path / "r.bag", frames, CAM, "ros1")

@@ -6,12 +6,10 @@ import asyncio
 import contextlib
 import io
 import json
-import socket
 import subprocess
 import sys
 import threading
 from contextlib import contextmanager
-from pathlib import Path
 
 import pytest
 
@@ -23,15 +21,8 @@ from geomdet.clients.replay import load_frames, replay
 from geomdet.frame import Frame
 from geomdet.pipeline import Pipeline, ProposalConfig
 from geomdet.service.server import DetectService, ServiceConfig
+from loopback import MOSD, WAIT, free_endpoint
 
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
-WAIT = 20.0  # generous bound for what should happen soon; no test asserts on elapsed time
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +62,7 @@ def client(service):
         yield c
 
 
+@pytest.mark.slow
 def test_importing_the_client_loads_no_heavy_module():
     code = ("import sys, geomdet.clients, geomdet.clients.client, geomdet.clients.wire, geomdet.clients.results\n"
             "heavy = ('jax', 'warp', 'open3d', 'onnxruntime', 'cv2', 'geomdet.pipeline', 'geomdet.kernels')\n"
@@ -156,7 +148,7 @@ def test_errors_carry_the_service_message(client, recorded):
 def test_info(client, service):
     info = client.info()
     assert info.instance == service[0].instance and info.camera_id == "cam0" and info.device == "cpu"
-    assert info.classes == () and info.model is None and "leaf_size" in info.params
+    assert info.classes == () and info.model is None and "leaf_size" in info.params["voxels"]
     assert {"queries", "replies", "errors", "busy"} <= set(info.counters) and "p50" in info.latency_ms
 
 

@@ -6,13 +6,12 @@ import json
 import signal
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from geomdet import CameraModel, load_png_pair
+from loopback import MOSD, free_endpoint
 
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
 BLOCKED = ("jax", "jaxlib", "open3d", "onnx", "rosbags", "rerun", "pyrealsense2", "matplotlib", "torch")
 LEAN = f"""
 import sys
@@ -69,7 +68,6 @@ def test_extras_name_themselves_when_missing(tmp_path):
 def test_serve_runs_without_jax_open3d_and_the_extras():
     from geomdet.clients import DetectClient
     from geomdet.frame import read_color, read_depth
-    from test_service import free_endpoint
 
     endpoint = free_endpoint()
     proc = lean("serve", "--listen", endpoint, "--workers", "1", "--model", MOSD.parent.parent / "models" / "default",

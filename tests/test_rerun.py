@@ -13,8 +13,7 @@ from bags import write_rgbd_bag
 from geomdet.cli import main
 from geomdet.frame import read_color, read_depth
 from geomdet.io.rerun_view import MAX_POINTS
-
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
+from loopback import MOSD, free_endpoint
 
 
 def read_rrd(path: Path) -> dict[str, list]:
@@ -87,7 +86,6 @@ def test_serve_rerun_logs_each_answered_query(tmp_path, pipeline):
     from geomdet.clients import DetectClient, open_session
     from geomdet.io.rerun_view import RerunViewer
     from geomdet.service.server import DetectService, ViewedPipeline
-    from test_service import free_endpoint
 
     rrd = tmp_path / "serve.rrd"
     color, depth = read_color(MOSD / "learn0-color.png"), read_depth(MOSD / "learn0-depth.png")

@@ -11,7 +11,6 @@ import struct
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,9 +22,8 @@ from geomdet.io import ros2_messages as rm
 from geomdet.io.ros2 import Attachment, Node, Ros2Error, dds_type_name, topic_key
 from geomdet.io.ros2_bridge import Ros2Detector, Ros2Topics
 from geomdet.clients import open_session
-from test_service import free_endpoint
+from loopback import MOSD, free_endpoint
 
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
 CAM = json.loads((MOSD / "camera.json").read_text())
 WAIT = 30.0
 
