@@ -89,6 +89,19 @@ def _put(session, key, ts, msg, typename, seq):
                 attachment=struct.pack("<qqB", seq, time.time_ns(), 16) + gid)
 
 
+def _stream_until(replies: queue.Queue, send, wait: float = WAIT) -> int:
+    """Call send(seq) about once a second, as a camera driver streams, until `replies` holds something: a
+    subscriber's declaration can reach the camera's session after the node's liveliness tokens. The last seq."""
+    deadline, seq = time.monotonic() + wait, 0
+    while replies.empty() and time.monotonic() < deadline:
+        seq += 1
+        send(seq)
+        end = time.monotonic() + 1.0
+        while replies.empty() and time.monotonic() < end:
+            time.sleep(0.05)
+    return seq
+
+
 @pytest.mark.slow
 def test_detector_end_to_end_over_rmw_zenoh_keys(ts, pipeline):
     color, depth = read_color(MOSD / "learn0-color.png"), read_depth(MOSD / "learn0-depth.png")
@@ -120,13 +133,18 @@ def test_detector_end_to_end_over_rmw_zenoh_keys(ts, pipeline):
             info_key = f"0/{topics.info.strip('/')}/sensor_msgs::msg::dds_::CameraInfo_/" \
                        f"{ts.hash_rihs01(rm.CAMERA_INFO)}"
             stamp_ns = 1_700_000_000_250_000_000
-            _put(camera_s, info_key, ts, info_msg(ts, "ros2", stamp_ns, "color_optical", CAM), rm.CAMERA_INFO, 1)
-            time.sleep(0.5)
-            _put(camera_s, img_key(topics.depth), ts,
-                 image_msg(ts, "ros2", stamp_ns, "color_optical", depth, "16UC1"), rm.IMAGE, 1)
-            _put(camera_s, img_key(topics.color), ts,
-                 image_msg(ts, "ros2", stamp_ns + 4_000_000, "color_optical", color, "rgb8"), rm.IMAGE, 1)
-            got3, att3 = outputs["3d"].get(timeout=WAIT)
+            info = info_msg(ts, "ros2", stamp_ns, "color_optical", CAM)
+            depth_msg = image_msg(ts, "ros2", stamp_ns, "color_optical", depth, "16UC1")
+            color_msg = image_msg(ts, "ros2", stamp_ns + 4_000_000, "color_optical", color, "rgb8")
+
+            def send(seq):
+                _put(camera_s, info_key, ts, info, rm.CAMERA_INFO, seq)
+                time.sleep(0.2)
+                _put(camera_s, img_key(topics.depth), ts, depth_msg, rm.IMAGE, seq)
+                _put(camera_s, img_key(topics.color), ts, color_msg, rm.IMAGE, seq)
+
+            seq = _stream_until(outputs["3d"], send)
+            got3, att3 = outputs["3d"].get(timeout=1.0)
             got2, _ = outputs["2d"].get(timeout=WAIT)
             gotm, _ = outputs["markers"].get(timeout=WAIT)
             deadline = time.monotonic() + WAIT  # the worker counts a frame after publishing it
@@ -156,7 +174,7 @@ def test_detector_end_to_end_over_rmw_zenoh_keys(ts, pipeline):
     assert markers[0].action == 3 and len(markers) == 1 + 2 * len(want)  # DELETEALL, then a cube and a label each
     att = Attachment.decode(att3)
     assert att.sequence == 1 and len(att.gid) == 16 and abs(att.stamp_ns - time.time_ns()) < 60e9
-    assert stats["processed"] == 1 and stats["paired"] == 1 and stats["dropped"] == 0
+    assert stats["processed"] >= 1 and stats["processed"] + stats["dropped"] <= stats["paired"] <= seq
 
 
 @pytest.mark.slow
@@ -180,14 +198,19 @@ def test_serve_ros2_announces_detects_answers_detect_latest_and_stops_on_sigterm
             sub = s.declare_subscriber(f"7/geomdet/detections_3d/{dds_type_name(rm.DETECTION_3D)}/{DET3D_HASH}",
                                        lambda sample: out.put(sample.payload.to_bytes()))
             t_ns = 1_700_000_001_000_000_000
-            _put(s, f"7/cam/info/sensor_msgs::msg::dds_::CameraInfo_/{ts.hash_rihs01(rm.CAMERA_INFO)}", ts,
-                 info_msg(ts, "ros2", t_ns, "cam", CAM), rm.CAMERA_INFO, 1)
-            time.sleep(0.5)
-            _put(s, f"7/cam/depth/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}", ts,
-                 image_msg(ts, "ros2", t_ns, "cam", depth, "16UC1"), rm.IMAGE, 1)
-            _put(s, f"7/cam/color/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}", ts,
-                 image_msg(ts, "ros2", t_ns, "cam", color, "rgb8"), rm.IMAGE, 1)
-            msg = ts.deserialize_cdr(out.get(timeout=WAIT), rm.DETECTION_3D)
+            info = info_msg(ts, "ros2", t_ns, "cam", CAM)
+            depth_msg, color_msg = image_msg(ts, "ros2", t_ns, "cam", depth, "16UC1"), \
+                image_msg(ts, "ros2", t_ns, "cam", color, "rgb8")
+
+            def send(seq):
+                _put(s, f"7/cam/info/sensor_msgs::msg::dds_::CameraInfo_/{ts.hash_rihs01(rm.CAMERA_INFO)}", ts,
+                     info, rm.CAMERA_INFO, seq)
+                time.sleep(0.2)
+                _put(s, f"7/cam/depth/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}", ts, depth_msg, rm.IMAGE, seq)
+                _put(s, f"7/cam/color/sensor_msgs::msg::dds_::Image_/{IMAGE_HASH}", ts, color_msg, rm.IMAGE, seq)
+
+            _stream_until(out, send)
+            msg = ts.deserialize_cdr(out.get(timeout=1.0), rm.DETECTION_3D)
             assert [d.bbox.size.z for d in msg.detections] == pytest.approx(
                 [o.box_max[2] - o.box_min[2] for o in want])
             with DetectClient("cam0", session=s) as client:  # the ROS camera's frame, over geomdet's own keys
@@ -246,17 +269,21 @@ def test_detector_takes_compressed_colour_and_compressed_depth(ts, pipeline):
                 time.sleep(0.2)
             comp = f"sensor_msgs::msg::dds_::CompressedImage_/{ts.hash_rihs01(rm.COMPRESSED)}"
             t_ns = 1_700_000_002_000_000_000
-            _put(camera_s, f"0/cam/color/camera_info/sensor_msgs::msg::dds_::CameraInfo_/"
-                           f"{ts.hash_rihs01(rm.CAMERA_INFO)}", ts, info_msg(ts, "ros2", t_ns, "c", CAM),
-                 rm.CAMERA_INFO, 1)
-            time.sleep(0.5)
             fmt, data = encode_compressed_depth(depth)
-            _put(camera_s, f"0/cam/depth/image_raw/compressedDepth/{comp}", ts,
-                 compressed_msg(ts, "ros2", t_ns, "c", fmt, data), rm.COMPRESSED, 1)
             jpeg = cv2.imencode(".jpg", cv2.cvtColor(color, cv2.COLOR_RGB2BGR))[1].tobytes()
-            _put(camera_s, f"0/cam/color/image_raw/compressed/{comp}", ts,
-                 compressed_msg(ts, "ros2", t_ns, "c", "rgb8; jpeg compressed bgr8", jpeg), rm.COMPRESSED, 1)
-            msg = ts.deserialize_cdr(out.get(timeout=WAIT), rm.DETECTION_3D)
+
+            def send(seq):
+                _put(camera_s, f"0/cam/color/camera_info/sensor_msgs::msg::dds_::CameraInfo_/"
+                               f"{ts.hash_rihs01(rm.CAMERA_INFO)}", ts, info_msg(ts, "ros2", t_ns, "c", CAM),
+                     rm.CAMERA_INFO, seq)
+                time.sleep(0.2)
+                _put(camera_s, f"0/cam/depth/image_raw/compressedDepth/{comp}", ts,
+                     compressed_msg(ts, "ros2", t_ns, "c", fmt, data), rm.COMPRESSED, seq)
+                _put(camera_s, f"0/cam/color/image_raw/compressed/{comp}", ts,
+                     compressed_msg(ts, "ros2", t_ns, "c", "rgb8; jpeg compressed bgr8", jpeg), rm.COMPRESSED, seq)
+
+            _stream_until(out, send)
+            msg = ts.deserialize_cdr(out.get(timeout=1.0), rm.DETECTION_3D)
             assert node.stats()["bad_frames"] == 0
         sub.undeclare()
     assert len(msg.detections) == len(want) > 0
