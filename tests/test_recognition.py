@@ -452,18 +452,22 @@ def test_collect_from_zenoh_frames(tmp_path):
 
     def publish():
         with open_session(connect=[endpoint]) as session:
-            time.sleep(1.0)
+            publisher = session.declare_publisher("geomdet/testcam/frames")
+            deadline = time.monotonic() + 30.0  # until the collector's subscription has reached this session
+            while not publisher.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.05)
             for name in names:
-                session.put("geomdet/testcam/frames", encode_frame(
+                publisher.put(encode_frame(
                     read_color(MOSD / f"{name}-color.png"), read_depth(MOSD / f"{name}-depth.png"), camera,
                     frame_id=name))
                 time.sleep(0.2)
+            publisher.undeclare()
 
     t = threading.Thread(target=publish, daemon=True)
     t.start()
-    frames = collect.zenoh_frames("testcam", timeout=2.5, listen=[endpoint])
+    frames = collect.zenoh_frames("testcam", timeout=5.0, listen=[endpoint])
     stats = collect.collect(frames, "thing", tmp_path / "ds", "zenoh:testcam", progress=False)
-    t.join(5)
+    t.join(35)
     assert stats.frames == 2 and stats.saved + sum(stats.skipped.values()) == 2
 
 
