@@ -51,11 +51,35 @@ def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: f
                     max_fragment: float = 0.25) -> Detection:
     """`det` with the pieces of one recognised object rejoined by the rule of this module's docstring (the
     objects renumbered in their first piece's order, the label image with them). `frame`: the Frame `det`
-    came from; `classifier`: geomdet.recognition.Classifier (or anything with its ``classify``)."""
+    came from; `classifier`: geomdet.recognition.Classifier (or anything with its ``classify``). Every candidate
+    pair's joint crop is named in one batch; pairs that pass are joined transitively."""
     objs = det.objects
     if det.plane is None or frame.color is None or len(objs) < 2:
         return det
+    candidates = []
+    for i in range(len(objs)):
+        for j in range(i + 1, len(objs)):
+            a, b = (objs[i], objs[j]) if objs[i].n_points >= objs[j].n_points else (objs[j], objs[i])
+            fragment = b.n_points < max_fragment * a.n_points
+            if not (a.known or b.known) or (a.known and b.known and a.label != b.label and not fragment):
+                continue
+            if box_gap(a, b) <= max_gap:
+                candidates.append((i, j, a.label if a.known else b.label))
+    if not candidates:
+        return det
     camera = frame.camera
+    v, u = np.nonzero(det.labels > 0)
+    v, u = v[::4], u[::4]
+    points = camera.depth.deproject(np.stack([u, v], axis=1), frame.depth[v, u].astype(np.float64))
+    owner = det.labels[v, u].astype(np.int64) - 1
+    plane = PlaneFit(np.asarray(det.plane.normal), det.plane.d, np.zeros(0, bool))
+    crops, extents = [], []
+    for i, j, _ in candidates:
+        box = np.array([[min(objs[i].box[0], objs[j].box[0]), min(objs[i].box[1], objs[j].box[1]),
+                         max(objs[i].box[2], objs[j].box[2]), max(objs[i].box[3], objs[j].box[3])]])
+        crops.append(grow_boxes(box, border, camera.color.width, camera.color.height)[0].tolist())
+        extents.append(table_extent(points[(owner == i) | (owner == j)], plane)[0].tolist())
+    names = classifier.classify(frame.color, crops, extents=extents)
     parent = list(range(len(objs)))
 
     def root(k):
@@ -63,27 +87,13 @@ def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: f
             k = parent[k]
         return k
 
-    for i in range(len(objs)):
-        for j in range(i + 1, len(objs)):
-            a, b = objs[root(i)], objs[root(j)]
-            if a.n_points < b.n_points:
-                a, b = b, a
-            fragment = b.n_points < max_fragment * a.n_points
-            if root(i) == root(j) or not (a.known or b.known) or (
-                    a.known and b.known and a.label != b.label and not fragment):
-                continue
-            if box_gap(a, b) > max_gap:
-                continue
-            group = [k for k in range(len(objs)) if root(k) in (root(i), root(j))]
-            target = a.label if a.known else b.label
-            trial, _ = joined(det, group, frame.depth, camera, border, ("", 0.0, False))
-            name = classifier.classify(frame.color, [trial.crop], extents=[trial.extent])[0]
-            if name[2] and name[0] == target:
-                parent[max(root(i), root(j))] = min(root(i), root(j))
-                r = min(root(i), root(j))
-                merged, _ = joined(det, group, frame.depth, camera, border, name)
-                objs = list(objs)
-                objs[r] = merged  # the group's root holds the joined object from now on
+    best = {}
+    for (i, j, target), name in zip(candidates, names):
+        if name[2] and name[0] == target:
+            ri, rj = root(i), root(j)
+            if ri != rj:
+                parent[max(ri, rj)] = min(ri, rj)
+            best[min(ri, rj)] = name
     groups: dict[int, list[int]] = {}
     for k in range(len(objs)):
         groups.setdefault(root(k), []).append(k)
@@ -92,6 +102,10 @@ def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: f
     labels = np.zeros_like(det.labels)
     out = []
     for r, group in groups.items():
-        out.append(objs[r])
+        if len(group) == 1:
+            out.append(objs[r])
+        else:
+            name = next((best[k] for k in group if k in best), (objs[r].label, objs[r].score, objs[r].known))
+            out.append(joined(det, group, frame.depth, camera, border, name)[0])
         labels[np.isin(det.labels, [k + 1 for k in group])] = len(out)
     return Detection(out, det.plane, det.timing_ms, labels, det.warnings)
