@@ -10,7 +10,7 @@ OUT ?= out
 $(BIN)/geomdet: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e ".[test,plot]"
+	$(BIN)/pip install -q -e ".[test,plot,sim]"
 	touch $(BIN)/geomdet
 
 install: $(BIN)/geomdet

@@ -131,28 +131,32 @@ class DetectClient(_Base):
 
     def detect(self, color: np.ndarray | None, depth: np.ndarray, camera=None, *, timeout: float | None = None,
                frame_id: str = "", stamp: float | None = None, classes: Sequence[str] | None = None,
-               min_score: float | None = None, color_encoding: str = "raw", depth_encoding: str = "raw"
+               min_score: float | None = None, frame: str | None = None,
+               color_encoding: str = "raw", depth_encoding: str = "raw"
                ) -> DetectResult:
         """Detect objects in one frame.
 
         color: HxWx3 uint8 RGB (or None); depth: HxW uint16 (camera depth_scale units) or float32 metres, 0 = invalid;
         camera: camera.json dict or `geomdet.CameraModel` (None: the service's stored calibration);
-        classes/min_score: keep only these labels / scores at or above; *_encoding: "raw", "png" or "jpeg" (colour).
+        classes/min_score: keep only these labels / scores at or above; frame: "base" for positions, boxes and plane
+        in the robot's base frame (the camera needs ``camera_to_base``), "camera" or None for the depth camera's;
+        *_encoding: "raw", "png" or "jpeg" (colour).
         """
         payload = encode_frame(color, depth, camera, frame_id=frame_id, stamp=stamp, color_encoding=color_encoding,
                                depth_encoding=depth_encoding)
-        return self._detect(_params(classes, min_score, None), payload, timeout)
+        return self._detect(_params(classes, min_score, None, frame), payload, timeout)
 
     def detect_payload(self, payload: bytes, *, timeout: float | None = None, classes: Sequence[str] | None = None,
-                       min_score: float | None = None) -> DetectResult:
+                       min_score: float | None = None, frame: str | None = None) -> DetectResult:
         """Detect on an already encoded frame message (`geomdet.clients.wire.encode_frame`)."""
-        return self._detect(_params(classes, min_score, None), payload, timeout)
+        return self._detect(_params(classes, min_score, None, frame), payload, timeout)
 
     def detect_latest(self, *, timeout: float | None = None, classes: Sequence[str] | None = None,
-                      min_score: float | None = None, max_age: float | None = None) -> DetectResult:
+                      min_score: float | None = None, max_age: float | None = None,
+                      frame: str | None = None) -> DetectResult:
         """Detect on the latest frame a camera driver published on ``geomdet/<camera>/frames``; ``max_age``
         (seconds) refuses an older frame. The result's ``age_s`` says how old the frame was."""
-        return self._detect(_params(classes, min_score, max_age), b"", timeout)
+        return self._detect(_params(classes, min_score, max_age, frame), b"", timeout)
 
     def publish_frame(self, color: np.ndarray | None, depth: np.ndarray, camera=None, *, frame_id: str = "",
                       stamp: float | None = None, color_encoding: str = "raw", depth_encoding: str = "raw") -> None:
@@ -226,22 +230,24 @@ class AsyncDetectClient(_Base):
 
     async def detect(self, color: np.ndarray | None, depth: np.ndarray, camera=None, *,
                      timeout: float | None = None, frame_id: str = "", stamp: float | None = None,
-                     classes: Sequence[str] | None = None, min_score: float | None = None,
+                     classes: Sequence[str] | None = None, min_score: float | None = None, frame: str | None = None,
                      color_encoding: str = "raw", depth_encoding: str = "raw") -> DetectResult:
         """See `DetectClient.detect`."""
         payload = encode_frame(color, depth, camera, frame_id=frame_id, stamp=stamp, color_encoding=color_encoding,
                                depth_encoding=depth_encoding)
-        return await self._detect(_params(classes, min_score, None), payload, timeout)
+        return await self._detect(_params(classes, min_score, None, frame), payload, timeout)
 
     async def detect_payload(self, payload: bytes, *, timeout: float | None = None,
-                             classes: Sequence[str] | None = None, min_score: float | None = None) -> DetectResult:
+                             classes: Sequence[str] | None = None, min_score: float | None = None,
+                             frame: str | None = None) -> DetectResult:
         """See `DetectClient.detect_payload`."""
-        return await self._detect(_params(classes, min_score, None), payload, timeout)
+        return await self._detect(_params(classes, min_score, None, frame), payload, timeout)
 
     async def detect_latest(self, *, timeout: float | None = None, classes: Sequence[str] | None = None,
-                            min_score: float | None = None, max_age: float | None = None) -> DetectResult:
+                            min_score: float | None = None, max_age: float | None = None,
+                            frame: str | None = None) -> DetectResult:
         """See `DetectClient.detect_latest`."""
-        return await self._detect(_params(classes, min_score, max_age), b"", timeout)
+        return await self._detect(_params(classes, min_score, max_age, frame), b"", timeout)
 
     async def info(self, *, timeout: float | None = None) -> ServiceInfo:
         """See `DetectClient.info`."""
@@ -327,8 +333,12 @@ def _resolve_threadsafe(loop: asyncio.AbstractEventLoop, fut: asyncio.Future, va
         pass
 
 
-def _params(classes, min_score, max_age) -> dict[str, str]:
+def _params(classes, min_score, max_age, frame) -> dict[str, str]:
     params = {}
+    if frame is not None:
+        if frame not in ("camera", "base"):
+            raise ValueError(f"frame must be 'camera' or 'base', got {frame!r}")
+        params["frame"] = frame
     if classes is not None:
         classes = [classes] if isinstance(classes, str) else list(classes)
         if any("," in c or ";" in c for c in classes):

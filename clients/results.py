@@ -98,7 +98,9 @@ class DetectResult:
     """One detect reply.
 
     frame_id/stamp: echoed from the frame; age_s: for `detect_latest`, how long the service had held the frame;
-    instance: the answering service instance; latency_ms: round trip measured by this client; raw: the JSON.
+    instance: the answering service instance; latency_ms: round trip measured by this client; coordinates:
+    ``camera`` (positions, boxes and plane in the depth-camera frame) or ``base`` (the robot's base frame, asked for
+    with ``frame="base"``); raw: the JSON.
     """
 
     objects: tuple[Detection, ...]
@@ -110,6 +112,7 @@ class DetectResult:
     instance: str = ""
     latency_ms: float = 0.0
     warnings: tuple[str, ...] = ()
+    coordinates: str = "camera"
     raw: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
@@ -120,7 +123,8 @@ class DetectResult:
                    plane=Plane(tuple(float(x) for x in plane["normal"]), float(plane["d"])) if plane else None,
                    timing_ms=dict(d.get("timing_ms", {})), frame_id=str(frame.get("id", "")),
                    stamp=frame.get("stamp"), age_s=frame.get("age_s"), instance=str(d.get("instance", "")),
-                   latency_ms=latency_ms, warnings=tuple(d.get("warnings", ())), raw=d)
+                   latency_ms=latency_ms, warnings=tuple(d.get("warnings", ())),
+                   coordinates=str(d.get("coordinates", "camera")), raw=d)
 
     def of_class(self, *labels: str) -> list[Detection]:
         """The objects with one of these labels (all objects when none are given)."""

@@ -2,7 +2,8 @@
 
 The depth camera's intrinsics live at the top level of camera.json. Unregistered sensors add a ``color``
 block and a ``depth_to_color`` 4x4 rigid transform (p_color = R p_depth + t, metres, OpenCV axes:
-x right, y down, z forward). Registered data (colour already aligned to depth) has neither.
+x right, y down, z forward). Registered data (colour already aligned to depth) has neither. An optional ``camera_to_base`` 4x4 rigid transform
+places the depth camera in a robot's base frame (p_base = R p_depth + t, metres), so replies can be given there.
 """
 from __future__ import annotations
 
@@ -77,6 +78,20 @@ class Intrinsics:
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+def _rigid(T, name: str) -> np.ndarray:
+    """A read-only float64 copy of a 4x4 rigid transform; CameraError naming ``name`` when it is not one."""
+    T = np.array(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise CameraError(f"{name} must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
+        raise CameraError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise CameraError(f"{name} is not a rigid transform (its rotation is not orthonormal with det +1)")
+    T.setflags(write=False)
+    return T
+
+
 def _is_int(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool) or (isinstance(v, float) and v.is_integer())
 
@@ -91,29 +106,24 @@ def _num(v, name: str) -> float:
 class CameraModel:
     """An RGB-D camera: depth intrinsics, depth scale, colour intrinsics and the depth->colour transform.
 
-    ``color`` equals ``depth`` and ``depth_to_color`` is the identity for registered data.
+    ``color`` equals ``depth`` and ``depth_to_color`` is the identity for registered data; ``camera_to_base``
+    (None when unknown) maps depth-camera points into the robot's base frame.
     """
 
     depth: Intrinsics
     depth_scale: float = 0.001
     color: Intrinsics | None = None
     depth_to_color: np.ndarray = field(default_factory=lambda: np.eye(4))
+    camera_to_base: np.ndarray | None = None
 
     def __post_init__(self):
         if not (isinstance(self.depth_scale, (int, float)) and math.isfinite(self.depth_scale) and self.depth_scale > 0):
             raise CameraError(f"depth_scale must be a positive number (metres per depth unit), got {self.depth_scale!r}")
         if self.color is None:
             object.__setattr__(self, "color", self.depth)
-        T = np.asarray(self.depth_to_color, dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise CameraError(f"depth_to_color must be a finite 4x4 matrix, got shape {T.shape}")
-        R = T[:3, :3]
-        if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-            raise CameraError(f"depth_to_color last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-            raise CameraError("depth_to_color is not a rigid transform (its rotation is not orthonormal with det +1)")
-        T.setflags(write=False)
-        object.__setattr__(self, "depth_to_color", T)
+        object.__setattr__(self, "depth_to_color", _rigid(self.depth_to_color, "depth_to_color"))
+        if self.camera_to_base is not None:
+            object.__setattr__(self, "camera_to_base", _rigid(self.camera_to_base, "camera_to_base"))
 
     def __eq__(self, other) -> bool:
         return isinstance(other, CameraModel) and self.to_dict() == other.to_dict()
@@ -139,7 +149,13 @@ class CameraModel:
                 T = np.asarray(T, dtype=np.float64)
             except (TypeError, ValueError) as e:
                 raise CameraError(f"depth_to_color must be a 4x4 list of numbers: {e}") from None
-        return cls(depth=depth, depth_scale=float(scale), color=color, depth_to_color=T)
+        B = d.get("camera_to_base")
+        if B is not None:
+            try:
+                B = np.asarray(B, dtype=np.float64)
+            except (TypeError, ValueError) as e:
+                raise CameraError(f"camera_to_base must be a 4x4 list of numbers: {e}") from None
+        return cls(depth=depth, depth_scale=float(scale), color=color, depth_to_color=T, camera_to_base=B)
 
     @classmethod
     def load(cls, path: str | Path) -> "CameraModel":
@@ -161,6 +177,8 @@ class CameraModel:
         if not self.registered:
             d["color"] = self.color.to_dict()
             d["depth_to_color"] = self.depth_to_color.tolist()
+        if self.camera_to_base is not None:
+            d["camera_to_base"] = self.camera_to_base.tolist()
         return d
 
     @property
@@ -172,6 +190,13 @@ class CameraModel:
         """Transform (N, 3) points from the depth-camera frame to the colour-camera frame (metres)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         return p @ self.depth_to_color[:3, :3].T + self.depth_to_color[:3, 3]
+
+    def to_base(self, points: np.ndarray) -> np.ndarray:
+        """Transform (N, 3) depth-camera points (metres) into the robot's base frame; needs ``camera_to_base``."""
+        if self.camera_to_base is None:
+            raise CameraError("the camera has no camera_to_base transform (add it to camera.json)")
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return p @ self.camera_to_base[:3, :3].T + self.camera_to_base[:3, 3]
 
     def project_to_color(self, points: np.ndarray) -> np.ndarray:
         """Paper eq. 1: depth-frame points (N, 3, metres) -> colour-image pixels (N, 2)."""

@@ -16,6 +16,7 @@ COMMANDS = {
     "eval-seg": ("geomdet.evalseg", "evaluate segmentation against ground-truth masks"),
     "serve": ("geomdet.service.server", "serve detect queries over zenoh"),
     "loadtest": ("geomdet.clients.loadtest", "load-test a running detect service"),
+    "sim": ("geomdet.sim.pick", "simulated arm picks objects using only geomdet's replies (needs geomdet[sim])"),
 }
 
 

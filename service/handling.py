@@ -29,12 +29,15 @@ class DetectParams:
     """Selector parameters of a detect query (``geomdet/cam0/detect?classes=mug,bowl;min_score=0.5``).
 
     classes: keep only objects with these labels (None: all); min_score: keep objects scoring at least this;
-    max_age: for an empty-payload query, refuse a latest frame older than this (seconds).
+    max_age: for an empty-payload query, refuse a latest frame older than this (seconds); frame: coordinates of
+    positions, boxes and plane: ``camera`` (the depth camera's, default) or ``base`` (the robot's, through the
+    camera's ``camera_to_base``).
     """
 
     classes: tuple[str, ...] | None = None
     min_score: float | None = None
     max_age: float | None = None
+    frame: str = "camera"
 
 
 def parse_params(items) -> DetectParams:
@@ -43,15 +46,20 @@ def parse_params(items) -> DetectParams:
     for name, value in items:
         if name.startswith("_"):
             continue
-        if name not in ("classes", "min_score", "max_age"):
-            raise RequestError("bad_params", f"unknown parameter {name[:64]!r}; known: classes, min_score, max_age")
+        if name not in ("classes", "min_score", "max_age", "frame"):
+            raise RequestError("bad_params", f"unknown parameter {name[:64]!r}; known: classes, min_score, max_age, "
+                                             f"frame")
         values[name] = value
     classes = None
     if "classes" in values:
         classes = tuple(c for c in values["classes"].split(",") if c)
         if not classes:
             raise RequestError("bad_params", "classes must list at least one class name")
-    return DetectParams(classes, _number(values, "min_score", 0.0, 1.0), _number(values, "max_age", 0.0, math.inf))
+    frame = values.get("frame", "camera")
+    if frame not in ("camera", "base"):
+        raise RequestError("bad_params", f"frame must be 'camera' or 'base', got {frame[:64]!r}")
+    return DetectParams(classes, _number(values, "min_score", 0.0, 1.0), _number(values, "max_age", 0.0, math.inf),
+                        frame)
 
 
 def _number(values: dict, name: str, lo: float, hi: float) -> float | None:
@@ -76,16 +84,40 @@ def to_frame(wf: WireFrame, stored: CameraModel | None) -> Frame:
 
 
 def detect_reply(det: Detection, wf: WireFrame, params: DetectParams, *, instance: str, age_s: float | None,
-                 service_ms: float) -> dict:
-    """The reply JSON: DESIGN.md's detect JSON, filtered by the parameters, plus the frame echo and instance."""
+                 service_ms: float, camera: CameraModel | None = None) -> dict:
+    """The reply JSON: DESIGN.md's detect JSON, filtered by the parameters, plus the frame echo and instance;
+    with ``frame=base``, positions, 3D boxes and the plane in the robot's base frame (``camera``: the frame's
+    camera model, whose ``camera_to_base`` is used; RequestError ``bad_params`` when it has none)."""
     body = det.to_dict()
+    if params.frame == "base":
+        if camera is None or camera.camera_to_base is None:
+            raise RequestError("bad_params", "frame=base needs the camera's camera_to_base transform (camera.json), "
+                                             "and this frame's camera has none")
+        to_base(body, camera.camera_to_base)
     body["objects"] = [o for o in body["objects"]
                        if (params.classes is None or o["label"] in params.classes)
                        and (params.min_score is None or o["score"] >= params.min_score)]
     body["timing_ms"]["service"] = round(service_ms, 3)
     body["frame"] = {"id": wf.frame_id, "stamp": wf.stamp, "age_s": None if age_s is None else round(age_s, 4)}
     body["instance"] = instance
+    body["coordinates"] = params.frame
     return body
+
+
+def to_base(body: dict, camera_to_base: np.ndarray) -> None:
+    """Rewrite a detect JSON's positions, 3D boxes (the axis-aligned box around the moved box's corners) and plane
+    from the depth-camera frame into the base frame p_base = R p + t (metres), in place."""
+    R, t = camera_to_base[:3, :3], camera_to_base[:3, 3]
+    for o in body["objects"]:
+        o["position"] = (R @ np.asarray(o["position"], dtype=np.float64) + t).tolist()
+        lo, hi = np.asarray(o["box3d"]["min"], np.float64), np.asarray(o["box3d"]["max"], np.float64)
+        corners = np.array([[(lo, hi)[i >> k & 1][k] for k in range(3)] for i in range(8)]) @ R.T + t
+        o["box3d"] = {"min": corners.min(axis=0).tolist(), "max": corners.max(axis=0).tolist()}
+    plane = body.get("plane")
+    if plane is not None:
+        n = R @ np.asarray(plane["normal"], dtype=np.float64)
+        plane["normal"] = n.tolist()
+        plane["d"] = float(plane["d"] - n @ t)
 
 
 class LatestFrame:

@@ -168,13 +168,14 @@ class DetectService:
                 wf, age = self.latest.get(params.max_age)
             else:
                 wf, age = decode_frame(payload.to_bytes(), self.config.limits), None
-            det = pipeline.detect(to_frame(wf, self.calibration))
+            frame = to_frame(wf, self.calibration)
+            det = pipeline.detect(frame)
+            ms = (time.perf_counter() - t_arrival) * 1e3
+            body = detect_reply(det, wf, params, instance=self.instance, age_s=age, service_ms=ms, camera=frame.camera)
         except (WireError, RequestError) as e:
             return self._reply_err(query, e.code, e.message)
         except ValueError as e:  # FrameError and the pipeline's own checks
             return self._reply_err(query, "bad_frame", str(e))
-        ms = (time.perf_counter() - t_arrival) * 1e3
-        body = detect_reply(det, wf, params, instance=self.instance, age_s=age, service_ms=ms)
         if self._reply(query, key, json.dumps(body).encode()):
             self.stats.replied(ms)
 
@@ -228,6 +229,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (--listen/--connect override it)")
     parser.add_argument("--multicast", action="store_true", help="enable zenoh multicast scouting (off by default)")
     parser.add_argument("--camera", metavar="JSON", help="stored calibration (camera.json) for frames sent without one")
+    parser.add_argument("--proposal-config", metavar="JSON", help="ProposalConfig fields as a JSON object file (e.g. "
+                                                                  '{"split": false, "merge_occluded": false} for the '
+                                                                  "paper's pipeline); default: ProposalConfig()")
     parser.add_argument("--workers", type=int, default=2, help="detect queries processed at once (default 2)")
     parser.add_argument("--queue", type=int, default=4, help="queries that may wait for a worker (default 4)")
     parser.add_argument("--max-payload-mb", type=float, default=32.0, help="largest accepted frame message (MiB)")
@@ -249,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
         if args.replay and not args.replay_fps > 0:
             raise ValueError("--replay-fps must be positive")
         recorded = load_frames(args.replay) if args.replay else None
-        pipelines = build_pipelines(args.workers, args.device, args.model)
+        pipelines = build_pipelines(args.workers, args.device, args.model, load_proposal_config(args.proposal_config))
         if args.config and not os.path.isfile(args.config):
             raise FileNotFoundError(f"zenoh config file not found: {args.config}")
         listen = args.listen if args.listen is not None else ([] if args.config else [DEFAULT_ENDPOINT])
@@ -283,14 +287,38 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_pipelines(n: int, device: str, model: str | None) -> list:
-    """n warmed-up pipelines on ``device`` sharing one classifier (or none), whose onnxruntime threads split the
-    CPU cores between the workers. Raises ValueError/ImportError with a message for the user."""
+def load_proposal_config(path: str | None):
+    """ProposalConfig from a JSON object file of its fields (None: the defaults). Raises ValueError naming the
+    problem."""
+    from geomdet.pipeline import ProposalConfig
+
+    if path is None:
+        return ProposalConfig()
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except OSError as e:
+        raise ValueError(f"--proposal-config: cannot read {path}: {e}") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--proposal-config: {path} is not valid JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"--proposal-config: {path} must hold a JSON object of ProposalConfig fields")
+    try:
+        return ProposalConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"--proposal-config {path}: {e}") from None
+
+
+def build_pipelines(n: int, device: str, model: str | None, config=None) -> list:
+    """n warmed-up pipelines on ``device`` with ProposalConfig ``config`` (None: defaults) sharing one classifier
+    (or none), whose onnxruntime threads split the CPU cores between the workers. Raises ValueError/ImportError
+    with a message for the user."""
     from geomdet.pipeline import Pipeline, ProposalConfig
 
+    config = config or ProposalConfig()
     classifier = load_classifier(model, threads=max(1, (os.cpu_count() or 1) // n)) if model else None
     try:
-        pipelines = [Pipeline(ProposalConfig(), device=device, classifier=classifier) for _ in range(n)]
+        pipelines = [Pipeline(config, device=device, classifier=classifier) for _ in range(n)]
     except Exception as e:  # Warp raises plain exceptions for unknown or unavailable devices
         raise ValueError(f"cannot use device {device!r}: {e}") from None
     pipelines[0].warmup()

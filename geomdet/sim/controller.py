@@ -1,0 +1,90 @@
+"""The arm controller's view of the world: geomdet's detect replies and nothing else.
+
+It asks the service for the latest camera frame in the robot's base frame (``frame="base"``), picks the wanted
+object nearest the robot base, and turns its reply (position, table-frame extent, table plane) into a suction
+grasp: above the object's top along the table normal, then straight down against the normal.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from geomdet.clients import DetectClient, DetectError, DetectResult, Detection, Plane, ServiceBusy
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """A top-down suction grasp (metres, base frame): come to ``pre_grasp``, move along ``approach`` (minus the
+    table normal) past ``top`` (the object's highest point, from its extent) until the cup touches; ``height``:
+    the object's height above the table; ``obstacles``: the other objects' boxes [(min, max), ...]."""
+
+    label: str
+    position: np.ndarray
+    top: np.ndarray
+    approach: np.ndarray
+    pre_grasp: np.ndarray
+    height: float
+    obstacles: list
+
+
+def plan_grasp(obj: Detection, plane: Plane, others=(), clearance: float = 0.12) -> Grasp:
+    """Grasp an object from above, aimed at its 3D box's centre (the middle of what the camera sees, less biased
+    toward the camera than the centroid of the visible points); its top is that point's foot on the table plus
+    the object's height (extent[2]) along the normal; the pre-grasp point is ``clearance`` above the top."""
+    n = np.asarray(plane.normal, dtype=np.float64)
+    p = np.asarray(obj.box3d.center, dtype=np.float64)
+    height = obj.extent[2] if obj.extent is not None else 2 * plane.height(obj.position)
+    top = p - plane.height(p) * n + height * n
+    boxes = [(np.asarray(o.box3d.min), np.asarray(o.box3d.max)) for o in others if o is not obj]
+    return Grasp(obj.label, np.asarray(obj.position, dtype=np.float64), top, -n, top + clearance * n, float(height),
+                 boxes)
+
+
+@dataclass
+class Look:
+    """One fresh reply and what getting it cost: queries sent, their client-side round trips (ms)."""
+
+    result: DetectResult
+    queries: int
+    latencies_ms: list[float] = field(default_factory=list)
+
+
+class Perception:
+    """Fresh detect replies for a camera driver that publishes on ``geomdet/<camera>/frames``: after the driver
+    published frame ``frame_id``, `look` asks for the latest frame until the reply is for that frame."""
+
+    def __init__(self, client: DetectClient, classes: list[str] | None = None, timeout: float = 20.0):
+        self.client = client
+        self.classes = classes or None
+        self.timeout = timeout
+
+    def look(self, frame_id: str) -> Look:
+        """The reply for frame ``frame_id``; DetectError when the service does not deliver it within the timeout."""
+        deadline = time.monotonic() + self.timeout
+        queries, lat = 0, []
+        while True:
+            queries += 1
+            try:
+                r = self.client.detect_latest(classes=self.classes, frame="base", max_age=self.timeout, timeout=5.0)
+                lat.append(r.latency_ms)
+                if r.frame_id == frame_id:
+                    return Look(r, queries, lat)
+            except ServiceBusy:
+                pass
+            except DetectError as e:
+                if e.code not in ("no_frame", "timeout"):
+                    raise
+            if time.monotonic() > deadline:
+                raise DetectError("timeout", f"no reply for frame {frame_id!r} within {self.timeout} s")
+            time.sleep(0.01)
+
+
+def choose(result: DetectResult, skip: list[np.ndarray], skip_radius: float = 0.03) -> Detection | None:
+    """The object nearest the robot base (base-frame distance), ignoring those within ``skip_radius`` metres of
+    a position in ``skip`` (places that failed twice already)."""
+    def skipped(o: Detection) -> bool:
+        return any(np.linalg.norm(np.asarray(o.position) - s) < skip_radius for s in skip)
+
+    return min((o for o in result.objects if not skipped(o)), key=lambda o: o.distance, default=None)

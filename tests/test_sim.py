@@ -1,0 +1,197 @@
+"""The camera-to-base transform (camera.json, `frame=base` replies over zenoh) and the pick simulation
+(geomdet.sim): the simulated camera's geometry against PyBullet's own ground truth, and `geomdet sim pick` end to
+end with the service in its own process."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from geomdet.camera import CameraError, CameraModel
+from geomdet.clients import DetectClient, DetectError, open_session
+from geomdet.frame import Frame, read_color, read_depth
+from geomdet.pipeline import Pipeline
+from geomdet.service.handling import RequestError, detect_reply, parse_params
+from geomdet.service.server import DetectService, ServiceConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+MOSD = ROOT / "geomdet" / "data" / "mosd"
+YCB = Path(os.environ.get("GEOMDET_YCB") or ROOT.parent / "shared" / "data" / "ycb")
+
+
+def _pose(yaw: float, pitch: float, t) -> np.ndarray:
+    cz, sz, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+    T[:3, 3] = t
+    return T
+
+
+BASE_POSE = _pose(0.7, -2.1, [0.4, -0.1, 0.9])
+
+
+@pytest.fixture(scope="module")
+def mosd_frame():
+    cam = json.loads((MOSD / "camera.json").read_text())
+    cam["camera_to_base"] = BASE_POSE.tolist()
+    return read_color(MOSD / "learn0-color.png"), read_depth(MOSD / "learn0-depth.png"), cam
+
+
+@pytest.fixture(scope="module")
+def pipeline():
+    p = Pipeline()
+    p.warmup()
+    return p
+
+
+def test_camera_json_carries_camera_to_base():
+    d = json.loads((MOSD / "camera.json").read_text())
+    assert CameraModel.from_dict(d).camera_to_base is None
+    assert "camera_to_base" not in CameraModel.from_dict(d).to_dict()
+    cam = CameraModel.from_dict({**d, "camera_to_base": BASE_POSE.tolist()})
+    assert np.allclose(cam.camera_to_base, BASE_POSE)
+    assert CameraModel.from_dict(cam.to_dict()) == cam
+    p = np.array([[0.1, -0.2, 1.0], [0.0, 0.0, 0.5]])
+    assert np.allclose(cam.to_base(p), (BASE_POSE[:3, :3] @ p.T).T + BASE_POSE[:3, 3])
+    skew = BASE_POSE.copy()
+    skew[0, 0] *= 1.5
+    with pytest.raises(CameraError, match="camera_to_base"):
+        CameraModel.from_dict({**d, "camera_to_base": skew.tolist()})
+    with pytest.raises(CameraError, match="camera_to_base"):
+        CameraModel.from_dict({**d, "camera_to_base": [[1, 0, 0], [0, 1, 0]]})
+    with pytest.raises(CameraError, match="camera_to_base"):
+        CameraModel.from_dict(d).to_base(p)
+
+
+def test_reply_in_base_frame_matches_the_transformed_camera_reply(mosd_frame, pipeline):
+    color, depth, cam_json = mosd_frame
+    cam = CameraModel.from_dict(cam_json)
+    det = pipeline.detect(Frame.from_arrays(depth, color, cam))
+    assert det.objects, "the bundled frame has objects"
+
+    class Wire:  # what detect_reply reads of a decoded frame
+        frame_id, stamp = "f", None
+
+    cam_reply = detect_reply(det, Wire, parse_params([]), instance="i", age_s=None, service_ms=0.0, camera=cam)
+    base = detect_reply(det, Wire, parse_params([("frame", "base")]), instance="i", age_s=None, service_ms=0.0,
+                        camera=cam)
+    assert cam_reply["coordinates"] == "camera" and base["coordinates"] == "base"
+    R, t = BASE_POSE[:3, :3], BASE_POSE[:3, 3]
+    n_cam = np.array(cam_reply["plane"]["normal"])
+    for oc, ob in zip(cam_reply["objects"], base["objects"]):
+        assert np.allclose(ob["position"], R @ np.array(oc["position"]) + t, atol=1e-9)
+        corners = np.array(np.meshgrid(*zip(oc["box3d"]["min"], oc["box3d"]["max"]), indexing="ij")).reshape(3, -1)
+        moved = (R @ corners).T + t
+        assert np.allclose(ob["box3d"]["min"], moved.min(0)) and np.allclose(ob["box3d"]["max"], moved.max(0))
+        # heights above the table do not depend on the frame
+        h_cam = n_cam @ oc["position"] + cam_reply["plane"]["d"]
+        h_base = np.array(base["plane"]["normal"]) @ ob["position"] + base["plane"]["d"]
+        assert h_base == pytest.approx(h_cam, abs=1e-9)
+        assert ob["extent"] == oc["extent"] and ob["box"] == oc["box"]
+    with pytest.raises(RequestError, match="camera_to_base"):
+        detect_reply(det, Wire, parse_params([("frame", "base")]), instance="i", age_s=None, service_ms=0.0,
+                     camera=CameraModel.from_dict(json.loads((MOSD / "camera.json").read_text())))
+    with pytest.raises(RequestError, match="frame"):
+        parse_params([("frame", "world")])
+
+
+def test_frame_base_over_zenoh(mosd_frame, pipeline):
+    color, depth, cam_json = mosd_frame
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    session = open_session(listen=[endpoint])
+    service = DetectService(session, [pipeline], ServiceConfig(camera_id="simtest")).start()
+    try:
+        with DetectClient("simtest", connect=[endpoint], timeout=20) as client:
+            client.wait_for_service(timeout=20)
+            cam = client.detect(color, depth, cam_json)
+            base = client.detect(color, depth, cam_json, frame="base")
+            assert cam.coordinates == "camera" and base.coordinates == "base"
+            expect = CameraModel.from_dict(cam_json).to_base(np.array([o.position for o in cam.objects]))
+            assert np.allclose([o.position for o in base.objects], expect, atol=1e-9)
+            no_pose = {k: v for k, v in cam_json.items() if k != "camera_to_base"}
+            with pytest.raises(DetectError) as e:
+                client.detect(color, depth, no_pose, frame="base")
+            assert e.value.code == "bad_params" and "camera_to_base" in e.value.message
+            with pytest.raises(ValueError, match="frame"):
+                client.detect(color, depth, cam_json, frame="world")
+    finally:
+        service.close()
+        session.close()
+
+
+# -- the simulation ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cell():
+    from geomdet.sim.objects import list_meshes
+    from geomdet.sim.world import Cell
+
+    if not (YCB / "CLASSES.md").exists():
+        pytest.skip(f"YCB meshes not found at {YCB}")
+    c = Cell(list_meshes(YCB))
+    yield c
+    c.close()
+
+
+def test_sim_camera_sees_the_table_at_base_height_and_objects_where_physics_has_them(cell):
+    from geomdet.sim.camera import SimCamera
+
+    rng = np.random.default_rng(3)
+    objs = cell.new_scene(rng, ["005_tomato_soup_can", "036_wood_block", "024_bowl"])
+    cam = SimCamera(cell.pb)
+    color, depth, seg = cam.render(rng, noisy=False)
+    assert color.shape == (480, 640, 3) and depth.dtype == np.uint16
+    model = CameraModel.from_dict(cam.camera_json())
+    v, u = np.nonzero(depth > 0)
+    pts = model.to_base(model.depth.deproject(np.stack([u, v], 1), depth[v, u] * 1e-3))
+    table = seg[v, u] == cell.table
+    assert table.sum() > 50000
+    assert np.abs(pts[table, 2]).max() < 0.004  # the table top is z = 0 (mm quantisation, 1 m away)
+    assert not np.any(seg == cell.robot) and not np.any(seg == cell.tray), "arm and tray stay out of view"
+    for o in objs:
+        mine = seg[v, u] == o.body
+        assert mine.sum() > 200, o.name
+        lo, hi = cell.aabb(o)
+        assert np.all(pts[mine] >= lo - 0.006) and np.all(pts[mine] <= hi + 0.006), o.name
+    noisy = cam.render(rng)[1].astype(float)
+    both = (noisy > 0) & (depth > 0)
+    assert 0.0005 < np.std(noisy[both] - depth[both]) * 1e-3 < 0.01, "Kinect-like axial noise of a few mm"
+    assert (depth > 0).sum() - both.sum() > 1000, "the sensor model drops pixels (shadows, edges, holes)"
+
+
+@pytest.mark.slow
+def test_geomdet_sim_pick_runs_headless_and_classifies_every_failure(tmp_path):
+    if not (YCB / "CLASSES.md").exists():
+        pytest.skip(f"YCB meshes not found at {YCB}")
+    out = tmp_path / "pick.json"
+    proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "sim", "pick", "--scenes", "2", "--objects", "2-4",
+                           "--seed", "5", "--configs", "default", "--ycb", str(YCB), "--json", str(out), "--record",
+                           str(tmp_path / "rec"), "--record-scenes", "1", "-q"],
+                          capture_output=True, text=True, timeout=420)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "placed in the tray" in proc.stdout
+    (row,) = json.loads(out.read_text())
+    assert row["scenes"] == 2 and 4 <= row["objects"] <= 8
+    assert row["placed"] + sum(row["object_failures"].values()) == row["objects"], "every object accounted for"
+    assert row["succeeded"] + sum(row["attempt_failures"].values()) == row["attempts"], "every pick classified"
+    assert row["placed"] >= row["objects"] // 2
+    assert row["queries_per_pick"] >= 1 and row["latency_ms_per_pick"]["p50"] > 0
+    assert (tmp_path / "rec" / "default" / "strip.png").is_file()
+
+
+def test_geomdet_sim_pick_refuses_bad_options(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "sim", "pick", "--configs", "nonsense", "-q"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "nonsense" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "sim", "pick", "--ycb", str(tmp_path), "-q"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "textured.obj" in proc.stderr
