@@ -38,9 +38,9 @@ class ArmConfig:
     """Motion limits and tolerances. Lengths in metres, angles in radians, speeds in metres per second."""
 
     ik_tolerance: float = 0.01
-    descend_speed: float = 0.1
-    lift_speed: float = 0.25
-    carry_s: float = 1.2
+    descend_speed: float = 0.15
+    lift_speed: float = 0.4
+    carry_s: float = 0.8
     seal_angle: float = math.radians(45)
     max_force: float = 240.0
 
@@ -138,7 +138,8 @@ class PandaArm:
 
     def clearest_yaw(self, target, obstacles, seed) -> float:
         """The hand yaw (of YAWS) whose wrist, hand and fingers, with the cup at ``target``, stay farthest from the
-        obstacle boxes [(min, max), ...] (metres, base frame); Unreachable when no yaw reaches ``target``."""
+        obstacles, upright cylinders [(centre xy, radius, top z), ...] (metres, base frame); Unreachable when no yaw
+        reaches ``target``."""
         best, best_gap = None, -np.inf
         for yaw in YAWS:
             try:
@@ -148,8 +149,8 @@ class PandaArm:
             gap = np.inf
             for link in WRIST_LINKS:
                 lo, hi = (np.array(v) for v in self.ik.getAABB(self.ik_robot, link))
-                for olo, ohi in obstacles:
-                    gap = min(gap, _box_gap(lo, hi, olo, ohi))
+                for centre, radius, top in obstacles:
+                    gap = min(gap, _cylinder_gap(lo, hi, centre, radius, top))
             if gap > best_gap + 1e-4:
                 best, best_gap = yaw, gap
         if best is None:
@@ -176,7 +177,7 @@ class PandaArm:
             s = i / n
             self._command(q0 + (np.asarray(q) - q0) * (3 * s * s - 2 * s * s * s))
             self.cell.step()
-        self.cell.step(int(0.1 / self.cell.config.time_step))
+        self.cell.step(int(0.05 / self.cell.config.time_step))
 
     def linear(self, start, end, speed: float, stop_on_contact: bool = False):
         """Move the cup in a straight line (physics); with stop_on_contact, stop at the first robot contact and
@@ -188,14 +189,17 @@ class PandaArm:
         q = self.joints()
         for i in range(1, n + 1):
             if i % 4 == 1 or i == n:
-                q = self.solve(start + (end - start) * i / n, seed=q)
+                try:
+                    q = self.solve(start + (end - start) * i / n, seed=q)
+                except Unreachable:  # the path leaves the arm's reach: stop where it is
+                    break
             self._command(q)
             self.cell.step()
             if stop_on_contact:
                 hit = self._contact()
                 if hit is not None:
                     return hit
-        for _ in range(int(0.15 / dt)):
+        for _ in range(int(0.1 / dt)):
             self.cell.step()
             if stop_on_contact and (hit := self._contact()) is not None:
                 return hit
@@ -232,9 +236,11 @@ class PandaArm:
         self.grip, self.held = None, None
 
 
-def _box_gap(lo, hi, olo, ohi) -> float:
-    """Distance (metres) between two axis-aligned boxes; minus their smallest overlap when they intersect."""
-    sep = np.maximum(olo - hi, lo - ohi)
-    if np.all(sep < 0):
-        return float(sep.max())
-    return float(np.linalg.norm(np.maximum(sep, 0.0)))
+def _cylinder_gap(lo, hi, centre, radius: float, top: float) -> float:
+    """Distance (metres) from an axis-aligned box to an upright cylinder standing on z = 0; minus the overlap
+    (the smaller of the horizontal and the vertical) when they intersect."""
+    d_xy = float(np.linalg.norm(np.maximum(0.0, np.maximum(lo[:2] - centre, centre - hi[:2])))) - radius
+    d_z = float(lo[2] - top)
+    if d_xy < 0 and d_z < 0:
+        return max(d_xy, d_z)
+    return float(np.hypot(max(d_xy, 0.0), max(d_z, 0.0)))

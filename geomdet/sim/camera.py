@@ -62,7 +62,7 @@ class SimCamera:
         """(colour, depth mm, body ids with -1 = none) of the current scene."""
         c = self.config
         _, _, rgba, zbuf, seg = self.pb.getCameraImage(c.width, c.height, self._view, self._proj,
-                                                       renderer=self.pb.ER_TINY_RENDERER, shadow=1,
+                                                       renderer=self.pb.ER_TINY_RENDERER, shadow=0,
                                                        lightDirection=[0.4, -0.3, 1.0])
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(c.height, c.width, 4)
         zbuf = np.asarray(zbuf, dtype=np.float32).reshape(c.height, c.width)

@@ -18,7 +18,8 @@ from geomdet.clients import DetectClient, DetectError, DetectResult, Detection, 
 class Grasp:
     """A top-down suction grasp (metres, base frame): come to ``pre_grasp``, move along ``approach`` (minus the
     table normal) past ``top`` (the object's highest point, from its extent) until the cup touches; ``height``:
-    the object's height above the table; ``obstacles``: the other objects' boxes [(min, max), ...]."""
+    the object's height above the table; ``obstacles``: the other objects as upright cylinders
+    [(centre xy, radius, top z), ...] (see `obstacle`)."""
 
     label: str
     position: np.ndarray
@@ -37,9 +38,23 @@ def plan_grasp(obj: Detection, plane: Plane, others=(), clearance: float = 0.12)
     p = np.asarray(obj.box3d.center, dtype=np.float64)
     height = obj.extent[2] if obj.extent is not None else 2 * plane.height(obj.position)
     top = p - plane.height(p) * n + height * n
-    boxes = [(np.asarray(o.box3d.min), np.asarray(o.box3d.max)) for o in others if o is not obj]
+    boxes = [obstacle(o, plane) for o in others if o is not obj]
     return Grasp(obj.label, np.asarray(obj.position, dtype=np.float64), top, -n, top + clearance * n, float(height),
                  boxes)
+
+
+def obstacle(obj: Detection, plane: Plane) -> tuple[np.ndarray, float, float]:
+    """An object as an upright cylinder for clearance checks (metres, base frame with z up): centre (x, y) of its
+    3D box, radius half its table-frame width (the replies carry no orientation), top at its height above the
+    table. The base-frame box itself is looser: it bounds the camera-frame box's turned corners."""
+    c = np.asarray(obj.box3d.center, dtype=np.float64)
+    if obj.extent is not None:
+        radius, height = obj.extent[0] / 2, obj.extent[2]
+    else:
+        size = np.asarray(obj.box3d.size)
+        radius, height = float(max(size[:2]) / 2), float(size[2])
+    top = c - plane.height(c) * np.asarray(plane.normal) + height * np.asarray(plane.normal)
+    return c[:2], float(radius), float(top[2])
 
 
 @dataclass
@@ -60,11 +75,17 @@ class Perception:
         self.classes = classes or None
         self.timeout = timeout
 
-    def look(self, frame_id: str) -> Look:
-        """The reply for frame ``frame_id``; DetectError when the service does not deliver it within the timeout."""
-        deadline = time.monotonic() + self.timeout
+    def look(self, frame_id: str, republish=None, period: float = 0.5) -> Look:
+        """The reply for frame ``frame_id``; DetectError when the service does not deliver it within the timeout.
+        ``republish()`` (the camera driver sending the frame again, as a streaming camera would) is called every
+        ``period`` seconds while the service has not seen the frame: a put may be dropped under load."""
+        t0 = time.monotonic()
+        deadline, again = t0 + self.timeout, t0 + period
         queries, lat = 0, []
         while True:
+            if republish is not None and time.monotonic() > again:
+                republish()
+                again = time.monotonic() + period
             queries += 1
             try:
                 r = self.client.detect_latest(classes=self.classes, frame="base", max_age=self.timeout, timeout=5.0)
@@ -74,7 +95,7 @@ class Perception:
             except ServiceBusy:
                 pass
             except DetectError as e:
-                if e.code not in ("no_frame", "timeout"):
+                if e.code not in ("no_frame", "stale_frame", "timeout"):
                     raise
             if time.monotonic() > deadline:
                 raise DetectError("timeout", f"no reply for frame {frame_id!r} within {self.timeout} s")

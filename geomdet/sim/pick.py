@@ -28,7 +28,7 @@ import numpy as np
 CAUSES = ("not_found", "wrong_class", "position_off", "merged", "unreachable", "dropped", "knocked_off")
 """Why an object was not placed: the service never reported it; it carried another label than asked; the cup
 met no object face where the reply put it; the reply's box held two or more objects; no joint angles reach the
-grasp; the cup held it but it did not end in the tray; it left the table without being held."""
+grasp, or the hand or wrist hit a neighbour on the way down; the cup held it but it did not end in the tray; it left the table without being held."""
 PAPER = {"split": False, "merge_occluded": False}
 """The paper's pipeline: geomdet's proposal stages without the two beyond-paper stages."""
 
@@ -108,7 +108,7 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
         color, depth, _ = camera.render(rng)
         frame_id = f"scene{scene}-look{k}"
         publish(color, depth, frame_id)
-        look = perception.look(frame_id)
+        look = perception.look(frame_id, republish=lambda: publish(color, depth, frame_id))
         result = look.result
         remaining = [o for o in objs if o not in placed and cell.on_table(o)]
         skip = [p for p in fails if sum(np.linalg.norm(p - q) < 0.03 for q in fails) >= 2]
@@ -126,6 +126,7 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
             cause = "unreachable"
             arm.release()
             arm.set_joints(PARK)
+            cell.settle(1.0, min_s=0.1)
         held_obj = by_body.get(held)
         ok = cause is None and held_obj is not None and cell.in_tray(held_obj)
         if ok:
@@ -157,7 +158,7 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
 
 def _execute(cell, arm, grasp, slot: int):
     """Reach, descend, seal, lift, carry to tray slot ``slot`` and release; (cause or None, sealed, held body)."""
-    from .arm import PARK, REST
+    from .arm import FINGERS, PARK, REST
 
     cfg = cell.config
     low = grasp.top + max(grasp.height - 0.015, 0.0) * grasp.approach  # down to 1.5 cm above the table at most
@@ -168,6 +169,7 @@ def _execute(cell, arm, grasp, slot: int):
     cell.step(12)
     hit = arm.linear(grasp.pre_grasp, low, arm.config.descend_speed, stop_on_contact=True)
     sealed = hit is not None and arm.seal(hit, grasp.approach)
+    blocked = not sealed and hit is not None and hit[4] not in FINGERS and hit[0] not in (cell.table, cell.tray)
     here = arm.tcp()
     lift = here.copy()
     lift[2] = min(max(grasp.top[2] + 0.1, 0.3 + grasp.height), 0.6)
@@ -176,16 +178,31 @@ def _execute(cell, arm, grasp, slot: int):
         arm.linear(here, lift, arm.config.lift_speed)
     else:
         arm.linear(here, lift, arm.config.lift_speed)
-        above = np.array([*tray_slot(cfg, slot), lift[2]])
-        arm.move_physics(arm.solve(above, seed=arm.joints()), arm.config.carry_s)
+        above, q_above = _tray_approach(arm, cfg, slot, lift[2])
+        arm.move_physics(q_above, arm.config.carry_s)
         release = above.copy()
         release[2] = grasp.height + 0.04
         arm.linear(arm.tcp(), release, arm.config.lift_speed)
         arm.release()
-        cell.step(int(0.3 / cfg.time_step))
+        cell.step(int(0.2 / cfg.time_step))
     arm.set_joints(PARK)
-    cell.settle(1.0, min_s=0.2)
-    return None, sealed, held
+    cell.settle(0.8, min_s=0.1)
+    return ("unreachable" if blocked else None), sealed, held
+
+
+def _tray_approach(arm, cfg, slot: int, z: float):
+    """A point above the tray the arm reaches with the object held, and its joint angles: the slot at the lift
+    height, else lower, else the tray's centre. Unreachable when none is."""
+    from .arm import Unreachable
+
+    for xy in (tray_slot(cfg, slot), cfg.tray):
+        for h in (z, 0.45, 0.35):
+            p = np.array([*xy, min(z, h)])
+            try:
+                return p, arm.solve(p, seed=arm.joints())
+            except Unreachable:
+                continue
+    raise Unreachable("no point above the tray is reachable")
 
 
 def tray_slot(cfg, k: int) -> tuple[float, float]:
@@ -252,8 +269,9 @@ def stop_service(proc: subprocess.Popen) -> None:
             proc.wait(5)
 
 
-def run_config(name: str, proposal: dict, args, meshes, work: Path) -> dict:
-    """All scenes under one proposal configuration; the summary row and every attempt."""
+def run_config(name: str, proposal: dict, args, meshes, work: Path, done: list[dict] = ()) -> dict:
+    """All scenes under one proposal configuration; the summary row and every attempt. ``done``: rows of
+    configurations already run (written with this one's to ``--json``)."""
     from tqdm import tqdm
 
     from geomdet.clients import DetectClient, DetectError
@@ -264,7 +282,7 @@ def run_config(name: str, proposal: dict, args, meshes, work: Path) -> dict:
     from .world import Cell
 
     port = free_port()
-    camera_id = "sim"
+    camera_id = f"sim{os.getpid()}"  # runs side by side must never answer each other
     proc = start_service(camera_id, port, proposal, args.model, work / f"serve-{name}.log", args.workers)
     cell = Cell(meshes)
     arm = PandaArm(cell)
@@ -291,6 +309,8 @@ def run_config(name: str, proposal: dict, args, meshes, work: Path) -> dict:
                 chosen = [names[i] for i in rng.choice(len(names), n, replace=False)]
                 scenes.append(run_scene(cell, arm, camera, perception, publish, rng, s, chosen, args.want,
                                         record if (record and s < args.record_scenes) else None))
+                if args.json:  # after every scene, so that an interrupted run keeps what it measured
+                    write_json(args.json, [*done, summarize(name, proposal, scenes)])
     finally:
         arm.close()
         cell.close()
@@ -363,6 +383,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="FILE", help="write the summaries and every attempt as JSON")
     p.add_argument("--service-timeout", type=float, default=120.0, help="seconds to wait for the service to start")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    t = sub.add_parser("table", help="one results table from the --json files of several runs")
+    t.add_argument("files", nargs="+", metavar="JSON")
 
 
 def _range(text: str) -> tuple[int, int]:
@@ -396,6 +418,18 @@ def _configs(text: str) -> list[tuple[str, dict]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.sim_command == "table":
+        try:
+            rows = [r for f in args.files for r in json.loads(Path(f).read_text())]
+        except (OSError, json.JSONDecodeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(table(rows))
+        return 0
+    return run_pick(args)
+
+
+def run_pick(args: argparse.Namespace) -> int:
     from geomdet.pipeline import ProposalConfig
 
     from .objects import SimError, list_meshes
@@ -423,14 +457,20 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="geomdet-sim-") as tmp:
         for name, proposal in configs:
             try:
-                rows.append(run_config(name, proposal, args, meshes, Path(tmp)))
+                rows.append(run_config(name, proposal, args, meshes, Path(tmp), rows))
             except (RuntimeError, OSError) as e:
                 print(f"error: {e}", file=sys.stderr)
                 return 1
     print(table(rows))
     if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1, default=_plain))
+        write_json(args.json, rows)
     return 0
+
+
+def write_json(path, rows: list[dict]) -> None:
+    tmp = Path(f"{path}.tmp")
+    tmp.write_text(json.dumps(rows, indent=1, default=_plain))
+    tmp.replace(path)
 
 
 def _plain(x):

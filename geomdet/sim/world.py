@@ -100,13 +100,13 @@ class Cell:
             self.pb.removeBody(o.body)
         self.objects = []
 
-    def new_scene(self, rng: np.random.Generator, names: list[str], settle_s: float = 3.0) -> list[SimObject]:
+    def new_scene(self, rng: np.random.Generator, names: list[str], settle_s: float = 2.0) -> list[SimObject]:
         """Drop the named meshes on the table (random yaw, some on their side, some touching or stacked on an
         earlier one) and let them settle; objects that leave the drop region's table are removed."""
         self.clear()
         for name in names:
             self._drop(rng, name)
-            self.step(int(0.25 / self.config.time_step))
+            self.step(int(0.15 / self.config.time_step))
         self.settle(settle_s)
         for o in list(self.objects):
             if not self.on_table(o):
