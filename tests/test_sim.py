@@ -188,6 +188,7 @@ def test_geomdet_sim_pick_runs_headless_and_classifies_every_failure(tmp_path):
     assert (tmp_path / "rec" / "default" / "strip.png").is_file()
 
 
+@pytest.mark.slow
 def test_geomdet_sim_pick_refuses_bad_options(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "sim", "pick", "--configs", "nonsense", "-q"],
                           capture_output=True, text=True, timeout=120)
@@ -195,3 +196,23 @@ def test_geomdet_sim_pick_refuses_bad_options(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "sim", "pick", "--ycb", str(tmp_path), "-q"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "textured.obj" in proc.stderr
+
+
+@pytest.mark.slow
+def test_geomdet_serve_refuses_a_bad_proposal_config(tmp_path):
+    bad = tmp_path / "p.json"
+    bad.write_text('{"split": false, "no_such_field": 1}')
+    for arg, words in ((bad, "no_such_field"), (tmp_path / "missing.json", "cannot read")):
+        proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "serve", "--proposal-config", str(arg),
+                               "--listen", "tcp/127.0.0.1:0"], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and words in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_geomdet_sim_pick_gives_up_on_a_service_that_does_not_come_up():
+    if not (YCB / "CLASSES.md").exists():
+        pytest.skip(f"YCB meshes not found at {YCB}")
+    proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "sim", "pick", "--scenes", "1", "--configs", "paper",
+                           "--ycb", str(YCB), "--service-timeout", "0.01", "-q"],
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 1 and "did not come up" in proc.stderr, proc.stderr[-2000:]

@@ -102,10 +102,13 @@ class Perception:
             time.sleep(0.01)
 
 
-def choose(result: DetectResult, skip: list[np.ndarray], skip_radius: float = 0.03) -> Detection | None:
-    """The object nearest the robot base (base-frame distance), ignoring those within ``skip_radius`` metres of
-    a position in ``skip`` (places that failed twice already)."""
-    def skipped(o: Detection) -> bool:
-        return any(np.linalg.norm(np.asarray(o.position) - s) < skip_radius for s in skip)
+def choose(result: DetectResult, failed: list[np.ndarray], radius: float = 0.03) -> Detection | None:
+    """The object to pick next: the one nearest the robot base (base-frame distance) among those with the fewest
+    failed picks within ``radius`` metres of their position (``failed``: where picks failed), so that an object
+    the hand could not reach past a neighbour waits until the neighbour is gone; never one that failed twice."""
+    def fails(o: Detection) -> int:
+        return sum(np.linalg.norm(np.asarray(o.position) - f) < radius for f in failed)
 
-    return min((o for o in result.objects if not skipped(o)), key=lambda o: o.distance, default=None)
+    ranked = [(fails(o), o.distance, i) for i, o in enumerate(result.objects)]
+    best = min((r for r in ranked if r[0] < 2), default=None)
+    return None if best is None else result.objects[best[2]]

@@ -111,8 +111,7 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
         look = perception.look(frame_id, republish=lambda: publish(color, depth, frame_id))
         result = look.result
         remaining = [o for o in objs if o not in placed and cell.on_table(o)]
-        skip = [p for p in fails if sum(np.linalg.norm(p - q) < 0.03 for q in fails) >= 2]
-        target = choose(result, skip) if result.plane is not None else None
+        target = choose(result, fails) if result.plane is not None else None
         if target is None:
             break
         t0 = time.perf_counter()
@@ -174,10 +173,8 @@ def _execute(cell, arm, grasp, slot: int):
     lift = here.copy()
     lift[2] = min(max(grasp.top[2] + 0.1, 0.3 + grasp.height), 0.6)
     held = arm.held
-    if not sealed:
-        arm.linear(here, lift, arm.config.lift_speed)
-    else:
-        arm.linear(here, lift, arm.config.lift_speed)
+    arm.linear(here, lift, arm.config.lift_speed)
+    if sealed:
         above, q_above = _tray_approach(arm, cfg, slot, lift[2])
         arm.move_physics(q_above, arm.config.carry_s)
         release = above.copy()
@@ -430,6 +427,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_pick(args: argparse.Namespace) -> int:
+    from geomdet.clients import DetectError
     from geomdet.pipeline import ProposalConfig
 
     from .objects import SimError, list_meshes
@@ -458,9 +456,12 @@ def run_pick(args: argparse.Namespace) -> int:
         for name, proposal in configs:
             try:
                 rows.append(run_config(name, proposal, args, meshes, Path(tmp), rows))
-            except (RuntimeError, OSError) as e:
+            except (RuntimeError, OSError, DetectError) as e:
                 print(f"error: {e}", file=sys.stderr)
                 return 1
+            except KeyboardInterrupt:
+                print("interrupted; the service was stopped", file=sys.stderr)
+                return 130
     print(table(rows))
     if args.json:
         write_json(args.json, rows)
