@@ -223,15 +223,17 @@ def _record(folder: Path, color: np.ndarray, result, target, att: Attempt) -> No
     cv2.imwrite(str(folder / f"scene{att.scene:03d}-pick{att.index:02d}.png"), img)
 
 
-def write_strip(folder: Path, out: Path, n: int = 6, width: int = 320) -> None:
-    """The first ``n`` recorded pick pictures of ``folder`` side by side, each ``width`` pixels wide."""
+def write_strip(folder: Path, out: Path, n: int = 6, width: int = 320, columns: int = 3) -> None:
+    """The first ``n`` recorded pick pictures of ``folder`` in rows of ``columns``, each ``width`` pixels wide."""
     import cv2
 
     files = sorted(folder.glob("scene*-pick*.png"))[:n]
     if not files:
         return
     tiles = [cv2.resize(cv2.imread(str(f)), (width, width * 3 // 4), interpolation=cv2.INTER_AREA) for f in files]
-    cv2.imwrite(str(out), np.concatenate(tiles, axis=1))
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % columns)
+    rows = [np.concatenate(tiles[i:i + columns], axis=1) for i in range(0, len(tiles), columns)]
+    cv2.imwrite(str(out), np.concatenate(rows, axis=0))
 
 
 # -- one configuration: service process + simulator ----------------------------------------------------------
