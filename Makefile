@@ -1,16 +1,18 @@
 # Quick start:  make demo   (venv + install + detect on the bundled mOSD frames)
-#               make test   (venv + install + pytest)
+#               make test   (venv + install + pytest, everything)
+#               make quick  (the tests not marked slow: about a minute)
+# All three install every extra (training, synthesis, bench, ROS bags, RealSense, Rerun, PyBullet sim); a robot needs only `pip install .`
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: demo test install bench clean
+.PHONY: demo test quick install bench clean
 
 $(BIN)/geomdet: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e ".[test,plot,sim]"
+	$(BIN)/pip install -q -e ".[all,test]"
 	touch $(BIN)/geomdet
 
 install: $(BIN)/geomdet
@@ -24,6 +26,9 @@ demo: install
 
 test: install
 	$(BIN)/python -m pytest tests
+
+quick: install
+	$(BIN)/python -m pytest -m "not slow" tests
 
 bench: install
 	$(BIN)/geomdet bench

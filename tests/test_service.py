@@ -4,12 +4,10 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,16 +20,9 @@ from geomdet.frame import read_color, read_depth
 from geomdet.pipeline import Pipeline, ProposalConfig
 from geomdet.result import Detection
 from geomdet.service.server import DetectService, ServiceConfig
+from loopback import MOSD, WAIT, free_endpoint
 
-MOSD = Path(__file__).resolve().parent.parent / "geomdet" / "data" / "mosd"
 CAMERA = json.loads((MOSD / "camera.json").read_text())
-WAIT = 20.0  # generous bound for anything that should happen "soon"; never a measured time
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture(scope="module")
@@ -227,12 +218,13 @@ def test_info_describes_the_instance(pipelines, frame):
         info, _ = get(s, "geomdet/kitchen/info")
     assert info["camera_id"] == "kitchen" and info["instance"] == svc.instance and info["device"] == "cpu"
     assert info["version"] and info["wire_version"] == wire.VERSION and info["model"] is None
-    assert info["classes"] == [] and info["params"]["leaf_size"] == ProposalConfig().leaf_size
+    assert info["classes"] == [] and info["params"] == ProposalConfig().to_dict()
     assert info["counters"]["queries"] == 1 and info["counters"]["replies"] == 1
     assert info["latency_ms"]["n"] == 1 and info["latency_ms"]["p50"] > 0
     assert info["cpu_s"] > 0 and info["workers"] == 1
 
 
+@pytest.mark.slow
 def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
     color, depth = frame
     endpoint = free_endpoint()
@@ -254,6 +246,7 @@ def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
     assert "stopped after" in out, out
 
 
+@pytest.mark.slow
 def test_geomdet_serve_reports_a_missing_model(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "serve", "--listen", free_endpoint(),
                            "--model", str(tmp_path / "nope")], capture_output=True, text=True, timeout=120)

@@ -198,6 +198,25 @@ def test_geomdet_sim_pick_refuses_bad_options(tmp_path):
     assert proc.returncode == 2 and "textured.obj" in proc.stderr
 
 
+def test_proposal_config_file_reads_the_paper_nested_and_flat_keys(tmp_path):
+    """`--configs paper` writes ProposalConfig.paper() in the nested form that serve --proposal-config reads back
+    unchanged; the flat keys of earlier versions still switch only their stages."""
+    from dataclasses import replace
+
+    from geomdet.config import ProposalConfig
+    from geomdet.service.server import load_proposal_config
+    from geomdet.sim.pick import _configs
+
+    [(name, paper)] = _configs("paper")
+    (tmp_path / "paper.json").write_text(json.dumps(paper))
+    assert name == "paper" and load_proposal_config(str(tmp_path / "paper.json")) == ProposalConfig.paper()
+    (tmp_path / "flat.json").write_text('{"split": false, "merge_occluded": false}')
+    full = ProposalConfig()
+    assert load_proposal_config(str(tmp_path / "flat.json")) == replace(
+        full, split=replace(full.split, enabled=False), merge=replace(full.merge, enabled=False))
+    assert load_proposal_config(None) == full
+
+
 @pytest.mark.slow
 def test_geomdet_serve_refuses_a_bad_proposal_config(tmp_path):
     bad = tmp_path / "p.json"

@@ -9,10 +9,12 @@ import pytest
 
 from geomdet import CameraModel, Frame
 from geomdet.cli import main
-from geomdet.synth import SensorConfig, Synthesizer, default_camera, rig_camera
-from geomdet.synth_sensor import projector_shadow
-from geomdet.synth_scene import (MeshLibrary, SceneConfig, SynthError, ViewConfig, _polygon, _separation,
-                                 box_model, camera_path, default_meshes_dir)
+from geomdet.pipeline import Pipeline, ProposalConfig
+from geomdet.synth import (MeshLibrary, SceneConfig, SensorConfig, SynthError, Synthesizer, ViewConfig, camera_path,
+                           default_camera, default_meshes_dir, rig_camera)
+from geomdet.synth.meshes import box_model
+from geomdet.synth.placement import _polygon, _separation
+from geomdet.synth.sensor import projector_shadow
 
 YCB = default_meshes_dir()
 # upright, single-part objects of the paper's classes that stand well clear of the table's noise band
@@ -136,9 +138,6 @@ def test_colour_projection_of_a_point_lands_where_the_colour_ray_hits_it(ideal, 
 
 
 def test_pipeline_finds_every_object_on_noise_free_renders(ideal):
-    pytest.importorskip("geomdet.pipeline")
-    from geomdet.pipeline import Pipeline, ProposalConfig
-
     synth, frames = ideal
     pipeline = Pipeline(ProposalConfig(), device="cpu")
     for f in frames:
@@ -200,6 +199,7 @@ def test_camera_paths_keep_the_target_in_view(library):
             assert np.ptp(eyes[:, 2]) < 1e-9 and np.ptp(eyes[:, 0]) > 0.1
 
 
+@pytest.mark.slow
 def test_cli_writes_the_contract_and_is_reproducible(library, tmp_path):
     args = ["synth", "scenes", "--meshes", str(YCB), "--count", "2", "--seed", "5", "--objects", "2-3",
             "--texture-size", "256", "--no-progress"]
@@ -227,6 +227,7 @@ def test_cli_writes_the_contract_and_is_reproducible(library, tmp_path):
     assert other.read_bytes() != first.read_bytes()
 
 
+@pytest.mark.slow
 def test_objects_command_renders_one_object_of_the_class(library, tmp_path):
     assert main(["synth", "objects", "--label", "jello", "--meshes", str(YCB), "--out", str(tmp_path), "--count",
                  "2", "--motion", "high-low", "--frames-per-scene", "2", "--texture-size", "256", "--ideal",
@@ -240,6 +241,7 @@ def test_objects_command_renders_one_object_of_the_class(library, tmp_path):
         assert o["visible_fraction"] > 0.9
 
 
+@pytest.mark.slow
 def test_warp_and_open3d_backends_agree(ideal, library):
     synth, _ = ideal
     warp = Synthesizer(library, scene=synth.scene_cfg, view=synth.view_cfg, sensor=SensorConfig.ideal(),
@@ -268,8 +270,8 @@ def test_clear_errors_for_bad_input(library, tmp_path, capsys):
 
 
 def test_analytic_environment_matches_casting_it(library):
-    from geomdet.kernels.raycast import RayJob
-    from geomdet.synth_sensor import ENV_KEY
+    from geomdet.synth.raycast import RayJob
+    from geomdet.synth.sensor import ENV_KEY
 
     synth = Synthesizer(library, scene=SceneConfig(objects=(0, 0)), view=ViewConfig(distance=(0.6, 1.2)))
     r = synth.renderer
@@ -286,7 +288,7 @@ def test_analytic_environment_matches_casting_it(library):
 
 
 def test_planar_textures_match_per_point_sampling(library):
-    from geomdet.synth_sensor import _plane_texels, _transform
+    from geomdet.synth.sensor import _plane_texels, _transform
 
     synth = Synthesizer(library, scene=SceneConfig(objects=(2, 3)))
     r = synth.renderer
@@ -310,6 +312,7 @@ def test_planar_textures_match_per_point_sampling(library):
             assert np.percentile(d, 99.9) < 0.01 and d.max() < 0.05
 
 
+@pytest.mark.slow
 def test_workers_write_the_same_files(library, tmp_path):
     args = ["synth", "scenes", "--meshes", str(YCB), "--count", "2", "--seed", "9", "--objects", "2-3",
             "--texture-size", "256", "--no-progress"]

@@ -1,5 +1,5 @@
 """The simulated RGB-D camera: a Kinect-like 640x480 sensor above the table, rendered by PyBullet's TinyRenderer
-(headless, CPU), depth degraded by geomdet's sensor model (geomdet.synth_sensor.depth_sensor: axial noise,
+(headless, CPU), depth degraded by geomdet's sensor model (geomdet.synth.sensor.depth_sensor: axial noise,
 projector shadows, ragged edges, holes). Its camera.json carries ``camera_to_base`` so the service can answer
 in the robot's base frame."""
 from __future__ import annotations
@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from geomdet.camera import CameraModel, Intrinsics
-from geomdet.synth_sensor import SensorConfig, depth_sensor
+from geomdet.synth.sensor import SensorConfig, depth_sensor
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

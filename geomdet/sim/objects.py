@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geomdet.synth_scene import parse_obj, read_classes, solid_centroid
+from geomdet.synth.meshes import parse_obj, read_classes, solid_centroid
 
 DENSITY = 400.0
 """kg per cubic metre of the meshes' solid volume (light packaging and fruit; keeps masses 0.05-1 kg)."""

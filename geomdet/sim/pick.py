@@ -1,6 +1,6 @@
 """`geomdet sim pick`: a simulated Panda clears seeded tabletop scenes using only geomdet's replies.
 
-For each proposal configuration (default: the full pipeline and the paper's, split and merge_occluded off) it
+For each proposal configuration (default: the full pipeline and the paper's, ProposalConfig.paper()) it
 starts `geomdet serve` in a separate process, then for each seeded scene drops 1-8 YCB objects on the table
 (some touching, some stacked), and loops: the simulated camera publishes a frame on ``geomdet/<cam>/frames``,
 the controller asks for the latest frame in the base frame, grasps the nearest object with the suction cup,
@@ -29,8 +29,6 @@ CAUSES = ("not_found", "wrong_class", "position_off", "merged", "unreachable", "
 """Why an object was not placed: the service never reported it; it carried another label than asked; the cup
 met no object face where the reply put it; the reply's box held two or more objects; no joint angles reach the
 grasp, or the hand or wrist hit a neighbour on the way down; the cup held it but it did not end in the tray; it left the table without being held."""
-PAPER = {"split": False, "merge_occluded": False}
-"""The paper's pipeline: geomdet's proposal stages without the two beyond-paper stages."""
 
 
 @dataclass
@@ -370,8 +368,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--objects", type=_range, default=(1, 8), metavar="MIN-MAX",
                    help="objects per scene (default 1-8)")
     p.add_argument("--configs", default="default,paper",
-                   help="comma-separated proposal configurations: 'default', 'paper' (split and merge_occluded "
-                        "off) or a JSON file of ProposalConfig fields (default: default,paper)")
+                   help="comma-separated proposal configurations: 'default', 'paper' (ProposalConfig.paper()) "
+                        "or a JSON file of ProposalConfig fields, nested or flat (default: default,paper)")
     p.add_argument("--want", nargs="*", default=[], metavar="CLASS",
                    help="pick only these classes (needs --model; default: every object, nearest first)")
     p.add_argument("--model", metavar="DIR", help="classifier for the service (labels.json + model.onnx)")
@@ -397,13 +395,21 @@ def _range(text: str) -> tuple[int, int]:
     return a, b
 
 
+def paper_config() -> dict:
+    """The paper's pipeline (`ProposalConfig.paper()`: no support rule, filters, split, merge or regrown bases) in
+    the nested JSON form `geomdet serve --proposal-config` reads."""
+    from geomdet.config import ProposalConfig
+
+    return ProposalConfig.paper().to_dict()
+
+
 def _configs(text: str) -> list[tuple[str, dict]]:
     out = []
     for item in (t.strip() for t in text.split(",") if t.strip()):
         if item == "default":
             out.append(("default", {}))
         elif item == "paper":
-            out.append(("paper", dict(PAPER)))
+            out.append(("paper", paper_config()))
         elif os.path.isfile(item):
             d = json.loads(Path(item).read_text())
             if not isinstance(d, dict):
