@@ -14,6 +14,7 @@ COMMANDS = {
     "train": ("geomdet.recognition.train", "train a classifier in JAX and export it to ONNX"),
     "eval": ("geomdet.recognition.evaluate", "evaluate recognition over a scene suite"),
     "eval-seg": ("geomdet.evalseg", "evaluate segmentation against ground-truth masks"),
+    "eval-real": ("geomdet.evaluation.real", "score detection and recognition on real frames against box labels"),
     "serve": ("geomdet.service.server", "serve detect queries over zenoh"),
     "loadtest": ("geomdet.clients.loadtest", "load-test a running detect service"),
 }
