@@ -19,8 +19,10 @@ by this rule (see `choose_support`):
    table above the floor) needs no bases: steep views hide the bases of tall or round objects. With none
    qualifying, a candidate with a load that is parallel to any other candidate farther by more than the height
    band qualifies (a single ball on a table whose legs hide from view: neither shows bases).
-4. The nearest qualifying candidate to the camera (smallest distance d) wins: the table lies between the camera
-   and the floor. With none, the largest plane is reported and nothing detected.
+4. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
+   Nearest is judged where the surfaces are (`nearer`: the other's points lie beyond this plane), falling back
+   to the smaller plane offset d; a small floor patch past a table's edge can fit a tilted plane with a smaller
+   d than the table's. With none, the largest plane is reported and nothing detected.
 """
 from __future__ import annotations
 
@@ -281,5 +283,29 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, min_densit
         supported = [c for c in candidates
                      if any(abs(c.fit.normal @ o.fit.normal) > 0.9 and c.fit.d < o.fit.d - max_height for o in real)]
     if supported:
-        return min(supported, key=lambda c: c.fit.d), True
+        return nearest(supported, points), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
+
+
+def nearer(a: SupportCandidate, b: SupportCandidate, points: np.ndarray, tol: float = BASE_BAND) -> bool:
+    """Whether surface a lies between the camera and surface b, judged where the surfaces are: b's inliers beyond
+    a's plane (median height below -tol) while a's are not beyond b's. Where neither or both are (parallel
+    planes a few centimetres apart, a wall and a table), the plane offsets decide. A small patch of floor seen
+    past a table's edge may fit a plane tilted from the floor's, whose offset d comes out smaller than the
+    table's; its points still lie far below the table."""
+    b_below_a = float(np.median(a.fit.height(select(points, b.fit.inliers)))) < -tol
+    a_below_b = float(np.median(b.fit.height(select(points, a.fit.inliers)))) < -tol
+    if b_below_a != a_below_b:
+        return b_below_a
+    return a.fit.d < b.fit.d
+
+
+def nearest(supported: list[SupportCandidate], points: np.ndarray) -> SupportCandidate:
+    """The qualifying candidate nearest the camera by ``nearer`` (the table lies between the camera and the
+    floor), taken in order of plane offset."""
+    ordered = sorted(supported, key=lambda c: c.fit.d)
+    best = ordered[0]
+    for c in ordered[1:]:
+        if nearer(c, best, points):
+            best = c
+    return best

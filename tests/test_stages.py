@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 
 from geomdet import CameraModel, load_png_pair
 from geomdet.cluster import cluster_voxels, components_to_clusters
-from geomdet.plane import PlaneFit, find_support, largest_patch, row_ends, segment_plane
+from geomdet.plane import (PlaneFit, candidate, find_support, fit_plane_lstsq, largest_patch, nearest, row_ends,
+                           segment_plane, toward_camera)
 from geomdet.voxels import VoxelHasher, deproject
 from scenes import KINECT, Scene, look_at, render
 
@@ -241,6 +242,49 @@ def test_table_above_unsupported_floor(objects, qualifies):
     assert qualified is qualifies
     if qualifies:
         assert support.fit.d == pytest.approx(1.2, abs=0.005)
+
+
+def test_a_tilted_floor_patch_past_the_table_edge_is_not_nearer():
+    """Looking down (+z) at a table 1.2 m away; past its edge a small floor patch, all of it 1.9-2.1 m away, fits a
+    plane tilted 31 degrees whose offset d (1.12 m) is smaller than the table's. The table is nearer where the
+    surfaces are; the offset alone would pick the floor patch."""
+    g = np.arange(-0.4, 0.4, 0.01)
+    x, y = np.meshgrid(g, g[10:-10])
+    table = np.stack([x.ravel(), y.ravel(), np.full(x.size, 1.2)], 1)
+    fx, fy = np.meshgrid(np.arange(1.0, 1.3, 0.01), np.arange(-0.2, 0.2, 0.01))
+    floor = np.stack([fx.ravel(), fy.ravel(), 0.6 * fx.ravel() + 1.31], 1)
+    pts = np.concatenate([table, floor]).astype(np.float32)
+    cands = []
+    for sel in (np.arange(len(pts)) < len(table), np.arange(len(pts)) >= len(table)):
+        n, d = fit_plane_lstsq(pts[sel])
+        n, d = toward_camera(n, d)
+        cands.append(candidate(pts, np.ones(len(pts), np.int32), PlaneFit(n, d, sel), 0.015, 0.5, 0.02, 0.01))
+    table_c, floor_c = cands
+    assert floor_c.fit.d < 1.15 < 1.19 < table_c.fit.d  # the offsets disagree with the geometry
+    assert nearest([floor_c, table_c], pts) is table_c
+    assert nearest([table_c, floor_c], pts) is table_c
+
+
+def test_posecnn_frame_with_a_floor_patch_keeps_its_table():
+    """posecnn-nv 000002 (real RealSense frame): the floor past the table's far edge fits a tilted plane with a
+    smaller offset than the table; the support is the table, and the objects on it are found."""
+    from pathlib import Path
+
+    from geomdet.pipeline import Pipeline
+
+    real = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-dev" / "posecnn-nv"
+    if not (real / "000002-depth.png").exists():
+        pytest.skip(f"real-dev frames not found at {real}")
+    cam = CameraModel.load(real / "camera.json")
+    frame = load_png_pair(real / "000002-color.png", real / "000002-depth.png", cam)
+    det = Pipeline().detect(frame)
+    K = cam.depth
+    v, u = np.mgrid[400:470:4, 20:120:4]  # bare table in the near left corner of the image
+    z = frame.depth[v, u]
+    ok = z > 0
+    p = np.stack([(u[ok] - K.cx) / K.fx * z[ok], (v[ok] - K.cy) / K.fy * z[ok], z[ok]], 1)
+    assert np.median(np.abs(p @ np.asarray(det.plane.normal) + det.plane.d)) < 0.01
+    assert len(det.objects) >= 3
 
 
 def brute_force_components(centroids, grid, keep, tolerance, reach):
