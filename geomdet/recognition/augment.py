@@ -1,4 +1,6 @@
-"""Training augmentations on uint8 NHWC batches: the paper's geometric set plus colour jitter."""
+"""Training augmentations on uint8 NHWC batches: the paper's geometric set plus colour jitter, and (``CAMERA``)
+the ways a real camera's crops differ from rendered ones: white balance, exposure, sensor noise, blur or
+sharpening, resolution and JPEG artefacts."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -17,6 +19,13 @@ class AugmentConfig:
     probability of pasting a strip of another crop of the batch (``distractor_width``: its width as a fraction
     of the side, min and max) along one edge, the way a neighbouring object intrudes into the crop border in
     cluttered scenes (not in the paper).
+
+    Camera effects (all off by default; see ``CAMERA``): white_balance: max relative gain change per colour
+    channel; gamma: max relative change of the exposure curve's exponent; noise: max standard deviation of
+    Gaussian sensor noise (0..255 units); blur: probability of a Gaussian blur of sigma up to ``blur_sigma``
+    pixels (defocus, motion) and sharpen: probability of an unsharp mask (real crops are sharper than renders);
+    lowres: probability of shrinking the crop up to ``lowres_factor`` times and back (a far object's few pixels);
+    jpeg: probability of JPEG compression at a quality in ``jpeg_quality``.
     """
 
     rotation: float = 20.0
@@ -31,6 +40,21 @@ class AugmentConfig:
     hue: float = 8.0
     distractor: float = 0.3
     distractor_width: tuple[float, float] = (0.1, 0.3)
+    white_balance: float = 0.0
+    gamma: float = 0.0
+    noise: float = 0.0
+    blur: float = 0.0
+    blur_sigma: float = 1.5
+    sharpen: float = 0.0
+    lowres: float = 0.0
+    lowres_factor: float = 2.5
+    jpeg: float = 0.0
+    jpeg_quality: tuple[int, int] = (30, 90)
+
+
+CAMERA = AugmentConfig(brightness=0.35, saturation=0.35, white_balance=0.12, gamma=0.3, noise=6.0, blur=0.25,
+                       sharpen=0.3, lowres=0.3, jpeg=0.4)
+"""The paper's set plus real-camera effects, sized by the real-vs-rendered measurements in docs/recognition.md."""
 
 
 def _affine(rng: np.random.Generator, size: int, cfg: AugmentConfig) -> np.ndarray:
@@ -76,6 +100,32 @@ def _distract(rng: np.random.Generator, img: np.ndarray, other: np.ndarray, cfg:
     return np.ascontiguousarray(out.transpose(1, 0, 2) if side >= 2 else out)
 
 
+def _camera(rng: np.random.Generator, x: np.ndarray, cfg: AugmentConfig) -> np.ndarray:
+    """Camera effects on a float32 HxWx3 0..255 image (see AugmentConfig)."""
+    size = x.shape[0]
+    if cfg.white_balance > 0:
+        x = x * rng.uniform(1 - cfg.white_balance, 1 + cfg.white_balance, 3).astype(np.float32)
+    if cfg.gamma > 0:
+        x = 255.0 * (np.clip(x, 0, 255) / 255.0) ** rng.uniform(1 - cfg.gamma, 1 + cfg.gamma)
+    if cfg.lowres > 0 and rng.random() < cfg.lowres:
+        small = max(4, int(round(size / rng.uniform(1.0, cfg.lowres_factor))))
+        x = cv2.resize(cv2.resize(x, (small, small), interpolation=cv2.INTER_AREA), (size, size),
+                       interpolation=cv2.INTER_LINEAR)
+    r = rng.random()
+    if r < cfg.blur:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.5, cfg.blur_sigma))
+    elif r < cfg.blur + cfg.sharpen:
+        x = x + rng.uniform(0.3, 1.0) * (x - cv2.GaussianBlur(x, (0, 0), 1.0))
+    if cfg.noise > 0:
+        x = x + rng.normal(0.0, rng.uniform(0, cfg.noise), x.shape).astype(np.float32)
+    x = np.clip(x, 0, 255)
+    if cfg.jpeg > 0 and rng.random() < cfg.jpeg:
+        q = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
+        ok, buf = cv2.imencode(".jpg", x.astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, q])
+        x = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).astype(np.float32)
+    return x
+
+
 def augment(images: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig = AugmentConfig()) -> np.ndarray:
     """Randomly transform a uint8 (N, S, S, 3) batch; returns float32 raw RGB 0..255 of the same shape."""
     n, size = images.shape[0], images.shape[1]
@@ -86,5 +136,8 @@ def augment(images: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig = A
             img = _distract(rng, img, images[(i + 1 + int(rng.integers(n - 1))) % n], cfg)
         warped = cv2.warpAffine(img, _affine(rng, size, cfg), (size, size), flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_REPLICATE)
-        out[i] = _colour(rng, warped, cfg)
+        x = _colour(rng, warped, cfg)
+        if cfg.white_balance or cfg.gamma or cfg.noise or cfg.blur or cfg.sharpen or cfg.lowres or cfg.jpeg:
+            x = _camera(rng, x, cfg)
+        out[i] = x
     return out

@@ -12,8 +12,10 @@ import numpy as np
 from . import modelfile
 from .modelfile import UNKNOWN, ModelDirError, ModelInfo, OpenSetRule
 from .preprocess import batch
+from .sizes import fits
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default"
+ENROLLED_TOLERANCE = (0.45, 0.03)  # (shrink, grow metres) for enrolled sizes when the model has no calibrated one
 
 
 def default_model_dir() -> Path:
@@ -47,13 +49,16 @@ def table_extent(extent) -> tuple[float, float, float]:
 
 def size_fit(classes, rule: OpenSetRule, extent) -> np.ndarray:
     """Which classes an object of this table-frame extent (metres) could be: its (longer side, shorter side,
-    height) within the class's training range widened by ``rule.extent_margin``. Classes without a recorded
-    range always fit."""
+    height) within the class's training range widened by ``rule.extent_margin``, or, for a class with physical
+    dimensions in ``rule.dims``, its sorted sides within ``rule.size_tolerance`` of them (``sizes.fits``).
+    Classes with neither always fit."""
     e = table_extent(extent)
     m = rule.extent_margin
     fit = np.ones(len(classes), bool)
     for c, name in enumerate(classes):
-        if name in rule.extents:
+        if name in rule.dims:
+            fit[c] = any(fits(extent, d, *rule.size_tolerance) for d in rule.dims[name])
+        elif name in rule.extents:
             lo, hi = rule.extents[name]
             fit[c] = all(lo[j] - m <= e[j] <= hi[j] + m for j in range(3))
     return fit
@@ -97,11 +102,13 @@ class Classifier:
     """A trained model directory, ready to classify crops.
 
     Attributes: ``classes`` (list of names), ``border`` (crop border ratio the model was trained with),
-    ``input_size`` (pixels), ``info`` (the parsed labels.json), ``threads`` (onnxruntime intra-op threads).
+    ``input_size`` (pixels), ``info`` (the parsed labels.json), ``threads`` (onnxruntime intra-op threads),
+    ``enrolled`` (classes added by ``geomdet enroll``: name -> prototype, threshold, sizes; see enroll.py).
     """
 
-    def __init__(self, info: ModelInfo, session, threads: int):
+    def __init__(self, info: ModelInfo, session, threads: int, enrolled: dict | None = None):
         self.info = info
+        self.enrolled = enrolled or {}
         self.session = session
         self.threads = threads
         self.classes = list(info.classes)
@@ -138,7 +145,15 @@ class Classifier:
         n_out = outs["probs"].shape[-1]
         if isinstance(n_out, int) and n_out != len(info.classes):
             raise ModelDirError(f"{onnx_path} has {n_out} outputs but labels.json lists {len(info.classes)} classes")
-        return cls(info, session, int(threads))
+        from .enroll import read_enrolled
+
+        try:
+            enrolled = read_enrolled(resolve_model_dir(model_dir))
+        except ValueError as e:
+            raise ModelDirError(str(e)) from None
+        if enrolled and "features" not in outs:
+            raise ModelDirError(f"{onnx_path} has no 'features' output, which enrolled.json needs")
+        return cls(info, session, int(threads), enrolled)
 
     def scores(self, images: np.ndarray) -> dict[str, np.ndarray]:
         """Run the graph on float32 (N, S, S, 3) raw RGB crops: {"probs", "features"[, "cosine"]}."""
@@ -170,6 +185,35 @@ class Classifier:
             return []
         images, valid = batch(color, crops, self.input_size)
         res = self.scores(images[valid])
-        decided = iter(self.decide(res["probs"], res.get("cosine"),
-                                   [extents[i] for i in np.flatnonzero(valid)] if extents is not None else None))
+        ext = [extents[i] for i in np.flatnonzero(valid)] if extents is not None else None
+        out = self.decide(res["probs"], res.get("cosine"), ext)
+        if self.enrolled and len(out):
+            out = self._enrolled(out, res, ext)
+        decided = iter(out)
         return [next(decided) if v else (UNKNOWN, 0.0, False) for v in valid]
+
+    def _enrolled(self, decided, res, extents):
+        """Rename crops that match an enrolled class: cosine to its prototype >= its threshold, size within the
+        model's tolerance of one of its views (when extents are known), and closer to it than to the prototype of
+        the class the model named."""
+        names = list(self.enrolled)
+        protos = np.stack([self.enrolled[n]["prototype"] for n in names])
+        f = res["features"]
+        cos = (f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)) @ protos.T
+        shrink, grow = self.info.open_set.size_tolerance
+        if shrink == 0 and grow == 0:
+            shrink, grow = ENROLLED_TOLERANCE
+        out = []
+        for i, (label, score, known) in enumerate(decided):
+            best, best_cos = None, -1.0
+            for j, n in enumerate(names):
+                e = self.enrolled[n]
+                if cos[i, j] < e["min_cosine"] or cos[i, j] <= best_cos:
+                    continue
+                if extents is not None and extents[i] is not None and e["dims"] and not any(
+                        fits(extents[i], d, shrink, grow) for d in e["dims"]):
+                    continue
+                best, best_cos = n, float(cos[i, j])
+            own = float(res["cosine"][i, self.classes.index(label)]) if known and "cosine" in res else -1.0
+            out.append((best, best_cos, True) if best is not None and best_cos > own else (label, score, known))
+        return out

@@ -15,7 +15,9 @@ labels.json::
 probabilities are first restricted to the classes whose ``extents`` range, widened by ``extent_margin`` metres,
 holds it; then a crop is known when its top probability >= min_prob and its embedding's cosine similarity to that
 class's prototype >= min_cosine (or that class's entry in the optional ``class_cosine`` map). Otherwise it is
-``unknown``.
+``unknown``. With ``dims`` (class -> physical sizes, metres) and ``size_tolerance`` ({"shrink", "grow"}) a class's
+size test is pose-free instead (``sizes.fits``: sorted measured sides against sorted true sides), for objects
+lying on any face and measured by real depth.
 """
 from __future__ import annotations
 
@@ -39,13 +41,17 @@ class OpenSetRule:
     """Unknown-object rejection (see module docstring). min_prob, min_cosine: dimensionless; extent_margin:
     metres; extents: class -> ((longer side, shorter side, height) min, (...) max) in metres; class_cosine:
     optional class -> cosine threshold that replaces ``min_cosine`` for that class (a class whose held-out crops
-    sit tightly around their prototype gets a tighter threshold than the global one)."""
+    sit tightly around their prototype gets a tighter threshold than the global one); dims: optional class ->
+    physical dimensions of each of its instances (metres, sorted largest first) that replace the class's ``extents`` range by the
+    pose-free test of ``sizes.fits`` with ``size_tolerance`` = (shrink, grow metres), calibrated on real depth."""
 
     min_prob: float = 0.5
     min_cosine: float = -1.0
     extent_margin: float = 0.01
     extents: dict = field(default_factory=dict)
     class_cosine: dict = field(default_factory=dict)
+    dims: dict = field(default_factory=dict)
+    size_tolerance: tuple = (0.0, 0.0)
 
     def cosine_threshold(self, name: str) -> float:
         """The cosine a crop named ``name`` must reach to be known."""
@@ -58,6 +64,10 @@ class OpenSetRule:
                            for k, (lo, hi) in self.extents.items()}}
         if self.class_cosine:
             out["class_cosine"] = {k: round(float(v), 6) for k, v in self.class_cosine.items()}
+        if self.dims:
+            out["dims"] = {k: [[round(float(x), 5) for x in r] for r in v] for k, v in self.dims.items()}
+            out["size_tolerance"] = {"shrink": round(float(self.size_tolerance[0]), 4),
+                                     "grow": round(float(self.size_tolerance[1]), 4)}
         return out
 
     @classmethod
@@ -65,8 +75,16 @@ class OpenSetRule:
         ext = {str(k): (tuple(float(x) for x in v[0]), tuple(float(x) for x in v[1]))
                for k, v in (d.get("extents") or {}).items()}
         cc = {str(k): float(v) for k, v in (d.get("class_cosine") or {}).items()}
+        dims = {}
+        for k, v in (d.get("dims") or {}).items():
+            rows = v if v and isinstance(v[0], (list, tuple)) else [v]
+            dims[str(k)] = tuple(tuple(sorted((float(x) for x in r), reverse=True)) for r in rows)
+            if any(len(r) != 3 or min(r) <= 0 for r in dims[str(k)]):
+                raise ValueError(f"open_set.dims[{k!r}]: each instance needs three positive sizes in metres")
+        tol = d.get("size_tolerance") or {}
         return cls(float(d.get("min_prob", 0.5)), float(d.get("min_cosine", -1.0)),
-                   float(d.get("extent_margin", 0.01)), ext, cc)
+                   float(d.get("extent_margin", 0.01)), ext, cc, dims,
+                   (float(tol.get("shrink", 0.0)), float(tol.get("grow", 0.0))))
 
 
 @dataclass(frozen=True)

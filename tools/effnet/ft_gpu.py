@@ -1,4 +1,7 @@
-"""Fine-tune EfficientNet-Lite0 (last blocks or all) + head in JAX on packed crops. Runs on GPU or CPU."""
+"""Fine-tune EfficientNet-Lite0 (last blocks or all) + head in JAX on packed crops. Runs on GPU or CPU.
+
+    python tools/effnet/ft_gpu.py PACK OUT FROM_BLOCK EPOCHS TAG [LR_BACKBONE]   (AUG=camera for CAMERA augmentation)
+"""
 import sys, time, math, json, os
 from concurrent.futures import ThreadPoolExecutor
 import numpy as np, cv2
@@ -6,7 +9,7 @@ sys.path.insert(0, os.getcwd())
 import jax, jax.numpy as jnp
 from geomdet.recognition import models, optim
 from geomdet.recognition.layers import apply
-from geomdet.recognition.augment import augment, AugmentConfig
+from geomdet.recognition.augment import CAMERA, augment, AugmentConfig
 from geomdet.recognition.optim import AdamConfig
 
 PACK = sys.argv[1]; OUT = sys.argv[2]; FROM = int(sys.argv[3]); EPOCHS = int(sys.argv[4]); TAG = sys.argv[5]
@@ -56,6 +59,8 @@ def fwd(tp, fp, x):
     return apply(layers, {**tp, **fp}, x)[0]
 
 def evaluate(tp, idx):
+    if len(idx) == 0:
+        return 0.0, float("nan")
     out = []
     for i in range(0, len(idx), 256):
         out.append(np.asarray(fwd(tp, fp, jnp.asarray(imgs[idx[i:i + 256]].astype(np.float32)))))
@@ -64,7 +69,8 @@ def evaluate(tp, idx):
 
 sh = optim.init({k: tp[k] for k in hk}); sb = optim.init({k: v for k, v in tp.items() if k not in hk})
 BS = 128; spe = len(tr) // BS; total = spe * EPOCHS; warm = 2 * spe  # head only for the first 2 epochs
-rng = np.random.default_rng(0); key = jax.random.PRNGKey(1); aug = AugmentConfig()
+rng = np.random.default_rng(0); key = jax.random.PRNGKey(1)
+aug = CAMERA if os.environ.get("AUG") == "camera" else AugmentConfig()  # AUG=camera: real-camera effects too
 pool = ThreadPoolExecutor(8)
 def make(idx, seed):
     r = np.random.default_rng(seed); parts = np.array_split(idx, 8)

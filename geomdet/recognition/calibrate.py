@@ -1,0 +1,162 @@
+"""`geomdet calibrate`: calibrate a model's open-set rule on real labelled frames.
+
+The size gate learnt from renders holds exact, upright extents; real depth measures objects partly, smeared and
+lying on any face (docs/recognition.md, "Real crops"). This command runs the proposals on real frames with box
+labels (the gt.json format of ``geomdet eval-real``), takes the matched objects of a known class whose YCB mesh
+is at hand, and writes into the model's labels.json:
+
+- ``open_set.dims``: each class's physical dimensions, from its meshes (``sizes.mesh_dims``);
+- ``open_set.size_tolerance``: the (shrink, grow) that lets ``--accept`` of those real views fit their class
+  (``sizes.calibrate``);
+- with ``--cosine-accept Q``, ``open_set.min_cosine``: the level that Q of the real known-class crops reach
+  against their own class's prototype (never raised above the current one).
+
+It prints the false-reject rate of the new rule on the calibration views (size gate alone, and whole rule).
+"""
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import modelfile
+from .sizes import calibrate, fits, mesh_dims
+
+DEFAULT_YCB = Path(__file__).resolve().parents[3] / "shared" / "data" / "ycb"
+
+
+def class_meshes(ycb: Path) -> dict[str, list[str]]:
+    """class -> its mesh folders, from the table in ``ycb/CLASSES.md``."""
+    text = (ycb / "CLASSES.md").read_text()
+    out = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 2 and re.fullmatch(r"[a-z_]+", cells[0]) and cells[0] != "class":
+            out[cells[0]] = [m.strip() for m in cells[1].split(",") if m.strip()]
+    if not out:
+        raise ValueError(f"{ycb / 'CLASSES.md'} holds no class table")
+    return out
+
+
+def ycb_number(name) -> str | None:
+    """'006_mustard_bottle' or '065-a_cups' -> '006' / '065'; None for no YCB object."""
+    m = re.match(r"(\d{3})", str(name or ""))
+    return m.group(1) if m else None
+
+
+def real_views(frames, labels, set_names, model: str, config=None) -> list[dict]:
+    """Matched real objects with their crops' scores: class, ycb, extent (metres), probs and cosine rows."""
+    import cv2
+
+    from ..camera import CameraModel
+    from ..evaluation.real import Prediction, score_frame
+    from ..frame import find_frames, load_png_pair
+    from ..objects import grow_boxes
+    from ..pipeline import Pipeline
+    from .classifier import Classifier
+    from .preprocess import batch
+
+    clf = Classifier.load(model)
+    pipe = Pipeline(config)
+    views = []
+    for fdir, set_name in zip(frames, set_names):
+        camera = CameraModel.load(Path(fdir) / "camera.json")
+        for name, color, depth in find_frames(fdir):
+            if name not in labels.get(set_name, {}):
+                continue
+            frame = load_png_pair(color, depth, camera)
+            det = pipe.detect(frame)
+            preds = [Prediction(o.box, "object", 0.0, o.extent) for o in det.objects]
+            fs = score_frame(name, labels[set_name][name], preds)
+            boxes = np.array([o["pred_box"] for o in fs.objects if o["pred_box"] is not None]).reshape(-1, 4)
+            if not len(boxes):
+                continue
+            crops = grow_boxes(boxes, clf.border, camera.color.width, camera.color.height)
+            images, _ = batch(frame.color, crops.tolist(), clf.input_size)
+            res = clf.scores(images)
+            k = 0
+            for o in fs.objects:
+                if o["pred_box"] is None:
+                    continue
+                views.append({"frame": f"{set_name}/{name}", "class": o["class"], "ycb": o["ycb"],
+                              "extent": o["extent"], "probs": res["probs"][k],
+                              "cosine": res["cosine"][k] if "cosine" in res else None})
+                k += 1
+    return views
+
+
+def add_arguments(p):
+    p.add_argument("--model", required=True, help="model directory (its labels.json is rewritten, or see --out)")
+    p.add_argument("--out", help="write the calibrated model here instead (model.onnx copied)")
+    p.add_argument("--frames", required=True, action="append", help="real frame folder with camera.json (repeat)")
+    p.add_argument("--gt", required=True, action="append", help="labels in the gt.json format (repeat)")
+    p.add_argument("--set", action="append", help="set name per --frames (default: the folder's name)")
+    p.add_argument("--ycb", default=str(DEFAULT_YCB), help="YCB meshes with CLASSES.md (default ../shared/data/ycb)")
+    p.add_argument("--accept", type=float, default=0.9, help="share of real known-class views the size gate must "
+                                                             "let through (default 0.9)")
+    p.add_argument("--cosine-accept", type=float, help="also set min_cosine so this share of real known-class "
+                                                       "crops reach their prototype (not raised)")
+
+
+def run(args) -> int:
+    import shutil
+
+    from ..evaluation.real import LabelError, load_labels
+    from .classifier import Classifier, decide, resolve_model_dir
+
+    try:
+        if not 0 < args.accept <= 1 or (args.cosine_accept is not None and not 0 < args.cosine_accept <= 1):
+            raise ValueError("--accept and --cosine-accept must be in (0, 1]")
+        src = resolve_model_dir(args.model)
+        info, onnx_path = modelfile.read(src)
+        ycb = Path(args.ycb)
+        meshes = class_meshes(ycb)
+        dims = {c: [mesh_dims(ycb / m) for m in ms] for c, ms in meshes.items() if c in info.classes}
+        by_number = {ycb_number(m): c for c, ms in meshes.items() for m in ms}
+        number_dims = {ycb_number(m): mesh_dims(ycb / m) for ms in meshes.values() for m in ms}
+        labels = load_labels(args.gt)
+        set_names = args.set or [Path(f).resolve().name for f in args.frames]
+        views = real_views(args.frames, labels, set_names, str(src))
+    except (LabelError, modelfile.ModelDirError, ValueError, OSError) as e:
+        print(f"geomdet calibrate: error: {e}", file=sys.stderr)
+        return 2
+    known = [v for v in views if v["class"] in info.classes and by_number.get(ycb_number(v["ycb"])) == v["class"]]
+    if not known:
+        print("geomdet calibrate: error: no matched known-class object with a mesh in these frames", file=sys.stderr)
+        return 2
+    shrink, grow = calibrate([v["extent"] for v in known], [number_dims[ycb_number(v["ycb"])] for v in known],
+                             args.accept)
+    rule = modelfile.OpenSetRule(info.open_set.min_prob, info.open_set.min_cosine, info.open_set.extent_margin,
+                                 info.open_set.extents, info.open_set.class_cosine, dims, (shrink, grow))
+    cls_index = {c: i for i, c in enumerate(info.classes)}
+    if args.cosine_accept is not None and known[0]["cosine"] is not None:
+        own = np.array([v["cosine"][cls_index[v["class"]]] for v in views if v["class"] in cls_index])
+        level = float(np.quantile(own, 1.0 - args.cosine_accept))
+        rule = modelfile.OpenSetRule(rule.min_prob, min(rule.min_cosine, level), rule.extent_margin, rule.extents,
+                                     rule.class_cosine, dims, (shrink, grow))
+    size_ok = [any(fits(v["extent"], d, shrink, grow) for d in dims[v["class"]]) for v in known]
+    every = [v for v in views if v["class"] in cls_index]
+    said = [decide(list(info.classes), rule, v["probs"][None], None if v["cosine"] is None else v["cosine"][None],
+                   [v["extent"]])[0] for v in every]
+    nonclass = [v for v in views if v["class"] == "unknown"]
+    flagged = [decide(list(info.classes), rule, v["probs"][None], None if v["cosine"] is None else v["cosine"][None],
+                      [v["extent"]])[0][2] is False for v in nonclass]
+    report = {"views": len(known), "shrink": round(shrink, 4), "grow_m": round(grow, 4),
+              "size_false_reject": round(1 - float(np.mean(size_ok)), 4),
+              "rule_false_reject": round(float(np.mean([not k for _, _, k in said])), 4) if said else None,
+              "named_right": int(sum(lab == v["class"] for (lab, _, _), v in zip(said, every))),
+              "known_views": len(every), "nonclass_flagged": f"{int(sum(flagged))}/{len(nonclass)}",
+              "min_cosine": round(rule.min_cosine, 4)}
+    out = Path(args.out) if args.out else src
+    new = modelfile.ModelInfo(info.arch, info.classes, info.input_size, info.border, info.mean, info.std, rule,
+                              info.model_file, {**info.training, "real_calibration": report})
+    out.mkdir(parents=True, exist_ok=True)
+    if out.resolve() != src.resolve():
+        shutil.copy(onnx_path, out / info.model_file)
+    (out / modelfile.LABELS_FILE).write_text(json.dumps(new.to_dict(), indent=1) + "\n")
+    Classifier.load(out)  # the written directory must load
+    print(json.dumps(report, indent=1))
+    return 0
