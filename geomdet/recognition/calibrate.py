@@ -6,12 +6,13 @@ labels (the gt.json format of ``geomdet eval-real``), takes the matched objects 
 is at hand, and writes into the model's labels.json:
 
 - ``open_set.dims``: each class's physical dimensions, from its meshes (``sizes.mesh_dims``);
-- ``open_set.size_tolerance``: the (shrink, grow) that lets ``--accept`` of those real views fit their class
-  (``sizes.calibrate``);
+- ``open_set.size_tolerance``: (shrink, grow): ``--shrink`` (by default a half: partial views) and the growth
+  that lets ``--accept`` of those real views fit their class (``sizes.calibrate``), of the views whose proposal is the object alone (box IoU >= ``--min-iou``);
 - with ``--cosine-accept Q``, ``open_set.min_cosine``: the level that Q of the real known-class crops reach
   against their own class's prototype (never raised above the current one).
 
-It prints the false-reject rate of the new rule on the calibration views (size gate alone, and whole rule).
+It prints the false-reject rate of the new rule on every matched known-class view (size gate alone, and the
+whole rule), how many of them it names right and how many matched objects of no class it flags.
 """
 from __future__ import annotations
 
@@ -82,7 +83,7 @@ def real_views(frames, labels, set_names, model: str, config=None) -> list[dict]
                 if o["pred_box"] is None:
                     continue
                 views.append({"frame": f"{set_name}/{name}", "class": o["class"], "ycb": o["ycb"],
-                              "extent": o["extent"], "probs": res["probs"][k],
+                              "extent": o["extent"], "iou": o["iou"], "probs": res["probs"][k],
                               "cosine": res["cosine"][k] if "cosine" in res else None})
                 k += 1
     return views
@@ -97,6 +98,12 @@ def add_arguments(p):
     p.add_argument("--ycb", default=str(DEFAULT_YCB), help="YCB meshes with CLASSES.md (default ../shared/data/ycb)")
     p.add_argument("--accept", type=float, default=0.9, help="share of real known-class views the size gate must "
                                                              "let through (default 0.9)")
+    p.add_argument("--shrink", type=float, default=0.5,
+                   help="largest relative shortfall of a real view's side (default 0.5: a partial view sees the near "
+                        "half of a round object's depth); negative: fit it too")
+    p.add_argument("--min-iou", type=float, default=0.8,
+                   help="fit the size tolerance on views whose proposal box overlaps the label by this IoU (default "
+                        "0.8): a proposal merged with a neighbour measures the pair, not the object")
     p.add_argument("--cosine-accept", type=float, help="also set min_cosine so this share of real known-class "
                                                        "crops reach their prototype (not raised)")
 
@@ -123,12 +130,13 @@ def run(args) -> int:
     except (LabelError, modelfile.ModelDirError, ValueError, OSError) as e:
         print(f"geomdet calibrate: error: {e}", file=sys.stderr)
         return 2
-    known = [v for v in views if v["class"] in info.classes and by_number.get(ycb_number(v["ycb"])) == v["class"]]
+    known = [v for v in views if v["class"] in info.classes and by_number.get(ycb_number(v["ycb"])) == v["class"]
+             and v["iou"] >= args.min_iou]
     if not known:
         print("geomdet calibrate: error: no matched known-class object with a mesh in these frames", file=sys.stderr)
         return 2
     shrink, grow = calibrate([v["extent"] for v in known], [number_dims[ycb_number(v["ycb"])] for v in known],
-                             args.accept)
+                             args.accept, None if args.shrink < 0 else args.shrink)
     rule = modelfile.OpenSetRule(info.open_set.min_prob, info.open_set.min_cosine, info.open_set.extent_margin,
                                  info.open_set.extents, info.open_set.class_cosine, dims, (shrink, grow))
     cls_index = {c: i for i, c in enumerate(info.classes)}
@@ -137,14 +145,14 @@ def run(args) -> int:
         level = float(np.quantile(own, 1.0 - args.cosine_accept))
         rule = modelfile.OpenSetRule(rule.min_prob, min(rule.min_cosine, level), rule.extent_margin, rule.extents,
                                      rule.class_cosine, dims, (shrink, grow))
-    size_ok = [any(fits(v["extent"], d, shrink, grow) for d in dims[v["class"]]) for v in known]
     every = [v for v in views if v["class"] in cls_index]
+    size_ok = [any(fits(v["extent"], d, shrink, grow) for d in dims[v["class"]]) for v in every]
     said = [decide(list(info.classes), rule, v["probs"][None], None if v["cosine"] is None else v["cosine"][None],
                    [v["extent"]])[0] for v in every]
     nonclass = [v for v in views if v["class"] == "unknown"]
     flagged = [decide(list(info.classes), rule, v["probs"][None], None if v["cosine"] is None else v["cosine"][None],
                       [v["extent"]])[0][2] is False for v in nonclass]
-    report = {"views": len(known), "shrink": round(shrink, 4), "grow_m": round(grow, 4),
+    report = {"fit_views": len(known), "min_iou": args.min_iou, "shrink": round(shrink, 4), "grow": round(grow, 4),
               "size_false_reject": round(1 - float(np.mean(size_ok)), 4),
               "rule_false_reject": round(float(np.mean([not k for _, _, k in said])), 4) if said else None,
               "named_right": int(sum(lab == v["class"] for (lab, _, _), v in zip(said, every))),

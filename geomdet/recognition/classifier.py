@@ -15,7 +15,7 @@ from .preprocess import batch
 from .sizes import fits
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default"
-ENROLLED_TOLERANCE = (0.45, 0.03)  # (shrink, grow metres) for enrolled sizes when the model has no calibrated one
+ENROLLED_TOLERANCE = (0.45, 0.3)  # relative (shrink, grow) for enrolled sizes when the model has no calibrated one
 
 
 def default_model_dir() -> Path:

@@ -43,7 +43,7 @@ class OpenSetRule:
     optional class -> cosine threshold that replaces ``min_cosine`` for that class (a class whose held-out crops
     sit tightly around their prototype gets a tighter threshold than the global one); dims: optional class ->
     physical dimensions of each of its instances (metres, sorted largest first) that replace the class's ``extents`` range by the
-    pose-free test of ``sizes.fits`` with ``size_tolerance`` = (shrink, grow metres), calibrated on real depth."""
+    pose-free test of ``sizes.fits`` with ``size_tolerance`` = (shrink, grow), both relative, calibrated on real depth."""
 
     min_prob: float = 0.5
     min_cosine: float = -1.0

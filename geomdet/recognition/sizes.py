@@ -4,13 +4,17 @@ table-frame extent the proposals measure, with tolerances calibrated on real dep
 Real depth measures an object smaller than it is (partial views see the front half of its depth, dark or shiny
 parts drop out) and larger (edge smear, a neighbour's pixels), and a real object may lie on any face. Both sides
 are therefore compared as sorted dimensions (largest first, metres), which do not depend on the resting face,
-and a view fits a class when, per sorted dimension j, ``true_j * (1 - shrink) <= measured_j <= true_j + grow``.
+and a view fits a class when, per sorted dimension j,
+``true_j * (1 - shrink) - VOXEL <= measured_j <= true_j * (1 + grow) + VOXEL`` (both tolerances relative: smear
+and partial views scale with the object; VOXEL, the proposals' 1 cm leaf, is the measurement's quantum).
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+
+VOXEL = 0.01  # metres: the proposals' voxel leaf, the resolution of every measured extent
 
 
 def sorted_dims(extent) -> tuple[float, float, float]:
@@ -20,15 +24,22 @@ def sorted_dims(extent) -> tuple[float, float, float]:
 
 
 def box_dims(points: np.ndarray) -> tuple[float, float, float]:
-    """Sorted side lengths (metres) of a tight box around (N, 3) points: the smaller of the axis-aligned box and
-    the box along the points' principal axes (meshes are mostly stored axis-aligned; some are not)."""
+    """Sorted side lengths (metres) of a tight box around (N, 3) points: the smallest of the axis-aligned box and
+    the boxes standing on each principal axis, with the tightest rectangle (OpenCV's minAreaRect) around the
+    points projected across that axis."""
+    import cv2
+
     p = np.asarray(points, np.float64)
-    aligned = p.max(0) - p.min(0)
+    best = p.max(0) - p.min(0)
     q = p - p.mean(0)
     _, axes = np.linalg.eigh(np.cov(q.T))
     r = q @ axes
-    principal = r.max(0) - r.min(0)
-    best = aligned if np.prod(aligned) <= np.prod(principal) else principal
+    for k in range(3):
+        a, b = [j for j in range(3) if j != k]
+        (_, _), (w, h), _ = cv2.minAreaRect(r[:, [a, b]].astype(np.float32))
+        cand = np.array([w, h, r[:, k].max() - r[:, k].min()])
+        if np.prod(cand) < np.prod(best):
+            best = cand
     return sorted_dims(best)
 
 
@@ -44,31 +55,33 @@ def mesh_dims(folder: str | Path) -> tuple[float, float, float]:
 
 
 def fits(measured, dims, shrink: float, grow: float) -> bool:
-    """Whether a measured extent (any order, metres) fits physical dimensions ``dims`` within the tolerances:
-    each sorted measured side within [true * (1 - shrink), true + grow]."""
+    """Whether a measured extent (any order, metres) fits physical dimensions ``dims`` within the relative
+    tolerances: each sorted measured side within [true * (1 - shrink) - VOXEL, true * (1 + grow) + VOXEL]."""
     m, t = sorted_dims(measured), sorted_dims(dims)
-    return all(tj * (1.0 - shrink) <= mj <= tj + grow for mj, tj in zip(m, t))
+    return all(tj * (1.0 - shrink) - VOXEL <= mj <= tj * (1.0 + grow) + VOXEL for mj, tj in zip(m, t))
 
 
-def calibrate(measured: list, true: list, accept: float = 0.95) -> tuple[float, float]:
-    """(shrink, grow) from real views of objects of known size: the smallest relative shrink and absolute growth
-    (metres) that let ``accept`` of the views fit, found by sweeping shrink over the views' own deficits and
-    taking, for each, the growth the remaining quota needs; of those the pair with the least (shrink, grow)
-    area of accepted sizes around a 10 cm side is kept."""
+def calibrate(measured: list, true: list, accept: float = 0.95, shrink: float | None = None) -> tuple[float, float]:
+    """(shrink, grow), both relative, from real views of objects of known size: the pair that lets ``accept`` of
+    the views fit (``fits``) with the narrowest band of accepted sizes (shrink + grow), found by sweeping shrink
+    over the views' own deficits and taking, for each, the growth the remaining quota needs. With ``shrink``
+    given, only the growth is fitted: the smallest that lets ``accept`` of the views fit."""
     if len(measured) != len(true) or not measured:
         raise ValueError("calibrate needs as many measured extents as true dimensions, at least one")
     m = np.array([sorted_dims(x) for x in measured])
     t = np.array([sorted_dims(x) for x in true])
-    deficit = np.max(1.0 - m / t, axis=1)          # shrink each view needs
-    excess = np.max(m - t, axis=1)                 # growth each view needs
+    deficit = np.max(1.0 - (m + VOXEL) / t, axis=1)  # shrink each view needs
+    excess = np.max((m - VOXEL) / t - 1.0, axis=1)   # growth each view needs
     need = int(np.ceil(accept * len(m)))
     best = None
-    for s in np.unique(np.clip(deficit, 0.0, None)):
+    for s in [shrink] if shrink is not None else np.unique(np.clip(deficit, 0.0, None)):
         ok = deficit <= s + 1e-12
         if ok.sum() < need:
+            if shrink is not None:
+                raise ValueError(f"shrink {shrink} lets only {int(ok.sum())} of {len(m)} views fit; {need} needed")
             continue
         g = float(np.sort(np.clip(excess[ok], 0.0, None))[need - 1])
-        cost = (0.1 * s + g)  # width of the accepted band for a 10 cm side
+        cost = s + g
         if best is None or cost < best[0]:
             best = (cost, float(s), g)
     return best[1], best[2]

@@ -1,0 +1,70 @@
+"""Pose-free sizes of the open-set gate: box sides against constructed boxes and Open3D, the tolerance test, and
+its calibration against the share of views it must accept."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from geomdet.recognition.classifier import size_fit
+from geomdet.recognition.modelfile import OpenSetRule
+from geomdet.recognition.sizes import VOXEL, box_dims, calibrate, fits, mesh_dims, sorted_dims
+
+YCB = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycb"
+
+
+def rotation(rng) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    return q * np.sign(np.diag(r))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_box_dims_of_a_turned_box_are_its_sides(seed):
+    rng = np.random.default_rng(seed)
+    sides = np.array([0.21, 0.16, 0.07])
+    pts = (rng.uniform(-0.5, 0.5, (4000, 3)) * sides) @ rotation(rng).T + rng.normal(size=3)
+    assert box_dims(pts) == pytest.approx(tuple(sides), abs=0.01)
+
+
+def test_mesh_dims_agree_with_open3d_oriented_box():
+    o3d = pytest.importorskip("open3d")
+    if not (YCB / "003_cracker_box" / "textured.obj").exists():
+        pytest.skip(f"YCB meshes not found at {YCB}")
+    for name in ("003_cracker_box", "006_mustard_bottle", "036_wood_block"):
+        mesh = o3d.io.read_triangle_mesh(str(YCB / name / "textured.obj"))
+        obb = mesh.get_minimal_oriented_bounding_box()
+        ours = mesh_dims(YCB / name)
+        theirs = sorted_dims(obb.extent)
+        assert ours == pytest.approx(theirs, rel=0.08), name
+
+
+def test_fits_ignores_the_resting_face_and_honours_both_tolerances():
+    dims = (0.20, 0.10, 0.05)
+    assert fits((0.05, 0.20, 0.10), dims, 0.0, 0.0)  # lying on its side: same sides
+    assert fits((0.2 + VOXEL, 0.1, 0.05), dims, 0.0, 0.0)
+    assert not fits((0.2 + VOXEL + 1e-4, 0.1, 0.05), dims, 0.0, 0.0)
+    assert fits((0.26 + VOXEL, 0.1, 0.05), dims, 0.0, 0.3)
+    assert not fits((0.27 + VOXEL, 0.1, 0.05), dims, 0.0, 0.3)
+    assert fits((0.2, 0.1, 0.025 - VOXEL), dims, 0.5, 0.0)  # a partial view: half the depth
+    assert not fits((0.2, 0.1, 0.024 - VOXEL), dims, 0.5, 0.0)
+
+
+def test_size_fit_uses_dims_where_given_and_ranges_elsewhere():
+    rule = OpenSetRule(extent_margin=0.0, extents={"a": ((0.1, 0.1, 0.1), (0.2, 0.2, 0.2)),
+                                                   "b": ((0.1, 0.1, 0.1), (0.2, 0.2, 0.2))},
+                       dims={"b": ((0.3, 0.1, 0.05),)}, size_tolerance=(0.1, 0.1))
+    fit = size_fit(["a", "b", "c"], rule, (0.05, 0.1, 0.3))  # b lying down: only b's pose-free test accepts it
+    assert fit.tolist() == [False, True, True]
+
+
+@pytest.mark.parametrize("accept", [0.8, 0.9, 1.0])
+def test_calibrate_accepts_the_share_asked_with_the_least_growth(accept):
+    rng = np.random.default_rng(1)
+    true = [sorted_dims(rng.uniform(0.05, 0.25, 3)) for _ in range(40)]
+    measured = [tuple(t * rng.uniform(0.7, 1.25, 3)) for t in true]
+    shrink, grow = calibrate(measured, true, accept, shrink=0.4)
+    ok = np.mean([fits(m, t, shrink, grow) for m, t in zip(measured, true)])
+    assert ok >= accept
+    assert np.mean([fits(m, t, shrink, grow - 1e-6) for m, t in zip(measured, true)]) < accept
+    s2, g2 = calibrate(measured, true, accept)  # both fitted: no wider a band
+    assert np.mean([fits(m, t, s2, g2) for m, t in zip(measured, true)]) >= accept
+    assert s2 + g2 <= shrink + grow + 1e-9
