@@ -52,8 +52,8 @@ class AugmentConfig:
     jpeg_quality: tuple[int, int] = (30, 90)
 
 
-CAMERA = AugmentConfig(brightness=0.35, saturation=0.35, white_balance=0.12, gamma=0.3, noise=6.0, blur=0.25,
-                       sharpen=0.3, lowres=0.3, jpeg=0.4)
+CAMERA = AugmentConfig(brightness=0.35, contrast=0.35, saturation=0.35, white_balance=0.12, gamma=0.3, noise=6.0,
+                       blur=0.15, sharpen=0.4, lowres=0.15, jpeg=0.4)
 """The paper's set plus real-camera effects, sized by the real-vs-rendered measurements in docs/recognition.md."""
 
 
