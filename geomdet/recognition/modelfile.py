@@ -66,8 +66,8 @@ class OpenSetRule:
             out["class_cosine"] = {k: round(float(v), 6) for k, v in self.class_cosine.items()}
         if self.dims:
             out["dims"] = {k: [[round(float(x), 5) for x in r] for r in v] for k, v in self.dims.items()}
-            out["size_tolerance"] = {"shrink": round(float(self.size_tolerance[0]), 4),
-                                     "grow": round(float(self.size_tolerance[1]), 4)}
+            out["size_tolerance"] = {"shrink": math.ceil(float(self.size_tolerance[0]) * 1e4) / 1e4,
+                                     "grow": math.ceil(float(self.size_tolerance[1]) * 1e4) / 1e4}  # never tighter
         return out
 
     @classmethod
