@@ -68,3 +68,33 @@ def test_calibrate_accepts_the_share_asked_with_the_least_growth(accept):
     s2, g2 = calibrate(measured, true, accept)  # both fitted: no wider a band
     assert np.mean([fits(m, t, s2, g2) for m, t in zip(measured, true)]) >= accept
     assert s2 + g2 <= shrink + grow + 1e-9
+
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-dev"
+
+
+@pytest.mark.slow
+def test_calibrate_cli_writes_a_loadable_rule_that_accepts_the_real_views(tmp_path):
+    """`geomdet calibrate` on the real posecnn-nv frames: the written rule holds every class's mesh sizes, and
+    its tolerance lets at least the asked share of the real views it was fitted on through the size gate."""
+    import json
+    import subprocess
+    import sys
+
+    from geomdet.evaluation.real import shipped_labels
+    from geomdet.recognition import Classifier
+
+    if not (REAL / "posecnn-nv" / "gt.json").exists():
+        pytest.skip(f"real-dev frames not found at {REAL}")
+    out = tmp_path / "m"
+    p = subprocess.run([sys.executable, "-m", "geomdet.cli", "calibrate", "--model", "default", "--out", str(out),
+                        "--frames", str(REAL / "posecnn-nv"), "--gt", str(REAL / "posecnn-nv" / "gt.json"),
+                        "--gt", str(shipped_labels()), "--accept", "0.9"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    report = json.loads(p.stdout)
+    clf = Classifier.load(out)
+    rule = clf.info.open_set
+    assert set(rule.dims) == set(clf.classes)
+    assert rule.size_tolerance[0] == 0.5 and rule.size_tolerance[1] == pytest.approx(report["grow"], abs=1e-4)
+    assert report["fit_views"] == report["known_views"] >= 10  # posecnn-nv's proposals are the objects alone
+    assert 1 - report["size_false_reject"] >= 0.9
