@@ -46,6 +46,10 @@ def test_fits_ignores_the_resting_face_and_honours_both_tolerances():
     assert not fits((0.27 + VOXEL, 0.1, 0.05), dims, 0.0, 0.3)
     assert fits((0.2, 0.1, 0.025 - VOXEL), dims, 0.5, 0.0)  # a partial view: half the depth
     assert not fits((0.2, 0.1, 0.024 - VOXEL), dims, 0.5, 0.0)
+    assert fits((0.1501, 0.1, 0.05), dims, (0.2, 0.0, 0.0), 0.0)  # per sorted side, largest first
+    assert not fits((0.1499, 0.1, 0.05), dims, (0.2, 0.0, 0.0), 0.0)
+    assert not fits((0.15, 0.1, 0.05), dims, (0.0, 0.5, 0.5), 0.0)
+    assert fits((0.1901, 0.0401, 0.0151), dims, (0.0, 0.5, 0.5), 0.0)
 
 
 def test_size_fit_uses_dims_where_given_and_ranges_elsewhere():
@@ -95,6 +99,6 @@ def test_calibrate_cli_writes_a_loadable_rule_that_accepts_the_real_views(tmp_pa
     clf = Classifier.load(out)
     rule = clf.info.open_set
     assert set(rule.dims) == set(clf.classes)
-    assert rule.size_tolerance[0] == 0.5 and rule.size_tolerance[1] == pytest.approx(report["grow"], abs=1e-4)
+    assert rule.size_tolerance[0] == (0.2, 0.5, 0.5) and rule.size_tolerance[1] == pytest.approx(report["grow"], abs=1e-4)
     assert report["fit_views"] == report["known_views"] >= 10  # posecnn-nv's proposals are the objects alone
     assert 1 - report["size_false_reject"] >= 0.9

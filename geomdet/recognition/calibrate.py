@@ -6,7 +6,8 @@ labels (the gt.json format of ``geomdet eval-real``), takes the matched objects 
 is at hand, and writes into the model's labels.json:
 
 - ``open_set.dims``: each class's physical dimensions, from its meshes (``sizes.mesh_dims``);
-- ``open_set.size_tolerance``: (shrink, grow): ``--shrink`` (by default a half: partial views) and the growth
+- ``open_set.size_tolerance``: (shrink, grow): ``--shrink`` (by default 0.2 of the longest side, half of the
+  others: partial views) and the growth
   that lets ``--accept`` of those real views fit their class (``sizes.calibrate``), of the views whose proposal is the object alone (box IoU >= ``--min-iou``);
 - with ``--cosine-accept Q``, ``open_set.min_cosine``: the level that Q of the real known-class crops reach
   against their own class's prototype (never raised above the current one).
@@ -27,6 +28,7 @@ from . import modelfile
 from .sizes import calibrate, fits, mesh_dims
 
 DEFAULT_YCB = Path(__file__).resolve().parents[3] / "shared" / "data" / "ycb"
+SHRINK = (0.2, 0.5, 0.5)  # per sorted side: the longest side of a partial view is cut little, the others to half
 
 
 def class_meshes(ycb: Path) -> dict[str, list[str]]:
@@ -98,9 +100,10 @@ def add_arguments(p):
     p.add_argument("--ycb", default=str(DEFAULT_YCB), help="YCB meshes with CLASSES.md (default ../shared/data/ycb)")
     p.add_argument("--accept", type=float, default=0.9, help="share of real known-class views the size gate must "
                                                              "let through (default 0.9)")
-    p.add_argument("--shrink", type=float, default=0.5,
-                   help="largest relative shortfall of a real view's side (default 0.5: a partial view sees the near "
-                        "half of a round object's depth); negative: fit it too")
+    p.add_argument("--shrink", type=float, nargs="+", default=list(SHRINK),
+                   help="largest relative shortfall of a real view's sorted sides, one value or three (largest side "
+                        "first; default 0.2 0.5 0.5: a partial view sees the near half of a round object's depth, "
+                        "and cuts its longest side little); one negative value: fit one value too")
     p.add_argument("--min-iou", type=float, default=0.8,
                    help="fit the size tolerance on views whose proposal box overlaps the label by this IoU (default "
                         "0.8): a proposal merged with a neighbour measures the pair, not the object")
@@ -117,6 +120,8 @@ def run(args) -> int:
     try:
         if not 0 < args.accept <= 1 or (args.cosine_accept is not None and not 0 < args.cosine_accept <= 1):
             raise ValueError("--accept and --cosine-accept must be in (0, 1]")
+        if len(args.shrink) not in (1, 3):
+            raise ValueError("--shrink takes one value or three")
         src = resolve_model_dir(args.model)
         info, onnx_path = modelfile.read(src)
         ycb = Path(args.ycb)
@@ -136,7 +141,8 @@ def run(args) -> int:
         print("geomdet calibrate: error: no matched known-class object with a mesh in these frames", file=sys.stderr)
         return 2
     shrink, grow = calibrate([v["extent"] for v in known], [number_dims[ycb_number(v["ycb"])] for v in known],
-                             args.accept, None if args.shrink < 0 else args.shrink)
+                             args.accept, None if min(args.shrink) < 0 else
+                             (tuple(args.shrink) if len(args.shrink) == 3 else args.shrink[0]))
     rule = modelfile.OpenSetRule(info.open_set.min_prob, info.open_set.min_cosine, info.open_set.extent_margin,
                                  info.open_set.extents, info.open_set.class_cosine, dims, (shrink, grow))
     cls_index = {c: i for i, c in enumerate(info.classes)}
@@ -152,7 +158,7 @@ def run(args) -> int:
     nonclass = [v for v in views if v["class"] == "unknown"]
     flagged = [decide(list(info.classes), rule, v["probs"][None], None if v["cosine"] is None else v["cosine"][None],
                       [v["extent"]])[0][2] is False for v in nonclass]
-    report = {"fit_views": len(known), "min_iou": args.min_iou, "shrink": round(shrink, 4), "grow": round(grow, 4),
+    report = {"fit_views": len(known), "min_iou": args.min_iou, "shrink": shrink, "grow": round(grow, 4),
               "size_false_reject": round(1 - float(np.mean(size_ok)), 4),
               "rule_false_reject": round(float(np.mean([not k for _, _, k in said])), 4) if said else None,
               "named_right": int(sum(lab == v["class"] for (lab, _, _), v in zip(said, every))),

@@ -43,7 +43,8 @@ class OpenSetRule:
     optional class -> cosine threshold that replaces ``min_cosine`` for that class (a class whose held-out crops
     sit tightly around their prototype gets a tighter threshold than the global one); dims: optional class ->
     physical dimensions of each of its instances (metres, sorted largest first) that replace the class's ``extents`` range by the
-    pose-free test of ``sizes.fits`` with ``size_tolerance`` = (shrink, grow), both relative, calibrated on real depth."""
+    pose-free test of ``sizes.fits`` with ``size_tolerance`` = (shrink, grow), both relative (shrink: one value or one per sorted side), calibrated on
+    real depth."""
 
     min_prob: float = 0.5
     min_cosine: float = -1.0
@@ -66,8 +67,10 @@ class OpenSetRule:
             out["class_cosine"] = {k: round(float(v), 6) for k, v in self.class_cosine.items()}
         if self.dims:
             out["dims"] = {k: [[round(float(x), 5) for x in r] for r in v] for k, v in self.dims.items()}
-            out["size_tolerance"] = {"shrink": math.ceil(float(self.size_tolerance[0]) * 1e4) / 1e4,
-                                     "grow": math.ceil(float(self.size_tolerance[1]) * 1e4) / 1e4}  # never tighter
+            shrink = self.size_tolerance[0]
+            up = lambda x: math.ceil(float(x) * 1e4) / 1e4  # noqa: E731  (written rounded up: never tighter)
+            out["size_tolerance"] = {"shrink": [up(x) for x in shrink] if isinstance(shrink, (list, tuple))
+                                     else up(shrink), "grow": up(self.size_tolerance[1])}
         return out
 
     @classmethod
@@ -84,7 +87,16 @@ class OpenSetRule:
         tol = d.get("size_tolerance") or {}
         return cls(float(d.get("min_prob", 0.5)), float(d.get("min_cosine", -1.0)),
                    float(d.get("extent_margin", 0.01)), ext, cc, dims,
-                   (float(tol.get("shrink", 0.0)), float(tol.get("grow", 0.0))))
+                   (_shrink(tol.get("shrink", 0.0)), float(tol.get("grow", 0.0))))
+
+
+def _shrink(x):
+    """size_tolerance.shrink: one number, or three (one per sorted side, largest first)."""
+    if isinstance(x, (list, tuple)):
+        if len(x) != 3:
+            raise ValueError("open_set.size_tolerance.shrink: one number or three")
+        return tuple(float(v) for v in x)
+    return float(x)
 
 
 @dataclass(frozen=True)

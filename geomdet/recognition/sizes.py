@@ -54,31 +54,38 @@ def mesh_dims(folder: str | Path) -> tuple[float, float, float]:
     return box_dims(parse_obj(objs[0])[0])
 
 
-def fits(measured, dims, shrink: float, grow: float) -> bool:
+def fits(measured, dims, shrink, grow: float) -> bool:
     """Whether a measured extent (any order, metres) fits physical dimensions ``dims`` within the relative
-    tolerances: each sorted measured side within [true * (1 - shrink) - VOXEL, true * (1 + grow) + VOXEL]."""
+    tolerances: each sorted measured side j within [true_j * (1 - shrink_j) - VOXEL, true_j * (1 + grow) + VOXEL].
+    shrink: one value, or one per sorted side (largest first)."""
     m, t = sorted_dims(measured), sorted_dims(dims)
-    return all(tj * (1.0 - shrink) - VOXEL <= mj <= tj * (1.0 + grow) + VOXEL for mj, tj in zip(m, t))
+    sh = np.broadcast_to(np.asarray(shrink, float), (3,))
+    return all(tj * (1.0 - s) - VOXEL <= mj <= tj * (1.0 + grow) + VOXEL for mj, tj, s in zip(m, t, sh))
 
 
-def calibrate(measured: list, true: list, accept: float = 0.95, shrink: float | None = None) -> tuple[float, float]:
+def calibrate(measured: list, true: list, accept: float = 0.95, shrink=None) -> tuple:
     """(shrink, grow), both relative, from real views of objects of known size: the pair that lets ``accept`` of
     the views fit (``fits``) with the narrowest band of accepted sizes (shrink + grow), found by sweeping shrink
     over the views' own deficits and taking, for each, the growth the remaining quota needs. With ``shrink``
-    given, only the growth is fitted: the smallest that lets ``accept`` of the views fit."""
+    given (one value or one per sorted side), only the growth is fitted: the smallest that lets ``accept`` of
+    the views fit."""
     if len(measured) != len(true) or not measured:
         raise ValueError("calibrate needs as many measured extents as true dimensions, at least one")
     m = np.array([sorted_dims(x) for x in measured])
     t = np.array([sorted_dims(x) for x in true])
-    deficit = np.max(1.0 - (m + VOXEL) / t, axis=1)  # shrink each view needs
     excess = np.max((m - VOXEL) / t - 1.0, axis=1)   # growth each view needs
     need = int(np.ceil(accept * len(m)))
+    if shrink is not None:
+        sh = np.broadcast_to(np.asarray(shrink, float), (3,))
+        ok = np.all(m >= t * (1.0 - sh) - VOXEL - 1e-12, axis=1)
+        if ok.sum() < need:
+            raise ValueError(f"shrink {shrink} lets only {int(ok.sum())} of {len(m)} views fit; {need} needed")
+        return shrink, float(np.sort(np.clip(excess[ok], 0.0, None))[need - 1])
+    deficit = np.max(1.0 - (m + VOXEL) / t, axis=1)  # shrink each view needs
     best = None
-    for s in [shrink] if shrink is not None else np.unique(np.clip(deficit, 0.0, None)):
+    for s in np.unique(np.clip(deficit, 0.0, None)):
         ok = deficit <= s + 1e-12
         if ok.sum() < need:
-            if shrink is not None:
-                raise ValueError(f"shrink {shrink} lets only {int(ok.sum())} of {len(m)} views fit; {need} needed")
             continue
         g = float(np.sort(np.clip(excess[ok], 0.0, None))[need - 1])
         cost = s + g
