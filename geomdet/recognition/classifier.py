@@ -12,7 +12,7 @@ import numpy as np
 from . import modelfile
 from .modelfile import UNKNOWN, ModelDirError, ModelInfo, OpenSetRule
 from .preprocess import batch
-from .sizes import fits
+from .sizes import VOXEL, fits, sorted_dims
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default"
 ENROLLED_TOLERANCE = (0.45, 0.3)  # relative (shrink, grow) for enrolled sizes when the model has no calibrated one
@@ -52,16 +52,41 @@ def size_fit(classes, rule: OpenSetRule, extent) -> np.ndarray:
     height) within the class's training range widened by ``rule.extent_margin``, or, for a class with physical
     dimensions in ``rule.dims``, its sorted sides within ``rule.size_tolerance`` of them (``sizes.fits``).
     Classes with neither always fit."""
-    e = table_extent(extent)
-    m = rule.extent_margin
-    fit = np.ones(len(classes), bool)
-    for c, name in enumerate(classes):
-        if name in rule.dims:
-            fit[c] = any(fits(extent, d, *rule.size_tolerance) for d in rule.dims[name])
-        elif name in rule.extents:
-            lo, hi = rule.extents[name]
-            fit[c] = all(lo[j] - m <= e[j] <= hi[j] + m for j in range(3))
-    return fit
+    return SizeTable(classes, rule).fit(extent)
+
+
+class SizeTable:
+    """A rule's size tests as arrays (one row per class range or per class instance): built once per frame, then
+    one vectorised check per crop."""
+
+    def __init__(self, classes, rule: OpenSetRule):
+        self.n = len(classes)
+        m = rule.extent_margin
+        ranged = [(c, rule.extents[n]) for c, n in enumerate(classes) if n not in rule.dims and n in rule.extents]
+        self.r_cls = np.array([c for c, _ in ranged], int)
+        self.r_lo = np.array([np.asarray(lo) - m for _, (lo, _) in ranged]).reshape(-1, 3)
+        self.r_hi = np.array([np.asarray(hi) + m for _, (_, hi) in ranged]).reshape(-1, 3)
+        inst = [(c, d) for c, n in enumerate(classes) for d in rule.dims.get(n, ())]
+        self.d_cls = np.array([c for c, _ in inst], int)
+        t = np.array([d for _, d in inst], float).reshape(-1, 3)
+        shrink = np.broadcast_to(np.asarray(rule.size_tolerance[0], float), (3,))
+        self.d_lo = t * (1.0 - shrink) - VOXEL
+        self.d_hi = t * (1.0 + float(rule.size_tolerance[1])) + VOXEL
+        self.d_any = np.zeros(self.n, bool)
+        self.d_any[self.d_cls] = True
+
+    def fit(self, extent) -> np.ndarray:
+        fit = np.ones(self.n, bool)
+        if len(self.r_cls):
+            e = np.asarray(table_extent(extent))
+            fit[self.r_cls] = np.all((self.r_lo <= e) & (e <= self.r_hi), axis=1)
+        if len(self.d_cls):
+            m = np.asarray(sorted_dims(extent))
+            ok = np.all((self.d_lo <= m) & (m <= self.d_hi), axis=1)
+            hit = np.zeros(self.n, bool)
+            np.logical_or.at(hit, self.d_cls, ok)
+            fit[self.d_any] = hit[self.d_any]
+        return fit
 
 
 def gate(classes, rule: OpenSetRule, probs: np.ndarray, extents=None) -> np.ndarray:
@@ -71,10 +96,11 @@ def gate(classes, rule: OpenSetRule, probs: np.ndarray, extents=None) -> np.ndar
     if extents is None:
         return probs
     out = probs.copy()
+    table = SizeTable(classes, rule)  # once per frame
     for i, ext in enumerate(extents):
         if ext is None:
             continue
-        p = np.where(size_fit(classes, rule, ext), probs[i], 0.0)
+        p = np.where(table.fit(ext), probs[i], 0.0)
         total = p.sum()
         out[i] = p / total if total > 0 else 0.0
     return out
