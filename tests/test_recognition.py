@@ -18,6 +18,17 @@ MOSD = REPO / "geomdet" / "data" / "mosd"
 YCB_CLASSES = ["apple", "banana", "bleach", "bowl", "cup", "ground_coffee", "jello", "marbles", "mug", "mustard",
                "pear", "rubiks_cube", "soccer_ball", "softball", "soup", "spam", "toy", "wood_block"]
 
+
+def meshes() -> Path:
+    """The YCB mesh folder; the test is skipped where the data is not installed (a render error still fails)."""
+    from geomdet.synth import default_meshes_dir
+
+    folder = default_meshes_dir()
+    if not folder.is_dir():
+        pytest.skip(f"YCB meshes not found at {folder} (set GEOMDET_YCB)")
+    return folder
+
+
 # torch.save() of {"conv.weight": arange(24).reshape(2,3,2,2), "fc.weight": arange(6).reshape(2,3).t(),
 # "bn.num_batches_tracked": tensor(7), "half": tensor([1.5, -2.0], float16)}, zlib + base64, made once with torch
 # 2.13 in the legacy and the zip format.
@@ -117,6 +128,7 @@ def _parity(layers, params, size, n_classes, rtol=1e-4):
     np.testing.assert_allclose(cos, cosines(feats, protos), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_onnx_matches_jax_small_cnn():
     import jax
 
@@ -126,6 +138,7 @@ def test_onnx_matches_jax_small_cnn():
     _parity(small_layers(5, cfg), small_init(jax.random.PRNGKey(0), 5, cfg), 40, 5)
 
 
+@pytest.mark.slow
 def test_onnx_matches_jax_mbconv_blocks():
     """Depthwise, stride 2 on an odd size (asymmetric SAME padding), ReLU6, residual, global pooling."""
     import jax
@@ -212,6 +225,7 @@ def toy_model(tmp_path_factory):
     return root / "model", report, data
 
 
+@pytest.mark.slow
 def test_train_small_writes_a_loadable_model(toy_model):
     model_dir, report, _ = toy_model
     assert report["onnx_max_abs_diff"] < 1e-4
@@ -226,6 +240,7 @@ def test_train_small_writes_a_loadable_model(toy_model):
     assert clf.info.open_set.extents["green"] == ((0.2, 0.1, 0.05), (0.2, 0.1, 0.05))
 
 
+@pytest.mark.slow
 def test_classify_batches_and_rejects(toy_model, monkeypatch):
     model_dir, _, data = toy_model
     clf = Classifier.load(model_dir, threads=1)
@@ -257,6 +272,7 @@ def test_classify_batches_and_rejects(toy_model, monkeypatch):
         clf.classify(color.astype(np.float32), [box])
 
 
+@pytest.mark.slow
 def test_open_set_rule_thresholds(toy_model):
     from dataclasses import replace
 
@@ -271,6 +287,7 @@ def test_open_set_rule_thresholds(toy_model):
 
 @pytest.mark.parametrize("breakage", ["no_dir", "no_labels", "bad_json", "no_onnx", "bad_onnx", "few_classes",
                                       "bad_size", "wrong_format"])
+@pytest.mark.slow
 def test_load_names_the_problem(toy_model, tmp_path, breakage):
     import shutil
 
@@ -303,6 +320,7 @@ def test_load_names_the_problem(toy_model, tmp_path, breakage):
         Classifier.load(d)
 
 
+@pytest.mark.slow
 @needs_lite0
 def test_train_effnet_tiny(tmp_path):
     from geomdet.recognition.train import TrainConfig, train
@@ -370,7 +388,7 @@ def test_collect_from_frame_folder(tmp_path):
 
 
 def test_match_by_pixel_iou():
-    from geomdet.recognition.evaluate import match
+    from geomdet.evaluation.recognition import match
 
     gt = np.zeros((10, 10), np.uint16)
     gt[0:4, 0:4] = 1
@@ -384,7 +402,7 @@ def test_match_by_pixel_iou():
 
 
 def test_suite_spec_mirrors_the_paper_structure():
-    from geomdet.recognition.evaluate import suite_spec
+    from geomdet.evaluation.recognition import suite_spec
 
     spec = suite_spec(YCB_CLASSES)
     assert [s["scene"] for s in spec] == list(range(1, 49))
@@ -397,15 +415,12 @@ def test_suite_spec_mirrors_the_paper_structure():
     assert spec == suite_spec(YCB_CLASSES)
 
 
+@pytest.mark.slow
 def test_eval_on_a_rendered_mini_suite(tmp_path):
     """Render scenes 1 and 41 (one frame each) and evaluate the shipped model end to end."""
-    pytest.importorskip("geomdet.synth")
-    from geomdet.recognition.evaluate import SuiteConfig, evaluate, markdown, render_suite
+    from geomdet.evaluation.recognition import SuiteConfig, evaluate, markdown, render_suite
 
-    try:
-        render_suite(tmp_path / "suite", SuiteConfig(frames=1), progress=False, scenes=[1, 41])
-    except ValueError as e:  # meshes not available here
-        pytest.skip(str(e))
+    render_suite(tmp_path / "suite", SuiteConfig(frames=1), meshes=meshes(), progress=False, scenes=[1, 41])
     res = evaluate(tmp_path / "suite", {"small": Classifier.load(threads=1)}, progress=False)
     assert [r["scene"] for r in res["scenes"]] == [1, 41] and res["frames"] == 2
     first = res["scenes"][0]
@@ -464,6 +479,7 @@ def _toy_crops(data: Path, classes, size: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(imgs).astype(np.float32), np.asarray(labels)
 
 
+@pytest.mark.slow
 def test_per_class_cosine_calibration_keeps_all_but_the_quantile(toy_model):
     """calibrate_per_class on the toy model's real outputs: each class's threshold rejects at most the quantile
     of the crops the rule names that class (q = 0: exactly their lowest cosine); rare classes are left out."""
@@ -547,22 +563,19 @@ def test_shipped_models_resolve_by_name(tmp_path, monkeypatch):
         Classifier.load("default")
 
 
+@pytest.mark.slow
 def test_shipped_effnet_names_rendered_objects(tmp_path):
     """`geomdet detect --model effnet` on rendered suite frames (seed 2024, scenes 1 and 41): every object the
     proposals find is named as its ground-truth class, the non-class mesh comes back unknown, no stray
     proposal is named a class."""
-    pytest.importorskip("geomdet.synth")
     import subprocess
     import sys
 
-    from geomdet.recognition.evaluate import SuiteConfig, evaluate, match, render_suite
+    from geomdet.evaluation.recognition import SuiteConfig, evaluate, match, render_suite
 
     clf = Classifier.load("effnet", threads=1)
     assert clf.info.arch == "effnet" and clf.classes == YCB_CLASSES and clf.input_size == 128
-    try:
-        render_suite(tmp_path / "suite", SuiteConfig(frames=1), progress=False, scenes=[1, 41])
-    except ValueError as e:  # meshes not available here
-        pytest.skip(str(e))
+    render_suite(tmp_path / "suite", SuiteConfig(frames=1), meshes=meshes(), progress=False, scenes=[1, 41])
     res = evaluate(tmp_path / "suite", {"effnet": clf}, progress=False)
     ours = res["overall"]["effnet"]
     assert ours["object_frames"]["confused"] == 0 and ours["false_positives"] == 0

@@ -1,1 +1,2 @@
-"""Evaluation front ends: detection and recognition scored against labels of real frames (``real``)."""
+"""Evaluation against ground truth: segmentation (`eval-seg`), the recognition suite (`eval`) and real frames
+against box labels (`eval-real`)."""

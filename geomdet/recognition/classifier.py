@@ -243,3 +243,11 @@ class Classifier:
             own = float(res["cosine"][i, self.classes.index(label)]) if known and "cosine" in res else -1.0
             out.append((best, best_cos, True) if best is not None and best_cos > own else (label, score, known))
         return out
+
+
+def classify_objects(classifier, color: np.ndarray, objects: list) -> None:
+    """The pipeline's classify stage: label, score and known of each DetectedObject from its crop of the RGB
+    `color` image and its table-frame extent, in one batch (`classifier`: any object with Classifier.classify)."""
+    names = classifier.classify(color, [o.crop for o in objects], extents=[o.extent for o in objects])
+    for obj, (label, score, known) in zip(objects, names):
+        obj.label, obj.score, obj.known = label, float(score), bool(known)

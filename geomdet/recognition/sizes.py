@@ -45,7 +45,7 @@ def box_dims(points: np.ndarray) -> tuple[float, float, float]:
 
 def mesh_dims(folder: str | Path) -> tuple[float, float, float]:
     """Sorted dimensions (metres) of the mesh in a YCB folder (``textured.obj`` or the folder's only OBJ)."""
-    from ..synth_scene import parse_obj
+    from ..synth.meshes import parse_obj
 
     folder = Path(folder)
     objs = [folder / "textured.obj"] if (folder / "textured.obj").exists() else sorted(folder.glob("*.obj"))

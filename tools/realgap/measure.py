@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from geomdet.objects import grow_boxes
+from geomdet.proposals.objects import grow_boxes
 from geomdet.recognition.preprocess import cut, resize
 from geomdet.recognition.sizes import mesh_dims, sorted_dims
 
