@@ -1,6 +1,7 @@
 # Quick start:  make demo   (venv + install + detect on the bundled mOSD frames)
 #               make test   (venv + install + pytest, everything)
 #               make quick  (the tests not marked slow: about a minute)
+# All three install every extra (training, synthesis, bench, ROS bags, RealSense, Rerun); a robot needs only `pip install .`
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -11,7 +12,7 @@ OUT ?= out
 $(BIN)/geomdet: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e ".[test,plot]"
+	$(BIN)/pip install -q -e ".[all,test]"
 	touch $(BIN)/geomdet
 
 install: $(BIN)/geomdet
