@@ -1,0 +1,273 @@
+"""Fine-tune EfficientNet-Lite0 (its last blocks, or all of it) + the effnet head in JAX on a crop dataset, and
+turn the result into a model directory. Runs on CPU or GPU (whatever JAX sees). Three steps
+(docs/recognition.md, "Training data that transfers"):
+
+    python tools/effnet_finetune.py pack CROPS PACK [--weights LITE0.pth]
+    python tools/effnet_finetune.py train PACK PARAMS --tag T [--from-block 15] [--epochs 7] [--augment camera]
+    python tools/effnet_finetune.py finish PACK PARAMS --tag T --out MODEL_DIR
+    geomdet calibrate --model MODEL_DIR --frames ... --gt ...          # the size gate, calibrated on real frames
+
+pack: the crops of a `geomdet collect` dataset (known classes only) as 128 px JPEG (q95) with an 80/20 stratified
+split (seed 0) and the converted ImageNet backbone. train: AdamW (head 1e-3, backbone --lr-backbone, cosine
+schedule, batch 128, the head alone for the first 2 epochs), augmentation `augment.CAMERA` (real camera effects) or
+the paper's set; the epoch with the lowest validation (+ held-out) loss is kept (PARAMS/T_a.npz, T_b.npz, T.json).
+finish: prototypes from the training crops, size ranges (1st-99th percentile of their extents, +-1 cm), min_cosine
+= 1 % quantile of the validation crops (clean + 3 CAMERA-augmented views), written as an ONNX model directory.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+SIZE = 128  # input side (pixels)
+BATCH = 128
+HEAD = ("fc1", "fc2")
+
+
+def read_pack(pack: Path):
+    """Images (N, S, S, 3) uint8 RGB, labels, groups (0 train, 1 validation; packs merged by hand may add 2: more
+    training crops, 3: held out), class names, extents (metres)."""
+    d = np.load(pack / "data.npz")
+    jpg, off = d["jpg"], d["off"]
+    imgs = np.stack([cv2.cvtColor(cv2.imdecode(jpg[off[i]:off[i + 1]], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+                     for i in range(len(off) - 1)])
+    return imgs, d["label"].astype(np.int32), d["group"], [str(c) for c in d["classes"]], d["ext"]
+
+
+def unflatten(flat) -> dict:
+    """{"layer/param": array} -> {layer: {param: array}}."""
+    params = {}
+    for k in flat:
+        n, kk = k.split("/")
+        params.setdefault(n, {})[kk] = np.asarray(flat[k], np.float32)  # packs may store float16
+    return params
+
+
+def pack(args) -> None:
+    from geomdet.recognition import models
+    from geomdet.recognition.dataset import load_images, scan, split
+    from geomdet.recognition.train import _extent_of
+
+    out = Path(args.pack)
+    out.mkdir(parents=True, exist_ok=True)
+    samples = [s for s in scan(args.crops) if s.label != "unknown"]
+    if not samples:
+        raise SystemExit(f"{args.crops}: no crops of a known class")
+    classes = sorted({s.label for s in samples})
+    lab = np.array([classes.index(s.label) for s in samples])
+    imgs = load_images(samples, SIZE)
+    _, va = split(lab, 0.2, 0)
+    grp = np.zeros(len(samples), np.int8)
+    grp[va] = 1
+    ext = np.array([_extent_of(s) or [0, 0, 0] for s in samples], np.float32)
+    bufs = [cv2.imencode(".jpg", cv2.cvtColor(im, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+            for im in imgs]
+    off = np.cumsum([0] + [len(b) for b in bufs])
+    np.savez(out / "data.npz", jpg=np.frombuffer(b"".join(bufs), np.uint8), off=off, label=lab, ext=ext, group=grp,
+             classes=np.array(classes), files=np.array([str(s.path) for s in samples]))
+    p, _ = models.load_lite0(args.weights)
+    np.savez(out / "backbone.npz", **{f"{k}/{kk}": np.asarray(v, np.float32) for k, d in p.items()
+                                      for kk, v in d.items()})
+    print({"train": int((grp == 0).sum()), "val": int((grp == 1).sum()),
+           "jpeg_mb": round(float(off[-1]) / 1e6, 1)})
+
+
+def train(args) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    from geomdet.recognition import models, optim
+    from geomdet.recognition.augment import CAMERA, AugmentConfig, augment
+    from geomdet.recognition.layers import apply
+    from geomdet.recognition.optim import AdamConfig
+
+    print(jax.devices(), flush=True)
+    src, out = Path(args.pack), Path(args.params)
+    out.mkdir(parents=True, exist_ok=True)
+    imgs, lab, grp, classes, _ = read_pack(src)
+    tr, va, ho = np.flatnonzero((grp == 0) | (grp == 2)), np.flatnonzero(grp == 1), np.flatnonzero(grp == 3)
+    if len(tr) < BATCH:
+        raise SystemExit(f"{src}: {len(tr)} training crops, fewer than one batch of {BATCH}")
+    n_classes = len(classes)
+    layers = models.lite0_backbone_layers() + models.effnet_head_layers(n_classes)
+    backbone = jax.tree_util.tree_map(jnp.asarray, unflatten(np.load(src / "backbone.npz")))
+    params = {**backbone, **models.effnet_head_init(jax.random.PRNGKey(0), n_classes)}
+
+    def trainable(name):
+        if name in ("fc1", "fc2", "head"):
+            return True
+        if name == "stem":
+            return args.from_block <= -1
+        return int(name.split(".")[0][1:]) >= args.from_block
+
+    tp = {k: v for k, v in params.items() if trainable(k)}
+    fp = {k: v for k, v in params.items() if not trainable(k)}
+    print(f"trainable: {len(tp)} of {len(params)} layers", flush=True)
+    cfg_h, cfg_b = AdamConfig(lr=1e-3, weight_decay=1e-4), AdamConfig(lr=args.lr_backbone, weight_decay=1e-5)
+
+    def loss_fn(tp, fp, x, y, rng):
+        logits, _ = apply(layers, {**tp, **fp}, x, train=True, rng=rng)
+        logp = jax.nn.log_softmax(logits)
+        return -jnp.mean(jnp.take_along_axis(logp, y[:, None], 1)), logits
+
+    @jax.jit
+    def step(tp, fp, sh, sb, x, y, rng, scale, bscale):
+        (loss, lg), g = jax.value_and_grad(loss_fn, has_aux=True)(tp, fp, x, y, rng)
+        ph = {k: tp[k] for k in HEAD}
+        pb = {k: v for k, v in tp.items() if k not in HEAD}
+        ph, sh = optim.update(ph, {k: g[k] for k in HEAD}, sh, cfg_h, scale)
+        pb, sb = optim.update(pb, {k: g[k] for k in pb}, sb, cfg_b, scale * bscale)
+        return {**ph, **pb}, sh, sb, loss, jnp.mean(jnp.argmax(lg, 1) == y)
+
+    @jax.jit
+    def forward(tp, fp, x):
+        return apply(layers, {**tp, **fp}, x)[0]
+
+    def val_loss(tp, idx):
+        lg = np.concatenate([np.asarray(forward(tp, fp, jnp.asarray(imgs[idx[i:i + 256]].astype(np.float32))))
+                             for i in range(0, len(idx), 256)])
+        z = lg - lg.max(1, keepdims=True)
+        lp = z - np.log(np.exp(z).sum(1, keepdims=True))
+        return float(-lp[np.arange(len(idx)), lab[idx]].mean()), float((lg.argmax(1) == lab[idx]).mean())
+
+    sh = optim.init({k: tp[k] for k in HEAD})
+    sb = optim.init({k: v for k, v in tp.items() if k not in HEAD})
+    per_epoch = len(tr) // BATCH
+    total, warm = per_epoch * args.epochs, 2 * per_epoch
+    rng, key = np.random.default_rng(0), jax.random.PRNGKey(1)
+    aug = CAMERA if args.augment == "camera" else AugmentConfig()
+    pool = ThreadPoolExecutor(8)
+
+    def make(idx, seed):
+        parts = np.array_split(idx, 8)
+        xs = pool.map(lambda p: augment(imgs[p], np.random.default_rng([seed, int(p[0]) if len(p) else 0]), aug),
+                      parts)
+        return np.concatenate(list(xs)), lab[idx]
+
+    best, hist, t, t0 = (math.inf, None, -1), [], 0, time.time()
+    for ep in range(args.epochs):
+        order = rng.permutation(len(tr))
+        fut = pool.submit(make, tr[order[:BATCH]], ep * 10000)
+        losses, accs = [], []
+        for s in range(per_epoch):
+            x, y = fut.result()
+            if s + 1 < per_epoch:
+                fut = pool.submit(make, tr[order[(s + 1) * BATCH:(s + 2) * BATCH]], ep * 10000 + s + 1)
+            key, sub = jax.random.split(key)
+            scale = 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t / total))
+            tp, sh, sb, loss, acc = step(tp, fp, sh, sb, jnp.asarray(x), jnp.asarray(y), sub, jnp.float32(scale),
+                                         jnp.float32(0.0 if t < warm else 1.0))
+            losses.append(float(loss))
+            accs.append(float(acc))
+            t += 1
+        vl, vacc = val_loss(tp, va) if len(va) else (0.0, float("nan"))
+        hl, hacc = val_loss(tp, ho) if len(ho) else (0.0, float("nan"))
+        hist.append(dict(epoch=ep + 1, loss=float(np.mean(losses)), acc=float(np.mean(accs)), val_loss=vl,
+                         val_acc=vacc, ho_loss=hl, ho_acc=hacc, seconds=round(time.time() - t0, 1)))
+        print(hist[-1], flush=True)
+        if vl + hl < best[0]:  # the epoch of lowest validation + held-out loss
+            best = (vl + hl, jax.tree_util.tree_map(np.asarray, tp), ep + 1)
+    full = {**jax.tree_util.tree_map(np.asarray, fp), **best[1]}
+    flat = {f"{k}/{kk}": np.asarray(v, np.float32) for k, d in full.items() for kk, v in d.items()}
+    backbone_keys = [k for k in flat if not k.startswith("fc")]
+    half = len(backbone_keys) // 2  # two files, each under the size the device tool brings back
+    np.savez(out / f"{args.tag}_a.npz", **{k: flat[k] for k in backbone_keys[:half]})
+    np.savez(out / f"{args.tag}_b.npz", **{k: flat[k] for k in backbone_keys[half:] + [k for k in flat
+                                                                                      if k.startswith("fc")]})
+    (out / f"{args.tag}.json").write_text(json.dumps({"best_epoch": best[2], "history": hist,
+                                                      "from_block": args.from_block, "lr_backbone": args.lr_backbone,
+                                                      "augment": args.augment}, indent=1))
+    print("best epoch", best[2], flush=True)
+
+
+def finish(args) -> None:
+    import onnxruntime as ort
+
+    from geomdet.recognition import models
+    from geomdet.recognition.augment import CAMERA, augment
+    from geomdet.recognition.classifier import Classifier, gate
+    from geomdet.recognition.modelfile import ModelInfo, OpenSetRule, write
+    from geomdet.recognition.onnx_export import build_model
+    from geomdet.recognition.train import calibrate, cosines, prototypes
+
+    src = Path(args.params)
+    params = unflatten({k: v for part in "ab" for z in [np.load(src / f"{args.tag}_{part}.npz")]
+                        for k, v in ((k, z[k]) for k in z.files)})
+    imgs, lab, grp, classes, ext = read_pack(Path(args.pack))
+    n_classes = len(classes)
+    layers = models.lite0_backbone_layers() + models.effnet_head_layers(n_classes)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 2
+    opts.log_severity_level = 3
+    sess = ort.InferenceSession(build_model(layers, params, SIZE, np.zeros((n_classes, 256), np.float32))
+                                .SerializeToString(), opts, providers=["CPUExecutionProvider"])
+
+    def run(x):
+        outs = [sess.run(["probs", "features"], {"image": np.ascontiguousarray(x[i:i + 64], np.float32)})
+                for i in range(0, len(x), 64)]
+        return np.concatenate([p for p, _ in outs]), np.concatenate([f for _, f in outs])
+
+    tr, va = np.flatnonzero(grp == 0), np.flatnonzero(grp == 1)
+    protos = prototypes(run(imgs[tr].astype(np.float32))[1], lab[tr], n_classes)
+    ranges = {}
+    for c, name in enumerate(classes):
+        e = np.array([sorted(x[:2], reverse=True) + [x[2]] for x in ext[tr][lab[tr] == c]])
+        ranges[name] = (tuple(np.percentile(e, 1, 0)), tuple(np.percentile(e, 99, 0)))
+    rule = OpenSetRule(extent_margin=0.01, extents=ranges)
+    rng = np.random.default_rng(1)
+    probs, cos, extents = [], [], []
+    for v in range(4):
+        p, f = run(imgs[va].astype(np.float32) if v == 0 else augment(imgs[va], rng, CAMERA))
+        probs.append(p)
+        cos.append(cosines(f, protos))
+        extents += [list(e) for e in ext[va]]
+    probs, cos = np.concatenate(probs), np.concatenate(cos)
+    min_cos = calibrate(gate(classes, rule, probs, extents), cos, 0.01)
+    rule = OpenSetRule(0.5, min_cos, 0.01, ranges)
+    report = {"arch": "effnet", "recipe": f"tools/effnet_finetune.py pack + train ({args.tag}) + finish",
+              "min_cosine": float(min_cos), "val_acc": float((run(imgs[va].astype(np.float32))[0].argmax(1)
+                                                              == lab[va]).mean())}
+    print(report)
+    model = build_model(layers, params, SIZE, protos,
+                        doc=f"geomdet effnet classifier (fine-tuned); classes: {', '.join(classes)}")
+    info = ModelInfo("effnet", tuple(classes), SIZE, 0.4, tuple(float(x) for x in models.LITE0_MEAN),
+                     tuple(float(x) for x in models.LITE0_STD), rule, training=report)
+    write(args.out, info, model.SerializeToString())
+    Classifier.load(args.out, threads=2)  # the written directory must load
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="step", required=True)
+    p = sub.add_parser("pack", help="crop dataset -> PACK (JPEG crops, split, ImageNet backbone)")
+    p.add_argument("crops", help="dataset folder of `geomdet collect` (CLASS/NNNN.png + metadata.jsonl)")
+    p.add_argument("pack", help="output folder")
+    p.add_argument("--weights", help="EfficientNet-Lite0 .pth (default: the one geomdet train --arch effnet finds)")
+    p = sub.add_parser("train", help="fine-tune on PACK -> PARAMS/TAG_a.npz, TAG_b.npz, TAG.json")
+    p.add_argument("pack")
+    p.add_argument("params", help="output folder")
+    p.add_argument("--tag", required=True, help="name of this run's files")
+    p.add_argument("--from-block", type=int, default=15, help="first backbone block trained (-1: the stem too; "
+                                                              "default 15, the last)")
+    p.add_argument("--epochs", type=int, default=7)
+    p.add_argument("--lr-backbone", type=float, default=3e-4, help="AdamW learning rate of the backbone")
+    p.add_argument("--augment", choices=("camera", "paper"), default="camera",
+                   help="augment.CAMERA (real camera effects, default) or the paper's set")
+    p = sub.add_parser("finish", help="PARAMS/TAG_*.npz + PACK -> a model directory (ONNX + labels.json)")
+    p.add_argument("pack")
+    p.add_argument("params")
+    p.add_argument("--tag", required=True)
+    p.add_argument("--out", required=True, help="model directory to write")
+    args = parser.parse_args(argv)
+    {"pack": pack, "train": train, "finish": finish}[args.step](args)
+
+
+if __name__ == "__main__":
+    main()
