@@ -27,8 +27,7 @@ COMMANDS = {
 
 # optional module -> the extra that installs it (pyproject.toml)
 EXTRAS = {"jax": "train", "jaxlib": "train", "onnx": "train", "open3d": "synth", "rosbags": "ros", "rerun": "viz",
-          "pyrealsense2": "realsense", "matplotlib": "plot",
-          "pybullet": "sim"}
+          "pyrealsense2": "realsense", "matplotlib": "plot", "pybullet": "sim"}
 
 
 def main(argv: list[str] | None = None) -> int:
