@@ -1,7 +1,7 @@
 # Quick start:  make demo   (venv + install + detect on the bundled mOSD frames)
 #               make test   (venv + install + pytest, everything)
 #               make quick  (the tests not marked slow: about a minute)
-# All three install every extra (training, synthesis, bench, ROS bags, RealSense, Rerun); a robot needs only `pip install .`
+# All three install every extra (training, synthesis, bench, ROS bags, RealSense, Rerun, PyBullet sim); a robot needs only `pip install .`
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin

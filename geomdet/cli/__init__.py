@@ -13,17 +13,21 @@ COMMANDS = {
     "bench": ("geomdet.cli.bench", "benchmark the proposal stages against Open3D"),
     "synth": ("geomdet.cli.synth", "render synthetic RGB-D tabletop frames with ground truth"),
     "collect": ("geomdet.cli.collect", "store labelled crops of one known object (dataset acquisition)"),
+    "enroll": ("geomdet.cli.enroll", "add an object as a class from its own views, without retraining"),
     "train": ("geomdet.cli.train", "train a classifier in JAX and export it to ONNX"),
+    "calibrate": ("geomdet.cli.calibrate", "calibrate a model's open-set rule on real labelled frames"),
     "eval": ("geomdet.cli.eval", "evaluate recognition over a scene suite"),
     "eval-seg": ("geomdet.cli.eval_seg", "evaluate segmentation against ground-truth masks"),
+    "eval-real": ("geomdet.cli.eval_real", "score detection and recognition on real frames against box labels"),
     "serve": ("geomdet.service.server", "serve detect queries over zenoh"),
     "loadtest": ("geomdet.clients.loadtest", "load-test a running detect service"),
     "camera": ("geomdet.io.realsense", "publish a live RGB-D camera (RealSense) on geomdet/<id>/frames"),
+    "sim": ("geomdet.sim.pick", "simulated arm picks objects using only geomdet's replies (needs geomdet[sim])"),
 }
 
 # optional module -> the extra that installs it (pyproject.toml)
 EXTRAS = {"jax": "train", "jaxlib": "train", "onnx": "train", "open3d": "synth", "rosbags": "ros", "rerun": "viz",
-          "pyrealsense2": "realsense", "matplotlib": "plot"}
+          "pyrealsense2": "realsense", "matplotlib": "plot", "pybullet": "sim"}
 
 
 def main(argv: list[str] | None = None) -> int:

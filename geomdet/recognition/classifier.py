@@ -12,8 +12,10 @@ import numpy as np
 from . import modelfile
 from .modelfile import UNKNOWN, ModelDirError, ModelInfo, OpenSetRule
 from .preprocess import batch
+from .sizes import VOXEL, fits, sorted_dims
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "default"
+ENROLLED_TOLERANCE = (0.45, 0.3)  # relative (shrink, grow) for enrolled sizes when the model has no calibrated one
 
 
 def default_model_dir() -> Path:
@@ -47,16 +49,44 @@ def table_extent(extent) -> tuple[float, float, float]:
 
 def size_fit(classes, rule: OpenSetRule, extent) -> np.ndarray:
     """Which classes an object of this table-frame extent (metres) could be: its (longer side, shorter side,
-    height) within the class's training range widened by ``rule.extent_margin``. Classes without a recorded
-    range always fit."""
-    e = table_extent(extent)
-    m = rule.extent_margin
-    fit = np.ones(len(classes), bool)
-    for c, name in enumerate(classes):
-        if name in rule.extents:
-            lo, hi = rule.extents[name]
-            fit[c] = all(lo[j] - m <= e[j] <= hi[j] + m for j in range(3))
-    return fit
+    height) within the class's training range widened by ``rule.extent_margin``, or, for a class with physical
+    dimensions in ``rule.dims``, its sorted sides within ``rule.size_tolerance`` of them (``sizes.fits``).
+    Classes with neither always fit."""
+    return SizeTable(classes, rule).fit(extent)
+
+
+class SizeTable:
+    """A rule's size tests as arrays (one row per class range or per class instance): built once per frame, then
+    one vectorised check per crop."""
+
+    def __init__(self, classes, rule: OpenSetRule):
+        self.n = len(classes)
+        m = rule.extent_margin
+        ranged = [(c, rule.extents[n]) for c, n in enumerate(classes) if n not in rule.dims and n in rule.extents]
+        self.r_cls = np.array([c for c, _ in ranged], int)
+        self.r_lo = np.array([np.asarray(lo) - m for _, (lo, _) in ranged]).reshape(-1, 3)
+        self.r_hi = np.array([np.asarray(hi) + m for _, (_, hi) in ranged]).reshape(-1, 3)
+        inst = [(c, d) for c, n in enumerate(classes) for d in rule.dims.get(n, ())]
+        self.d_cls = np.array([c for c, _ in inst], int)
+        t = np.array([d for _, d in inst], float).reshape(-1, 3)
+        shrink = np.broadcast_to(np.asarray(rule.size_tolerance[0], float), (3,))
+        self.d_lo = t * (1.0 - shrink) - VOXEL
+        self.d_hi = t * (1.0 + float(rule.size_tolerance[1])) + VOXEL
+        self.d_any = np.zeros(self.n, bool)
+        self.d_any[self.d_cls] = True
+
+    def fit(self, extent) -> np.ndarray:
+        fit = np.ones(self.n, bool)
+        if len(self.r_cls):
+            e = np.asarray(table_extent(extent))
+            fit[self.r_cls] = np.all((self.r_lo <= e) & (e <= self.r_hi), axis=1)
+        if len(self.d_cls):
+            m = np.asarray(sorted_dims(extent))
+            ok = np.all((self.d_lo <= m) & (m <= self.d_hi), axis=1)
+            hit = np.zeros(self.n, bool)
+            np.logical_or.at(hit, self.d_cls, ok)
+            fit[self.d_any] = hit[self.d_any]
+        return fit
 
 
 def gate(classes, rule: OpenSetRule, probs: np.ndarray, extents=None) -> np.ndarray:
@@ -66,10 +96,11 @@ def gate(classes, rule: OpenSetRule, probs: np.ndarray, extents=None) -> np.ndar
     if extents is None:
         return probs
     out = probs.copy()
+    table = SizeTable(classes, rule)  # once per frame
     for i, ext in enumerate(extents):
         if ext is None:
             continue
-        p = np.where(size_fit(classes, rule, ext), probs[i], 0.0)
+        p = np.where(table.fit(ext), probs[i], 0.0)
         total = p.sum()
         out[i] = p / total if total > 0 else 0.0
     return out
@@ -97,11 +128,13 @@ class Classifier:
     """A trained model directory, ready to classify crops.
 
     Attributes: ``classes`` (list of names), ``border`` (crop border ratio the model was trained with),
-    ``input_size`` (pixels), ``info`` (the parsed labels.json), ``threads`` (onnxruntime intra-op threads).
+    ``input_size`` (pixels), ``info`` (the parsed labels.json), ``threads`` (onnxruntime intra-op threads),
+    ``enrolled`` (classes added by ``geomdet enroll``: name -> prototype, threshold, sizes; see enroll.py).
     """
 
-    def __init__(self, info: ModelInfo, session, threads: int):
+    def __init__(self, info: ModelInfo, session, threads: int, enrolled: dict | None = None):
         self.info = info
+        self.enrolled = enrolled or {}
         self.session = session
         self.threads = threads
         self.classes = list(info.classes)
@@ -138,7 +171,15 @@ class Classifier:
         n_out = outs["probs"].shape[-1]
         if isinstance(n_out, int) and n_out != len(info.classes):
             raise ModelDirError(f"{onnx_path} has {n_out} outputs but labels.json lists {len(info.classes)} classes")
-        return cls(info, session, int(threads))
+        from .enroll import read_enrolled
+
+        try:
+            enrolled = read_enrolled(resolve_model_dir(model_dir))
+        except ValueError as e:
+            raise ModelDirError(str(e)) from None
+        if enrolled and "features" not in outs:
+            raise ModelDirError(f"{onnx_path} has no 'features' output, which enrolled.json needs")
+        return cls(info, session, int(threads), enrolled)
 
     def scores(self, images: np.ndarray) -> dict[str, np.ndarray]:
         """Run the graph on float32 (N, S, S, 3) raw RGB crops: {"probs", "features"[, "cosine"]}."""
@@ -170,9 +211,38 @@ class Classifier:
             return []
         images, valid = batch(color, crops, self.input_size)
         res = self.scores(images[valid])
-        decided = iter(self.decide(res["probs"], res.get("cosine"),
-                                   [extents[i] for i in np.flatnonzero(valid)] if extents is not None else None))
+        ext = [extents[i] for i in np.flatnonzero(valid)] if extents is not None else None
+        out = self.decide(res["probs"], res.get("cosine"), ext)
+        if self.enrolled and len(out):
+            out = self._enrolled(out, res, ext)
+        decided = iter(out)
         return [next(decided) if v else (UNKNOWN, 0.0, False) for v in valid]
+
+    def _enrolled(self, decided, res, extents):
+        """Rename crops that match an enrolled class: cosine to its prototype >= its threshold, size within the
+        model's tolerance of one of its views (when extents are known), and closer to it than to the prototype of
+        the class the model named."""
+        names = list(self.enrolled)
+        protos = np.stack([self.enrolled[n]["prototype"] for n in names])
+        f = res["features"]
+        cos = (f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)) @ protos.T
+        shrink, grow = self.info.open_set.size_tolerance
+        if shrink == 0 and grow == 0:
+            shrink, grow = ENROLLED_TOLERANCE
+        out = []
+        for i, (label, score, known) in enumerate(decided):
+            best, best_cos = None, -1.0
+            for j, n in enumerate(names):
+                e = self.enrolled[n]
+                if cos[i, j] < e["min_cosine"] or cos[i, j] <= best_cos:
+                    continue
+                if extents is not None and extents[i] is not None and e["dims"] and not any(
+                        fits(extents[i], d, shrink, grow) for d in e["dims"]):
+                    continue
+                best, best_cos = n, float(cos[i, j])
+            own = float(res["cosine"][i, self.classes.index(label)]) if known and "cosine" in res else -1.0
+            out.append((best, best_cos, True) if best is not None and best_cos > own else (label, score, known))
+        return out
 
 
 def classify_objects(classifier, color: np.ndarray, objects: list) -> None:
