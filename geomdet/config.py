@@ -3,7 +3,8 @@
 Every tunable of the stages lives here, once, with its unit and the paper's value where it has one. The
 defaults follow the paper and its code (geom_rcnn, PCL-based): 1 cm voxel leaf, RANSAC plane at 1-2 cm,
 Euclidean clusters at 2 cm tolerance with at least 50 points, crops grown by a 40 % border. The stages beyond
-the paper (support rule, fragment filters, crease split, occlusion merge, regrown bases) are on by default;
+the paper (support rule, fragment filters, crease split, top-of-band drop, occlusion merge, regrown bases, mask
+hole filling, recognition-based glue) are on by default;
 `ProposalConfig.paper()` turns them all off.
 
 Config files (``geomdet detect --config``) hold the nested form of `ProposalConfig.to_dict`, or the flat keys
@@ -136,6 +137,10 @@ class HeightBandConfig:
     distance (the table's inliers are dropped)."""
     max_height: float = 0.5
     """highest kept point above the plane (metres)."""
+    drop_cut: bool = True
+    """drop the objects whose height reaches within one voxel leaf of max_height: the band cuts them, so they
+    are the lower part of something taller (a robot arm reaching in), not an object on the table (beyond the
+    paper; geomdet.proposals.height_band.drop_cut_objects)."""
 
     def __post_init__(self):
         _positive(self, "max_height")
@@ -215,8 +220,9 @@ class SplitConfig:
     """neighbours a voxel needs for a tangent plane (fewer: not a crease)."""
     crease_dilation: int = 1
     """cells creases are grown by to close gaps."""
-    max_crease_width: float = 0.1
-    """creases wider than this (metres, +-2 sigma across their length) are concave surfaces, not junctions."""
+    max_crease_width: float = 0.2
+    """creases wider than this (metres, +-2 sigma across their length) are concave surfaces (a bowl's inside),
+    not junctions: they do not cut."""
     crease_link: float = 1.5
     """crease voxels within this many leaf sizes form one crease."""
     grow_steps: int = 4
@@ -258,6 +264,42 @@ class BaseConfig:
 
 
 @dataclass(frozen=True)
+class MaskConfig:
+    """Close the pinholes of each object's mask in the label image that are not seen through (beyond the paper;
+    geomdet.proposals.masks)."""
+
+    fill_holes: bool = True
+    """fill the pinholes."""
+    max_hole_fraction: float = 1e-3
+    """holes of up to this fraction of the image's pixels are filled."""
+    max_behind: float = 0.02
+    """hole pixels with depth at most this far (metres) behind the object pixels bordering them join; farther,
+    the hole sees through the object (a mug handle's eye)."""
+
+    def __post_init__(self):
+        _positive(self, "max_hole_fraction")
+
+
+@dataclass(frozen=True)
+class GlueConfig:
+    """With a classifier: rejoin the pieces of one recognised object (beyond the paper;
+    geomdet.recognition.glue: the pieces the split cuts from an object with concave parts, like a toy
+    airplane). Two proposals within max_gap, one named a class and the other unknown or the same class (or a
+    fragment, whatever its name), join when the crop of both is named that class and their joint size fits it."""
+
+    enabled: bool = True
+    """rejoin recognised pieces (only with a classifier and a colour image)."""
+    max_gap: float = 0.02
+    """the pieces' 3D boxes lie at most this far apart (metres)."""
+    max_fragment: float = 0.25
+    """a piece with fewer than this fraction of its neighbour's pixels is a fragment: its own name does not
+    count."""
+
+    def __post_init__(self):
+        _positive(self, "max_fragment")
+
+
+@dataclass(frozen=True)
 class CropConfig:
     """Image boxes and crops (geomdet.proposals.objects)."""
 
@@ -283,6 +325,8 @@ FLAT_KEYS = {
     "max_fragment_width": ("filters", "max_fragment_width"), "min_on_table": ("filters", "min_on_table"),
     "table_margin": ("filters", "table_margin"), "split": ("split", "enabled"),
     "crease_depth": ("split", "crease_depth"), "merge_occluded": ("merge", "enabled"), "border": ("crops", "border"),
+    "max_crease_width": ("split", "max_crease_width"), "glue_recognised": ("glue", "enabled"),
+    "fill_holes": ("masks", "fill_holes"),
 }
 
 
@@ -300,14 +344,19 @@ class ProposalConfig:
     split: SplitConfig = field(default_factory=SplitConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
     bases: BaseConfig = field(default_factory=BaseConfig)
+    masks: MaskConfig = field(default_factory=MaskConfig)
     crops: CropConfig = field(default_factory=CropConfig)
+    glue: GlueConfig = field(default_factory=GlueConfig)
 
     @classmethod
     def paper(cls) -> "ProposalConfig":
         """Exactly the paper's pipeline: the dominant plane is the table, every cluster of min..max voxels in the
-        height band is an object; no support rule, filters, split, merge or regrown bases."""
-        return cls(support=SupportConfig(rule=False), filters=FilterConfig(enabled=False),
-                   split=SplitConfig(enabled=False), merge=MergeConfig(enabled=False), bases=BaseConfig(enabled=False))
+        height band is an object; no support rule, filters, split, top-of-band drop, merge, regrown bases, hole
+        filling or glue."""
+        return cls(band=HeightBandConfig(drop_cut=False), support=SupportConfig(rule=False),
+                   filters=FilterConfig(enabled=False), split=SplitConfig(enabled=False),
+                   merge=MergeConfig(enabled=False), bases=BaseConfig(enabled=False),
+                   masks=MaskConfig(fill_holes=False), glue=GlueConfig(enabled=False))
 
     @property
     def cut_height(self) -> float:

@@ -12,7 +12,8 @@ from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
 from .proposals.filters import filter_objects, table_region, within_reach
-from .proposals.height_band import height_band
+from .proposals.height_band import drop_cut_objects, height_band
+from .proposals.masks import fill_object_holes
 from .proposals.merge import merge_objects
 from .proposals.objects import detected_objects, object_pixels
 from .proposals.plane import support_plane
@@ -20,6 +21,7 @@ from .proposals.split import split_objects
 from .proposals.voxels import VoxelHasher, voxelize
 from .proposals.workspace import workspace_mask
 from .recognition.classifier import classify_objects
+from .recognition.glue import glue_recognised
 from .result import Detection, Plane
 
 __all__ = ["Pipeline", "ProposalConfig", "preload"]
@@ -103,6 +105,8 @@ class Pipeline:
             more, more_extents = filter_objects(points, pieces, fit, region, cfg.cluster, cfg.filters, top, leaf)
             objects, extents = objects + more, extents + more_extents
             timer.lap("split")
+        if cfg.band.drop_cut:
+            objects, extents = drop_cut_objects(objects, extents, top, leaf)
         if cfg.merge.enabled and len(objects) > 1:
             objects, extents = merge_objects(voxels, objects, extents, fit, frame.depth, frame.camera.depth,
                                              cfg.voxels.pixel_stride, cfg.cluster.tolerance, floor, cfg.merge)
@@ -114,13 +118,22 @@ class Pipeline:
             objects = grow_objects(voxels, objects, base, cfg.bases.steps, device, grid)
         stats = object_pixels(frame.depth, frame.camera, voxels, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
                               device)
+        if cfg.masks.fill_holes:
+            stats = fill_object_holes(stats, frame.depth, frame.camera, cfg.voxels.min_depth, cfg.voxels.max_depth,
+                                      max_hole_fraction=cfg.masks.max_hole_fraction, max_behind=cfg.masks.max_behind)
         border = cfg.crops.border if self.classifier is None else getattr(self.classifier, "border", cfg.crops.border)
         found = detected_objects(stats, extents, [len(c) for c in objects], frame.camera, border)
         timer.lap("objects")
         if self.classifier is not None and frame.color is not None:
             classify_objects(self.classifier, frame.color, found)
             timer.lap("classify")
-        return timer.result(found, plane, stats.labels)
+        labels = stats.labels
+        if cfg.glue.enabled and self.classifier is not None and frame.color is not None:
+            glued = glue_recognised(Detection(found, plane, timer.timing, labels, timer.warnings), frame,
+                                    self.classifier, border, cfg.glue.max_gap, cfg.glue.max_fragment)
+            found, labels = glued.objects, glued.labels
+            timer.lap("glue")
+        return timer.result(found, plane, labels)
 
 
 class StageTimer:

@@ -27,6 +27,7 @@ from geomdet.clients.replay import load_frames, replay
 from geomdet.clients.session import DEFAULT_ENDPOINT, file_endpoints, is_wildcard, zenoh_config
 from geomdet.clients.wire import VERSION as WIRE_VERSION
 from geomdet.clients.wire import Keys, WireError, WireLimits, decode_frame, encode_error
+from geomdet.io.rerun_view import ViewerError, open_viewer
 
 from .handling import LatestFrame, RequestError, Stats, client_wait, detect_reply, parse_params, to_frame
 
@@ -195,13 +196,14 @@ class DetectService:
                 wf, age = self.latest.get(params.max_age)
             else:
                 wf, age = decode_frame(payload.to_bytes(), self.config.limits), None
-            det = pipeline.detect(to_frame(wf, self.calibration))
+            frame = to_frame(wf, self.calibration)
+            det = pipeline.detect(frame)
+            ms = (time.perf_counter() - t_arrival) * 1e3
+            body = detect_reply(det, wf, params, instance=self.instance, age_s=age, service_ms=ms, camera=frame.camera)
         except (WireError, RequestError) as e:
             return self._reply_err(query, e.code, e.message)
         except ValueError as e:  # FrameError and the pipeline's own checks
             return self._reply_err(query, "bad_frame", str(e))
-        ms = (time.perf_counter() - t_arrival) * 1e3
-        body = detect_reply(det, wf, params, instance=self.instance, age_s=age, service_ms=ms)
         if self._reply(query, key, json.dumps(body).encode()):
             self.stats.replied(ms)
 
@@ -258,13 +260,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file (--listen/--connect override it)")
     parser.add_argument("--multicast", action="store_true", help="enable zenoh multicast scouting (off by default)")
     parser.add_argument("--camera", metavar="JSON", help="stored calibration (camera.json) for frames sent without one")
+    parser.add_argument("--proposal-config", metavar="JSON",
+                        help="ProposalConfig as a JSON object file: the nested form of ProposalConfig.to_dict() "
+                             '(e.g. {"split": {"enabled": false}}; ProposalConfig.paper().to_dict() is the paper\'s '
+                             'pipeline) or the flat keys of earlier versions (e.g. {"split": false}); '
+                             "default: ProposalConfig()")
     parser.add_argument("--workers", type=int, default=2, help="detect queries processed at once (default 2)")
     parser.add_argument("--queue", type=int, default=4, help="queries that may wait for a worker (default 4)")
     parser.add_argument("--max-payload-mb", type=float, default=32.0, help="largest accepted frame message (MiB)")
-    parser.add_argument("--replay", metavar="DIR", help="also act as a camera driver: publish the NAME-color.png / "
-                                                        "NAME-depth.png frames of DIR on geomdet/<id>/frames")
+    parser.add_argument("--replay", metavar="PATH", help="also act as a camera driver: publish the NAME-color.png / "
+                                                         "NAME-depth.png frames of folder PATH, or the colour/depth "
+                                                         "pairs of ROS bag PATH, on geomdet/<id>/frames")
     parser.add_argument("--replay-fps", type=float, default=5.0, help="frames per second for --replay (default 5)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    from geomdet.io import bag, rerun_view, ros2_bridge
+
+    bag.add_arguments(parser.add_argument_group("--replay of a ROS bag"))
+    rerun_view.add_arguments(parser)
+    ros2_bridge.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -278,19 +291,30 @@ def run(args: argparse.Namespace) -> int:
         calibration = CameraModel.load(args.camera) if args.camera else None
         if args.replay and not args.replay_fps > 0:
             raise ValueError("--replay-fps must be positive")
-        recorded = load_frames(args.replay) if args.replay else None
+        recorded = load_recorded(args) if args.replay else None
+        proposal = load_proposal_config(args.proposal_config)
         if args.config and not os.path.isfile(args.config):
             raise FileNotFoundError(f"zenoh config file not found: {args.config}")
         zconfig, listen, connect = session_config(args)  # before the slow part: endpoint mistakes end at once
-        pipelines = build_pipelines(args.workers, args.device, args.model)
+        pipelines = build_pipelines(args.workers, args.device, args.model, proposal)
         session = zenoh.open(zconfig)
-    except (ValueError, OSError, ImportError, zenoh.ZError) as e:
+        try:
+            viewer = open_viewer(args, "geomdet serve")
+            if viewer is not None:
+                pipelines = [ViewedPipeline(p, viewer) for p in pipelines]
+            service = DetectService(session, pipelines, config, calibration)
+            ros2 = (start_ros2(args, session, calibration, viewer, service.latest.put, proposal)
+                    if args.ros2 else None)
+        except BaseException:
+            session.close()
+            raise
+    except (ValueError, OSError, ImportError, zenoh.ZError, ViewerError) as e:
         log.error("error: %s", re.sub(r" at /\S+\.rs:\d+\.?", "", str(e)))  # drop zenoh's Rust source locations
         return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    service = DetectService(session, pipelines, config, calibration).start()
+    service.start()
     log.info("serving %s/{detect,frames,info} as instance %s; listening on %s, connecting to %s (%s, multicast "
              "%s); %d workers, queue %d, device %s, model %s", f"geomdet/{config.camera_id}", service.instance,
              ", ".join(listening_addresses(listen)) or "nothing", ", ".join(connect) or "nothing",
@@ -298,17 +322,23 @@ def run(args: argparse.Namespace) -> int:
              pipelines[0].device, args.model or "none")
     replayer = None
     if recorded is not None:
-        replayer = threading.Thread(target=replay, name="geomdet-replay", daemon=True,
-                                    args=(session, service.keys.frames, *recorded, args.replay_fps, stop))
+        count, publish = recorded
+        replayer = threading.Thread(target=publish, name="geomdet-replay", daemon=True,
+                                    args=(session, service.keys.frames, args.replay_fps, stop))
         replayer.start()
-        log.info("replaying %d frames of %s at %g fps on %s", len(recorded[1]), args.replay, args.replay_fps,
+        log.info("replaying %d frames of %s at %g fps on %s", count, args.replay, args.replay_fps,
                  service.keys.frames)
     stop.wait()
     log.info("stopping: withdrawing the token, answering accepted queries")
     if replayer is not None:
         replayer.join()
+    if ros2 is not None:
+        ros2.close()
+        log.info("ROS 2: %s", ros2.stats())
     service.close()
     session.close()
+    if viewer is not None:
+        viewer.close()
     snap = service.stats.snapshot()
     log.info("stopped after %d queries (%d errors)", snap["counters"]["queries"], snap["counters"]["errors"])
     return 0
@@ -365,14 +395,86 @@ def listening_addresses(endpoints: list[str]) -> list[str]:
     return out
 
 
-def build_pipelines(n: int, device: str, model: str | None) -> list:
-    """n warmed-up pipelines on ``device`` sharing one classifier (or none), whose onnxruntime threads split the
-    CPU cores between the workers. Raises ValueError/ImportError with a message for the user."""
+def load_proposal_config(path: str | None):
+    """ProposalConfig from a JSON object file of its fields (None: the defaults). Raises ValueError naming the
+    problem."""
+    from geomdet.pipeline import ProposalConfig
+
+    if path is None:
+        return ProposalConfig()
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except OSError as e:
+        raise ValueError(f"--proposal-config: cannot read {path}: {e}") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--proposal-config: {path} is not valid JSON: {e}") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"--proposal-config: {path} must hold a JSON object of ProposalConfig fields")
+    try:
+        return ProposalConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"--proposal-config {path}: {e}") from None
+
+
+def load_recorded(args):
+    """(frame count, publish(session, key, fps, stop)) for --replay: a ROS bag's colour/depth pairs, streamed from
+    the bag, or a folder's PNG pairs."""
+    from geomdet.io import bag
+
+    if bag.is_bag(args.replay):
+        camera = CameraModel.load(args.camera) if args.camera else None
+        source = bag.BagSource(args.replay, args.color_topic, args.depth_topic, args.info_topic, camera,
+                               args.tolerance)
+        return len(source), lambda session, key, fps, stop: bag.replay(source, session, key, fps, stop)
+    camera, frames = load_frames(args.replay)
+    return len(frames), lambda session, key, fps, stop: replay(session, key, camera, frames, fps, stop)
+
+
+def start_ros2(args, session, calibration, viewer, on_frame, proposal=None):
+    """The --ros2 node on the service's session, with pipelines of its own (ProposalConfig ``proposal``, None: the
+    defaults); ``on_frame(WireFrame)`` gets every colour/depth pair (the service's latest frame, for detect_latest
+    queries)."""
+    from geomdet.io.ros2 import default_domain
+    from geomdet.io.ros2_bridge import Ros2Detector, Ros2Topics
+
+    if args.ros2_workers < 1:
+        raise ValueError("--ros2-workers must be at least 1")
+    pipelines = build_pipelines(args.ros2_workers, args.device, args.model, proposal)
+    domain = default_domain() if args.domain is None else args.domain
+    topics = Ros2Topics(args.ros2_color, args.ros2_depth, args.ros2_info, args.ros2_output)
+    hook = (lambda frame, det: viewer.log_frame(frame, det, stamp=time.time())) if viewer is not None else None
+    node = Ros2Detector(session, pipelines, topics=topics, domain=domain, camera=calibration,
+                        on_detection=hook, on_frame=on_frame).start()
+    log.info("ROS 2 node geomdet on domain %d: %s + %s + %s -> %s/{detections_3d,detections_2d,markers}", domain,
+             topics.color, topics.depth, topics.info, topics.output)
+    return node
+
+
+class ViewedPipeline:
+    """A pipeline whose every detection is also logged to a Rerun viewer (``serve --rerun``)."""
+
+    def __init__(self, pipeline, viewer):
+        self.pipeline, self.viewer = pipeline, viewer
+        self.device, self.config = pipeline.device, pipeline.config
+        self.classifier = getattr(pipeline, "classifier", None)
+
+    def detect(self, frame):
+        det = self.pipeline.detect(frame)
+        self.viewer.log_frame(frame, det, stamp=time.time())
+        return det
+
+
+def build_pipelines(n: int, device: str, model: str | None, config=None) -> list:
+    """n warmed-up pipelines on ``device`` with ProposalConfig ``config`` (None: defaults) sharing one classifier
+    (or none), whose onnxruntime threads split the CPU cores between the workers. Raises ValueError/ImportError
+    with a message for the user."""
     from geomdet.pipeline import Pipeline, ProposalConfig
 
+    config = config or ProposalConfig()
     classifier = load_classifier(model, threads=max(1, (os.cpu_count() or 1) // n)) if model else None
     try:
-        pipelines = [Pipeline(ProposalConfig(), device=device, classifier=classifier) for _ in range(n)]
+        pipelines = [Pipeline(config, device=device, classifier=classifier) for _ in range(n)]
     except Exception as e:  # Warp raises plain exceptions for unknown or unavailable devices
         raise ValueError(f"cannot use device {device!r}: {e}") from None
     pipelines[0].warmup()

@@ -20,8 +20,10 @@ by this rule (see `choose_support`):
    objects. With none qualifying, a candidate with a load that is parallel to any other candidate farther by
    more than the height band qualifies (a single ball on a table whose legs hide from view: neither shows
    bases).
-4. The nearest qualifying candidate to the camera (smallest distance d) wins: the table lies between the camera
-   and the floor. With none, the largest plane is reported and nothing detected.
+4. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
+   Nearest is judged where the surfaces are (`nearer`: the other's points lie beyond this plane), falling back
+   to the smaller plane offset d; a small floor patch past a table's edge can fit a tilted plane with a smaller
+   d than the table's. With none, the largest plane is reported and nothing detected.
 
 The thresholds are the fields of geomdet.config.SupportConfig. Without the rule (``SupportConfig.rule`` off,
 the paper), the dominant plane is the table.
@@ -300,8 +302,32 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: Suppo
                      if any(abs(c.fit.normal @ o.fit.normal) > parallel and c.fit.d < o.fit.d - max_height
                             for o in real)]
     if supported:
-        return min(supported, key=lambda c: c.fit.d), True
+        return nearest(supported, points, cfg.base_band), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
+
+
+def nearer(a: SupportCandidate, b: SupportCandidate, points: np.ndarray, tol: float) -> bool:
+    """Whether surface a lies between the camera and surface b, judged where the surfaces are: b's inliers beyond
+    a's plane (median height below -tol metres) while a's are not beyond b's. Where neither or both are (parallel
+    planes a few centimetres apart, a wall and a table), the plane offsets decide. A small patch of floor seen
+    past a table's edge may fit a plane tilted from the floor's, whose offset d comes out smaller than the
+    table's; its points still lie far below the table."""
+    b_below_a = float(np.median(a.fit.height(select(points, b.fit.inliers)))) < -tol
+    a_below_b = float(np.median(b.fit.height(select(points, a.fit.inliers)))) < -tol
+    if b_below_a != a_below_b:
+        return b_below_a
+    return a.fit.d < b.fit.d
+
+
+def nearest(supported: list[SupportCandidate], points: np.ndarray, tol: float) -> SupportCandidate:
+    """The qualifying candidate nearest the camera by ``nearer`` (the table lies between the camera and the
+    floor), taken in order of plane offset; tol: metres a surface must lie beyond another's plane."""
+    ordered = sorted(supported, key=lambda c: c.fit.d)
+    best = ordered[0]
+    for c in ordered[1:]:
+        if nearer(c, best, points, tol):
+            best = c
+    return best
 
 
 @dataclass(frozen=True)
