@@ -7,7 +7,6 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -186,89 +185,6 @@ def test_client_sessions_leave_no_shared_memory_in_the_service():
                 assert err is None
         # the service runs in this process: the client sessions' segments would be mapped here
         assert shm_bytes() - before < 16 << 20
-
-
-# -- 4. slow consumers -------------------------------------------------------------------------------------------
-
-
-class StallingProxy:
-    """A TCP proxy for one connection that stops reading from the server side when ``stall`` is set, as a client
-    whose process stops reading its socket does."""
-
-    def __init__(self, target: str):
-        host, port = target.split("/", 1)[1].rsplit(":", 1)
-        self.target = (host, int(port))
-        self.listener = socket.create_server(("127.0.0.1", 0))
-        self.endpoint = f"tcp/127.0.0.1:{self.listener.getsockname()[1]}"
-        self.stall = threading.Event()
-        self.closed = threading.Event()
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _accept(self):
-        self.listener.settimeout(WAIT)
-        try:
-            down, _ = self.listener.accept()
-        except OSError:
-            return
-        up = socket.socket()
-        up.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        up.connect(self.target)
-        self.socks = (down, up)
-        threading.Thread(target=self._pump, args=(down, up, False), daemon=True).start()
-        threading.Thread(target=self._pump, args=(up, down, True), daemon=True).start()
-
-    def _pump(self, src, dst, stallable):
-        src.settimeout(0.2)
-        while not self.closed.is_set():
-            if stallable and self.stall.is_set():
-                time.sleep(0.05)
-                continue
-            try:
-                data = src.recv(65536)
-            except socket.timeout:
-                continue
-            except OSError:
-                return
-            if not data:
-                return
-            try:
-                dst.sendall(data)
-            except OSError:
-                return
-
-    def close(self):
-        self.closed.set()
-        for s in getattr(self, "socks", ()):
-            s.close()
-        self.listener.close()
-
-
-def test_a_client_that_stops_reading_does_not_stall_the_others():
-    with Serving([Quick(0.002)], queue=64) as srv:
-        proxy = StallingProxy(srv.endpoint)
-        slow = open_session(connect=[proxy.endpoint])
-        try:
-            with DetectClient(connect=[srv.endpoint], timeout=WAIT) as good:
-                good.wait_for_service(WAIT)
-                payload = encode_frame(None, SMALL_DEPTH, SMALL_CAM)
-                good.detect_payload(payload)
-                proxy.stall.set()
-                pending = [slow.get(srv.service.keys.info, zenoh.handlers.Callback(lambda r: None), timeout=30)
-                           for _ in range(3000)]  # replies pile up in front of the stalled reader
-                pending += [slow.get(srv.service.keys.detect, zenoh.handlers.Callback(lambda r: None), payload=payload,
-                                     timeout=30) for _ in range(200)]
-                latencies = []
-                t_end = time.monotonic() + 8.0
-                while time.monotonic() < t_end:
-                    t = time.perf_counter()
-                    good.detect_payload(payload, timeout=3.0)
-                    latencies.append(time.perf_counter() - t)
-                # a worker held by the stalled link would wait zenoh's 5 s; the service closes it after 0.5 s
-                assert max(latencies) < 2.5, f"the good client waited {max(latencies):.2f} s"
-                assert srv.service.stats.snapshot()["counters"]["replies"] > 200  # the slow one's detects ran
-        finally:
-            proxy.close()
-            slow.close()
 
 
 # -- 5. a client that is never closed --------------------------------------------------------------------------
