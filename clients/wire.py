@@ -50,13 +50,14 @@ class WireError(ValueError):
 @dataclass(frozen=True)
 class WireLimits:
     """Bounds the decoder enforces before allocating anything (bytes, pixels). The depth image bounds the
-    pipeline's work (max_depth_pixels: 1280x1024, the largest common depth sensors), colour only its decoding."""
+    pipeline's work (max_depth_pixels: 1024x1024, an Azure Kinect's widest depth mode; a RealSense's 1280x720
+    fits), so that a frame of pure noise costs well under a second of CPU; colour bounds only its decoding."""
 
     max_payload_bytes: int = 32 * 1024 * 1024
     max_header_bytes: int = 64 * 1024
     max_side: int = 8192
     max_pixels: int = 3840 * 2160
-    max_depth_pixels: int = 1280 * 1024
+    max_depth_pixels: int = 1024 * 1024
     max_frame_id_chars: int = 256
 
 

@@ -73,7 +73,11 @@ def deproject(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx: 
 @wp.func
 def insert_key(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.array(dtype=wp.int32)):
     """Slot of key, inserting it if new (n_keys[0] counts insertions); -1 and n_keys[1] += 1 when the table is
-    full."""
+    full. Past 7/8 load the table is full: such a pass must grow the table and run again whatever this call
+    returns (geomdet.proposals.voxels.VoxelTable.fill), so it gives up at once instead of probing."""
+    if n_keys[0] >= keys.shape[0] - keys.shape[0] / 8:
+        wp.atomic_add(n_keys, 1, 1)
+        return -1
     mask = keys.shape[0] - 1
     slot = hash_slot(key, mask)
     for _probe in range(wp.min(keys.shape[0], MAX_PROBES)):

@@ -186,7 +186,8 @@ def hostile_frames() -> dict[str, bytes]:
         "widest view, corner principal point, noise depth": encode_frame(None, noise, cam(640, 480, 86.0, 0, 0)),
         "noise depth 640x480": encode_frame(COLOR, noise, CAMERA),
         "noise depth 1920x1080 (refused)": encode_frame(None, big, cam(1920, 1080, 1400.0, 960, 540), depth_encoding="png"),
-        "noise depth 1280x1024": encode_frame(None, big[:1024, :1280].copy(), cam(1280, 1024, 1000.0, 640, 512)),
+        "noise depth 1280x1024 (refused)": encode_frame(None, big[:1024, :1280].copy(), cam(1280, 1024, 1000.0, 640, 512)),
+        "noise depth 1024x1024": encode_frame(None, big[:1024, :1024].copy(), cam(1024, 1024, 800.0, 512, 512)),
         "flat 4096x4096 PNG (refused)": encode_frame(None, np.full((4096, 4096), 1000, np.uint16),
                                                      cam(4096, 4096, 3000.0, 2048, 2048), depth_encoding="png"),
     }
