@@ -6,6 +6,7 @@ import json
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -202,7 +203,7 @@ def test_geomdet_detect_bag_cli_matches_detect_frames(tmp_path, samples, frames)
 @pytest.mark.slow
 @pytest.mark.parametrize("source", ["bag", "folder"])
 def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objects, source):
-    from geomdet.clients import DetectClient
+    from geomdet.clients import DetectClient, DetectError
 
     if source == "bag":
         path = write_rgbd_bag(tmp_path / "r.bag", frames, CAM, "ros1")
@@ -220,9 +221,16 @@ def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objec
     try:
         with DetectClient("cam0", connect=[endpoint]) as client:
             client.wait_for_service(timeout=120)
-            seen = set()
+            seen, deadline = set(), time.monotonic() + 120
             for _ in range(20):
-                r = client.detect_latest(timeout=20, max_age=5.0)
+                while True:  # the replay's first frame can come after the service's token (the bag opens first)
+                    try:
+                        r = client.detect_latest(timeout=20, max_age=5.0)
+                        break
+                    except DetectError as e:
+                        if e.code != "no_frame" or time.monotonic() > deadline:
+                            raise
+                        time.sleep(0.2)
                 k = int(r.frame_id.removeprefix("frame"))
                 assert [o.label for o in r.objects] == ["object"] * len(png_objects[k])
                 assert [list(o.box) for o in r.objects] == [o["box"] for o in png_objects[k]]
