@@ -102,3 +102,38 @@ def test_calibrate_cli_writes_a_loadable_rule_that_accepts_the_real_views(tmp_pa
     assert rule.size_tolerance[0] == (0.2, 0.5, 0.5) and rule.size_tolerance[1] == pytest.approx(report["grow"], abs=1e-4)
     assert report["fit_views"] == report["known_views"] >= 10  # posecnn-nv's proposals are the objects alone
     assert 1 - report["size_false_reject"] >= 0.9
+
+
+def test_leave_one_out_fits_on_the_other_sets_and_scores_the_held_out_one():
+    """Two sets of views of one class, measured 10 % and 50 % too large: each set is scored with the tolerance
+    that sizes.calibrate fits on the other set alone, so the 10 % set passes and the 50 % set is rejected."""
+    from geomdet.evaluation.real import Label
+    from geomdet.recognition.calibrate import leave_one_out
+
+    true = (0.19, 0.09, 0.06)
+    classes = ("mustard", "pear")
+    probs = np.array([0.9, 0.1])
+    views, labels = [], {}
+    for name, scale in (("a", 1.1), ("b", 1.5)):
+        for k in range(5):
+            ext = [x * scale * (1 + 0.01 * k) + VOXEL for x in true]
+            views.append({"frame": f"{name}/{k}", "class": "mustard", "ycb": "006_mustard_bottle", "extent": ext,
+                          "iou": 0.9, "probs": probs, "cosine": None})
+            labels.setdefault(name, {})[str(k)] = [Label("mustard", (0, 0, 10, 10), "006_mustard_bottle")]
+        views.append({"frame": f"{name}/0", "class": "unknown", "ycb": "none", "extent": [0.5, 0.4, 0.3],
+                      "iou": 0.9, "probs": probs, "cosine": None})
+        labels[name]["0"].append(Label("unknown", (20, 20, 30, 30), "none"))
+        labels[name]["0"].append(Label("pear", (40, 40, 50, 50), "011_pear"))  # labelled, never found
+    rule = OpenSetRule(0.5, -1.0, 0.01, {}, {}, {"mustard": [true], "pear": [(0.1, 0.07, 0.07)]},
+                       ((0.2, 0.5, 0.5), 0.0))
+    out = leave_one_out(views, labels, classes, rule, rule.dims, {"006": true}, {"006": "mustard"}, 1.0,
+                        (0.2, 0.5, 0.5), 0.8)
+    for held, other in (("a", "b"), ("b", "a")):
+        fit = [v for v in views if v["frame"].startswith(other) and v["class"] == "mustard"]
+        _, grow = calibrate([v["extent"] for v in fit], [true] * len(fit), 1.0, (0.2, 0.5, 0.5))
+        assert out[held]["grow"] == pytest.approx(grow, abs=1e-4)
+    assert out["a"]["named_right"] == 5 and out["a"]["size_false_reject"] == 0
+    assert out["b"]["named_right"] == 0 and out["b"]["size_false_reject"] == 1
+    assert out["a"]["nonclass_flagged"] == out["b"]["nonclass_flagged"] == 1  # half a metre: no class that size
+    assert out["all"] == {"known_objects": 12, "nonclass_objects": 2, "known_views": 10, "named_right": 5,
+                          "nonclass_views": 2, "nonclass_flagged": 2}

@@ -2,13 +2,17 @@
 turn the result into a model directory. Runs on CPU or GPU (whatever JAX sees). Three steps
 (docs/recognition.md, "Training data that transfers"):
 
-    python tools/effnet_finetune.py pack CROPS PACK [--weights LITE0.pth]
+    python tools/effnet_finetune.py clutter SUITE CROPS          # crops of the proposals on rendered clutter
+    python tools/effnet_finetune.py pack CROPS [CROPS ...] PACK [--weights LITE0.pth]
     python tools/effnet_finetune.py train PACK PARAMS --tag T [--from-block 15] [--epochs 7] [--augment camera]
     python tools/effnet_finetune.py finish PACK PARAMS --tag T --out MODEL_DIR
     geomdet calibrate --model MODEL_DIR --frames ... --gt ...          # the size gate, calibrated on real frames
 
-pack: the crops of a `geomdet collect` dataset (known classes only) as 128 px JPEG (q95) with an 80/20 stratified
-split (seed 0) and the converted ImageNet backbone. train: AdamW (head 1e-3, backbone --lr-backbone, cosine
+clutter: the proposal pipeline on every frame of a rendered suite (`render_suite`, never the evaluation seed 2024),
+each proposal matched to a known object (mask IoU >= 0.5) saved as a crop of that class with the run-time border
+(neighbours, occlusion and the proposals' own box noise, which single-object renders lack).
+pack: the crops of `geomdet collect` datasets (known classes only) as 128 px JPEG (q95) with an 80/20 stratified
+split (seed 0), optional held-out datasets (model selection only), and the converted ImageNet backbone. train: AdamW (head 1e-3, backbone --lr-backbone, cosine
 schedule, batch 128, the head alone for the first 2 epochs), augmentation `augment.CAMERA` (real camera effects) or
 the paper's set; the epoch with the lowest validation (+ held-out) loss is kept (PARAMS/T_a.npz, T_b.npz, T.json).
 finish: prototypes from the training crops, size ranges (1st-99th percentile of their extents, +-1 cm), min_cosine
@@ -50,6 +54,44 @@ def unflatten(flat) -> dict:
     return params
 
 
+def clutter(args) -> None:
+    import json as _json
+
+    from tqdm import tqdm
+
+    from geomdet.camera import CameraModel
+    from geomdet.config import ProposalConfig
+    from geomdet.evaluation.recognition import match
+    from geomdet.frame import load_png_pair
+    from geomdet.pipeline import Pipeline
+    from geomdet.recognition import dataset
+
+    pipe = Pipeline(ProposalConfig())
+    pipe.warmup()
+    suite = Path(args.suite)
+    gts = sorted(suite.glob("scene*/*-gt.json"))
+    if not gts:
+        raise SystemExit(f"{suite}: no rendered frames (sceneNN/NAME-gt.json)")
+    saved = 0
+    for gt_path in tqdm(gts, desc="clutter crops", unit="frame"):
+        folder, name = gt_path.parent, gt_path.name[: -len("-gt.json")]
+        cam = CameraModel.load(folder / "camera.json")
+        frame = load_png_pair(folder / f"{name}-color.png", folder / f"{name}-depth.png", cam)
+        mask = cv2.imread(str(folder / f"{name}-mask.png"), cv2.IMREAD_UNCHANGED)
+        objs = {o["id"]: o for o in _json.loads(gt_path.read_text())["objects"]
+                if o["class"] not in ("occluder", "unknown")}
+        det = pipe.detect(frame)
+        for g, k in match(det.labels, len(det.objects), mask, list(objs), 0.5).items():
+            o = det.objects[k]
+            u0, v0, u1, v1 = o.crop
+            meta = {"source": f"clutter:{suite.name}", "frame": f"{folder.name}/{name}", "box": list(o.box),
+                    "crop": list(o.crop), "extent": [round(float(x), 5) for x in o.extent],
+                    "border": pipe.config.crops.border, "truth": {"class": objs[g]["class"], "mesh": objs[g]["mesh"]}}
+            dataset.append(args.crops, objs[g]["class"], frame.color[v0:v1, u0:u1], meta)
+            saved += 1
+    print({"frames": len(gts), "crops": saved})
+
+
 def pack(args) -> None:
     from geomdet.recognition import models
     from geomdet.recognition.dataset import load_images, scan, split
@@ -57,25 +99,29 @@ def pack(args) -> None:
 
     out = Path(args.pack)
     out.mkdir(parents=True, exist_ok=True)
-    samples = [s for s in scan(args.crops) if s.label != "unknown"]
+    samples = [s for c in args.crops for s in scan(c) if s.label != "unknown"]
     if not samples:
         raise SystemExit(f"{args.crops}: no crops of a known class")
     classes = sorted({s.label for s in samples})
     lab = np.array([classes.index(s.label) for s in samples])
-    imgs = load_images(samples, SIZE)
     _, va = split(lab, 0.2, 0)
     grp = np.zeros(len(samples), np.int8)
     grp[va] = 1
+    held = [s for c in args.held_out for s in scan(c) if s.label in classes]
+    samples += held
+    lab = np.concatenate([lab, [classes.index(s.label) for s in held]]).astype(np.int64)
+    grp = np.concatenate([grp, np.full(len(held), 3, np.int8)])
+    imgs = load_images(samples, SIZE)
     ext = np.array([_extent_of(s) or [0, 0, 0] for s in samples], np.float32)
-    bufs = [cv2.imencode(".jpg", cv2.cvtColor(im, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    bufs = [cv2.imencode(".jpg", cv2.cvtColor(im, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, args.quality])[1].tobytes()
             for im in imgs]
     off = np.cumsum([0] + [len(b) for b in bufs])
     np.savez(out / "data.npz", jpg=np.frombuffer(b"".join(bufs), np.uint8), off=off, label=lab, ext=ext, group=grp,
              classes=np.array(classes), files=np.array([str(s.path) for s in samples]))
     p, _ = models.load_lite0(args.weights)
-    np.savez(out / "backbone.npz", **{f"{k}/{kk}": np.asarray(v, np.float32) for k, d in p.items()
+    np.savez(out / "backbone.npz", **{f"{k}/{kk}": np.asarray(v, args.dtype) for k, d in p.items()
                                       for kk, v in d.items()})
-    print({"train": int((grp == 0).sum()), "val": int((grp == 1).sum()),
+    print({"train": int((grp == 0).sum()), "val": int((grp == 1).sum()), "held_out": int((grp == 3).sum()),
            "jpeg_mb": round(float(off[-1]) / 1e6, 1)})
 
 
@@ -246,10 +292,18 @@ def finish(args) -> None:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="step", required=True)
-    p = sub.add_parser("pack", help="crop dataset -> PACK (JPEG crops, split, ImageNet backbone)")
-    p.add_argument("crops", help="dataset folder of `geomdet collect` (CLASS/NNNN.png + metadata.jsonl)")
+    p = sub.add_parser("clutter", help="rendered suite -> crop dataset of its matched proposals")
+    p.add_argument("suite", help="folder written by geomdet.evaluation.recognition.render_suite")
+    p.add_argument("crops", help="crop dataset to append to (CLASS/NNNN.png + metadata.jsonl)")
+    p = sub.add_parser("pack", help="crop datasets -> PACK (JPEG crops, split, ImageNet backbone)")
+    p.add_argument("crops", nargs="+", help="dataset folders of `geomdet collect` (CLASS/NNNN.png + metadata.jsonl)")
     p.add_argument("pack", help="output folder")
     p.add_argument("--weights", help="EfficientNet-Lite0 .pth (default: the one geomdet train --arch effnet finds)")
+    p.add_argument("--held-out", action="append", default=[], help="crop dataset kept out of training (group 3): "
+                                                                   "model selection, e.g. clutter of another seed")
+    p.add_argument("--quality", type=int, default=95, help="JPEG quality of the packed crops (default 95)")
+    p.add_argument("--dtype", choices=("float32", "float16"), default="float32",
+                   help="backbone weights' type in the pack (float16 halves it for a size-limited transfer)")
     p = sub.add_parser("train", help="fine-tune on PACK -> PARAMS/TAG_a.npz, TAG_b.npz, TAG.json")
     p.add_argument("pack")
     p.add_argument("params", help="output folder")
@@ -266,7 +320,7 @@ def main(argv=None) -> None:
     p.add_argument("--tag", required=True)
     p.add_argument("--out", required=True, help="model directory to write")
     args = parser.parse_args(argv)
-    {"pack": pack, "train": train, "finish": finish}[args.step](args)
+    {"clutter": clutter, "pack": pack, "train": train, "finish": finish}[args.step](args)
 
 
 if __name__ == "__main__":

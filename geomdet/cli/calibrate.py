@@ -29,6 +29,8 @@ def add_arguments(p):
                         "0.8): a proposal merged with a neighbour measures the pair, not the object")
     p.add_argument("--cosine-accept", type=float, help="also set min_cosine so this share of real known-class "
                                                        "crops reach their prototype (not raised)")
+    p.add_argument("--leave-one-out", action="store_true",
+                   help="also report, per set, the tolerance fitted on the other sets and scored on this one")
 
 
 def run(args) -> int:
@@ -36,9 +38,9 @@ def run(args) -> int:
 
     from ..evaluation.real import LabelError, load_labels
     from ..recognition import modelfile
-    from ..recognition.calibrate import class_meshes, real_views, ycb_number
-    from ..recognition.classifier import Classifier, decide, resolve_model_dir
-    from ..recognition.sizes import calibrate, fits, mesh_dims
+    from ..recognition.calibrate import class_meshes, fit_tolerance, leave_one_out, real_views, score_rule, ycb_number
+    from ..recognition.classifier import Classifier, resolve_model_dir
+    from ..recognition.sizes import mesh_dims
 
     try:
         if not 0 < args.accept <= 1 or (args.cosine_accept is not None and not 0 < args.cosine_accept <= 1):
@@ -58,35 +60,33 @@ def run(args) -> int:
     except (LabelError, modelfile.ModelDirError, ValueError, OSError) as e:
         print(f"geomdet calibrate: error: {e}", file=sys.stderr)
         return 2
-    known = [v for v in views if v["class"] in info.classes and by_number.get(ycb_number(v["ycb"])) == v["class"]
-             and v["iou"] >= args.min_iou]
-    if not known:
-        print("geomdet calibrate: error: no matched known-class object with a mesh in these frames", file=sys.stderr)
+    shrink_arg = None if min(args.shrink) < 0 else (tuple(args.shrink) if len(args.shrink) == 3 else args.shrink[0])
+    try:
+        shrink, grow = fit_tolerance([v for v in views if v["class"] in info.classes], number_dims, by_number,
+                                     args.accept, shrink_arg, args.min_iou)
+    except ValueError as e:
+        print(f"geomdet calibrate: error: {e}", file=sys.stderr)
         return 2
-    shrink, grow = calibrate([v["extent"] for v in known], [number_dims[ycb_number(v["ycb"])] for v in known],
-                             args.accept, None if min(args.shrink) < 0 else
-                             (tuple(args.shrink) if len(args.shrink) == 3 else args.shrink[0]))
     rule = modelfile.OpenSetRule(info.open_set.min_prob, info.open_set.min_cosine, info.open_set.extent_margin,
                                  info.open_set.extents, info.open_set.class_cosine, dims, (shrink, grow))
     cls_index = {c: i for i, c in enumerate(info.classes)}
-    if args.cosine_accept is not None and known[0]["cosine"] is not None:
+    if args.cosine_accept is not None and views and views[0]["cosine"] is not None:
         own = np.array([v["cosine"][cls_index[v["class"]]] for v in views if v["class"] in cls_index])
         level = float(np.quantile(own, 1.0 - args.cosine_accept))
         rule = modelfile.OpenSetRule(rule.min_prob, min(rule.min_cosine, level), rule.extent_margin, rule.extents,
                                      rule.class_cosine, dims, (shrink, grow))
-    every = [v for v in views if v["class"] in cls_index]
-    size_ok = [any(fits(v["extent"], d, shrink, grow) for d in dims[v["class"]]) for v in every]
-    said = [decide(list(info.classes), rule, v["probs"][None], None if v["cosine"] is None else v["cosine"][None],
-                   [v["extent"]])[0] for v in every]
-    nonclass = [v for v in views if v["class"] == "unknown"]
-    flagged = [decide(list(info.classes), rule, v["probs"][None], None if v["cosine"] is None else v["cosine"][None],
-                      [v["extent"]])[0][2] is False for v in nonclass]
-    report = {"fit_views": len(known), "min_iou": args.min_iou, "shrink": shrink, "grow": round(grow, 4),
-              "size_false_reject": round(1 - float(np.mean(size_ok)), 4),
-              "rule_false_reject": round(float(np.mean([not k for _, _, k in said])), 4) if said else None,
-              "named_right": int(sum(lab == v["class"] for (lab, _, _), v in zip(said, every))),
-              "known_views": len(every), "nonclass_flagged": f"{int(sum(flagged))}/{len(nonclass)}",
+    fit_views = sum(by_number.get(ycb_number(v["ycb"])) == v["class"] and v["iou"] >= args.min_iou for v in views
+                    if v["class"] in info.classes)
+    scored = score_rule(views, info.classes, rule, dims)
+    report = {"fit_views": fit_views, "min_iou": args.min_iou, "shrink": shrink, "grow": round(grow, 4),
+              "size_false_reject": scored["size_false_reject"], "rule_false_reject": scored["rule_false_reject"],
+              "named_right": scored["named_right"], "known_views": scored["known_views"],
+              "nonclass_flagged": f"{scored['nonclass_flagged']}/{scored['nonclass_views']}",
               "min_cosine": round(rule.min_cosine, 4)}
+    if args.leave_one_out:
+        report["leave_one_out"] = leave_one_out(views, {s: labels[s] for s in set_names if s in labels},
+                                                info.classes, rule, dims, number_dims, by_number, args.accept,
+                                                shrink_arg, args.min_iou)
     out = Path(args.out) if args.out else src
     new = modelfile.ModelInfo(info.arch, info.classes, info.input_size, info.border, info.mean, info.std, rule,
                               info.model_file, {**info.training, "real_calibration": report})

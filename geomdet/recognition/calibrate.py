@@ -13,7 +13,9 @@ is at hand, and writes into the model's labels.json:
   against their own class's prototype (never raised above the current one).
 
 It prints the false-reject rate of the new rule on every matched known-class view (size gate alone, and the
-whole rule), how many of them it names right and how many matched objects of no class it flags.
+whole rule), how many of them it names right and how many matched objects of no class it flags. With
+``--leave-one-out`` it also fits the tolerance on every set but one and scores the held-out set
+(``leave_one_out``): the honest estimate, since the in-sample numbers are measured on the views they were fitted on.
 """
 from __future__ import annotations
 
@@ -82,3 +84,66 @@ def real_views(frames, labels, set_names, model: str, config=None) -> list[dict]
                               "cosine": res["cosine"][k] if "cosine" in res else None})
                 k += 1
     return views
+
+
+def fit_tolerance(views, dims_by_number: dict, class_of_number: dict, accept: float, shrink, min_iou: float):
+    """(shrink, grow) of the size gate from the real views of known-class objects with a mesh whose proposal is
+    the object alone (box IoU >= min_iou); shrink None: fitted too. Raises ValueError without such views."""
+    from .sizes import calibrate
+
+    fit = [v for v in views if class_of_number.get(ycb_number(v["ycb"])) == v["class"] and v["iou"] >= min_iou]
+    if not fit:
+        raise ValueError("no matched known-class object with a mesh in these frames")
+    return calibrate([v["extent"] for v in fit], [dims_by_number[ycb_number(v["ycb"])] for v in fit], accept,
+                     shrink)
+
+
+def score_rule(views, classes, rule, dims: dict) -> dict:
+    """The open-set rule on matched real views: size-gate and whole-rule false rejects of the known-class views,
+    how many of them it names right, how many matched objects of no class it flags unknown."""
+    from .classifier import decide
+    from .sizes import fits
+
+    every = [v for v in views if v["class"] in classes]
+    tol = rule.size_tolerance
+
+    def said(v):
+        return decide(list(classes), rule, v["probs"][None], None if v["cosine"] is None else v["cosine"][None],
+                      [v["extent"]])[0]
+
+    size_ok = [any(fits(v["extent"], d, *tol) for d in dims[v["class"]]) for v in every if v["class"] in dims]
+    named = [said(v) for v in every]
+    nonclass = [v for v in views if v["class"] == "unknown"]
+    return {"known_views": len(every),
+            "size_false_reject": round(1 - float(np.mean(size_ok)), 4) if size_ok else None,
+            "rule_false_reject": round(float(np.mean([not k for _, _, k in named])), 4) if named else None,
+            "named_right": int(sum(lab == v["class"] for (lab, _, _), v in zip(named, every))),
+            "nonclass_views": len(nonclass), "nonclass_flagged": int(sum(not said(v)[2] for v in nonclass))}
+
+
+def leave_one_out(views, labels: dict, classes, rule, dims: dict, dims_by_number: dict, class_of_number: dict,
+                  accept: float, shrink, min_iou: float) -> dict:
+    """Per set: the size tolerance fitted on the other sets' views, scored on this set's (``score_rule``), plus
+    end to end over its labelled objects (a missed object counts as wrong): {set: report}, and "all": the sums."""
+    from dataclasses import replace
+
+    out, total = {}, {}
+    for held in sorted({v["frame"].split("/")[0] for v in views} | set(labels)):
+        train = [v for v in views if v["frame"].split("/")[0] != held]
+        test = [v for v in views if v["frame"].split("/")[0] == held]
+        objs = [o for rows in labels.get(held, {}).values() for o in rows if not o.ignore]
+        rep = {"known_objects": sum(o.cls in classes for o in objs),
+               "nonclass_objects": sum(o.cls == "unknown" for o in objs)}
+        try:
+            tol = fit_tolerance(train, dims_by_number, class_of_number, accept, shrink, min_iou)
+        except ValueError as e:
+            rep["error"] = str(e)
+            out[held] = rep
+            continue
+        rep.update({"grow": round(tol[1], 4), **score_rule(test, classes, replace(rule, size_tolerance=tol), dims)})
+        out[held] = rep
+        for k in ("known_objects", "nonclass_objects", "known_views", "named_right", "nonclass_views",
+                  "nonclass_flagged"):
+            total[k] = total.get(k, 0) + rep[k]
+    out["all"] = total
+    return out
