@@ -172,8 +172,7 @@ class FilterConfig:
     (under max_inner_share over the table shrunk by edge_margin) is a piece of the table when it lies parallel
     to it (alignment over fragment_alignment) and lower than fragment_height; it is a wall when it stands
     upright (alignment under wall_alignment) or reaches the top of the height band. A cluster wider than
-    max_fragment_width and flat (thickness under wall_flatness of its width) is a wall or a board. A cluster whose
-    bottom is over max_float above the table, with the table seen under it, hangs above it (filters.floats)."""
+    max_fragment_width and flat (thickness under wall_flatness of its width) is a wall or a board."""
 
     enabled: bool = True
     """apply the filters and the table footprint (beyond the paper)."""
@@ -200,15 +199,6 @@ class FilterConfig:
     """a cluster wider than this (metres) and flat is a wall or board."""
     wall_flatness: float = 0.05
     """... flat: thickness under this fraction of its width."""
-    max_float: float = 0.05
-    """a cluster whose lowest part is higher than this (metres) above the table, with the table seen under it,
-    hangs above it (held in a gripper, a lamp): not an object on the table (filters.floats; 0: off)."""
-    float_quantile: float = 0.02
-    """... its lowest part: this quantile of its voxels' heights (robust to a few stray voxels)."""
-    float_seen: float = 0.5
-    """... the table seen under it: over this fraction of its inner footprint's cells hold table inliers."""
-    float_cell: float = 0.02
-    """cell (metres) of the grid of seen table (two voxel leaves: the inliers' feet are sparse)."""
 
 
 @dataclass(frozen=True)
