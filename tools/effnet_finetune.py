@@ -197,6 +197,15 @@ def train(args) -> None:
                       parts)
         return np.concatenate(list(xs)), lab[idx]
 
+    def save(tp_best):
+        full = {**jax.tree_util.tree_map(np.asarray, fp), **tp_best}
+        flat = {f"{k}/{kk}": np.asarray(v, np.float32) for k, d in full.items() for kk, v in d.items()}
+        backbone_keys = [k for k in flat if not k.startswith("fc")]
+        half = len(backbone_keys) // 2  # two files, each under the size the device tool brings back
+        np.savez(out / f"{args.tag}_a.npz", **{k: flat[k] for k in backbone_keys[:half]})
+        np.savez(out / f"{args.tag}_b.npz", **{k: flat[k] for k in backbone_keys[half:] + [k for k in flat
+                                                                                          if k.startswith("fc")]})
+
     best, hist, t, t0 = (math.inf, None, -1), [], 0, time.time()
     for ep in range(args.epochs):
         order = rng.permutation(len(tr))
@@ -218,18 +227,13 @@ def train(args) -> None:
         hist.append(dict(epoch=ep + 1, loss=float(np.mean(losses)), acc=float(np.mean(accs)), val_loss=vl,
                          val_acc=vacc, ho_loss=hl, ho_acc=hacc, seconds=round(time.time() - t0, 1)))
         print(hist[-1], flush=True)
-        if vl + hl < best[0]:  # the epoch of lowest validation + held-out loss
-            best = (vl + hl, jax.tree_util.tree_map(np.asarray, tp), ep + 1)
-    full = {**jax.tree_util.tree_map(np.asarray, fp), **best[1]}
-    flat = {f"{k}/{kk}": np.asarray(v, np.float32) for k, d in full.items() for kk, v in d.items()}
-    backbone_keys = [k for k in flat if not k.startswith("fc")]
-    half = len(backbone_keys) // 2  # two files, each under the size the device tool brings back
-    np.savez(out / f"{args.tag}_a.npz", **{k: flat[k] for k in backbone_keys[:half]})
-    np.savez(out / f"{args.tag}_b.npz", **{k: flat[k] for k in backbone_keys[half:] + [k for k in flat
-                                                                                      if k.startswith("fc")]})
-    (out / f"{args.tag}.json").write_text(json.dumps({"best_epoch": best[2], "history": hist,
-                                                      "from_block": args.from_block, "lr_backbone": args.lr_backbone,
-                                                      "augment": args.augment}, indent=1))
+        if vl + hl < best[0]:  # the epoch of lowest validation + held-out loss, written at once (a run cut
+            best = (vl + hl, jax.tree_util.tree_map(np.asarray, tp), ep + 1)  # short by a time limit keeps it)
+            save(best[1])
+        (out / f"{args.tag}.json").write_text(json.dumps({"best_epoch": best[2], "history": hist,
+                                                          "from_block": args.from_block,
+                                                          "lr_backbone": args.lr_backbone, "augment": args.augment},
+                                                         indent=1))
     print("best epoch", best[2], flush=True)
 
 
