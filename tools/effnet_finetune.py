@@ -125,6 +125,59 @@ def pack(args) -> None:
            "jpeg_mb": round(float(off[-1]) / 1e6, 1)})
 
 
+def block_of(layer) -> int:
+    """The backbone block a layer belongs to (-1: normalisation and stem; 99: the head convolution and after)."""
+    from geomdet.recognition.layers import Residual
+
+    name = getattr(layer.body[0] if isinstance(layer, Residual) else layer, "name", None)
+    if name is None or name == "stem":
+        return -1
+    return int(name.split(".")[0][1:]) if name.startswith("b") and name[1].isdigit() else 99
+
+
+def trunk_session(trunk_layers, params):
+    """The frozen lower layers as an onnxruntime function, raw RGB (N, S, S, 3) -> activations NHWC (onnxruntime
+    runs them about 20 times faster than XLA on a CPU)."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from geomdet.recognition.onnx_export import IR_VERSION, OPSET, _Builder
+
+    b = _Builder(params)
+    y, _ = b.layers(trunk_layers, b.node("Transpose", ["image"], perm=[0, 3, 1, 2]), "NCHW")
+    b.nodes.append(helper.make_node("Transpose", [y], ["acts"], name="acts", perm=[0, 2, 3, 1]))
+    graph = helper.make_graph(b.nodes, "trunk", [helper.make_tensor_value_info("image", TensorProto.FLOAT,
+                                                                                ["N", SIZE, SIZE, 3])],
+                              [helper.make_tensor_value_info("acts", TensorProto.FLOAT, None)], initializer=b.inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+    model.ir_version = IR_VERSION
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    sess = ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    return lambda x: sess.run(["acts"], {"image": np.ascontiguousarray(x, np.float32)})[0]
+
+
+def cache_trunk(trunk, imgs, tr, n_views: int, aug):
+    """The frozen layers' outputs, once: float16 (N, ...) of every clean crop, and (len(tr), n_views + 1, ...)
+    of the training crops (clean + n_views augmented). Training then runs the upper blocks alone, which makes a
+    deeper fine-tune fit a CPU."""
+    from tqdm import tqdm
+
+    from geomdet.recognition.augment import augment
+
+    def run(x):
+        return np.concatenate([np.asarray(trunk(x[i:i + 128].astype(np.float32))).astype(np.float16)
+                               for i in range(0, len(x), 128)])
+
+    clean = run(imgs)
+    views = np.empty((len(tr), n_views + 1) + clean.shape[1:], np.float16)
+    views[:, 0] = clean[tr]
+    rng = np.random.default_rng(7)
+    for v in tqdm(range(1, n_views + 1), desc="cache trunk views", unit="view"):
+        views[:, v] = run(augment(imgs[tr], rng, aug))
+    return clean, views
+
+
 def train(args) -> None:
     import jax
     import jax.numpy as jnp
@@ -158,8 +211,15 @@ def train(args) -> None:
     print(f"trainable: {len(tp)} of {len(params)} layers", flush=True)
     cfg_h, cfg_b = AdamConfig(lr=1e-3, weight_decay=1e-4), AdamConfig(lr=args.lr_backbone, weight_decay=1e-5)
 
+    net, feed, views = layers, imgs, None  # feed: what the trained layers get (crops, or cached activations)
+    if args.cache_views:
+        split = next(i for i, layer in enumerate(layers) if block_of(layer) >= args.from_block)
+        net, trunk = layers[split:], trunk_session(layers[:split], jax.tree_util.tree_map(np.asarray, fp))
+        feed, views = cache_trunk(trunk, imgs, tr, args.cache_views, CAMERA if args.augment == "camera"
+                                  else AugmentConfig())
+
     def loss_fn(tp, fp, x, y, rng):
-        logits, _ = apply(layers, {**tp, **fp}, x, train=True, rng=rng)
+        logits, _ = apply(net, {**tp, **fp}, x, train=True, rng=rng)
         logp = jax.nn.log_softmax(logits)
         return -jnp.mean(jnp.take_along_axis(logp, y[:, None], 1)), logits
 
@@ -174,10 +234,10 @@ def train(args) -> None:
 
     @jax.jit
     def forward(tp, fp, x):
-        return apply(layers, {**tp, **fp}, x)[0]
+        return apply(net, {**tp, **fp}, x)[0]
 
     def val_loss(tp, idx):
-        lg = np.concatenate([np.asarray(forward(tp, fp, jnp.asarray(imgs[idx[i:i + 256]].astype(np.float32))))
+        lg = np.concatenate([np.asarray(forward(tp, fp, jnp.asarray(feed[idx[i:i + 256]].astype(np.float32))))
                              for i in range(0, len(idx), 256)])
         z = lg - lg.max(1, keepdims=True)
         lp = z - np.log(np.exp(z).sum(1, keepdims=True))
@@ -192,6 +252,9 @@ def train(args) -> None:
     pool = ThreadPoolExecutor(8)
 
     def make(idx, seed):
+        if views is not None:  # a cached view of each crop: the augmentation was drawn when caching
+            pick = np.random.default_rng(seed).integers(0, views.shape[1], len(idx))
+            return views[np.searchsorted(tr, idx), pick].astype(np.float32), lab[idx]
         parts = np.array_split(idx, 8)
         xs = pool.map(lambda p: augment(imgs[p], np.random.default_rng([seed, int(p[0]) if len(p) else 0]), aug),
                       parts)
@@ -316,6 +379,9 @@ def main(argv=None) -> None:
                                                               "default 15, the last)")
     p.add_argument("--epochs", type=int, default=7)
     p.add_argument("--lr-backbone", type=float, default=3e-4, help="AdamW learning rate of the backbone")
+    p.add_argument("--cache-views", type=int, default=0,
+                   help="run the frozen blocks once over the clean + this many augmented views of each crop and "
+                        "train the upper blocks on those activations (CPU; default 0: augment every step)")
     p.add_argument("--augment", choices=("camera", "paper"), default="camera",
                    help="augment.CAMERA (real camera effects, default) or the paper's set")
     p = sub.add_parser("finish", help="PARAMS/TAG_*.npz + PACK -> a model directory (ONNX + labels.json)")
