@@ -137,3 +137,35 @@ def test_leave_one_out_fits_on_the_other_sets_and_scores_the_held_out_one():
     assert out["a"]["nonclass_flagged"] == out["b"]["nonclass_flagged"] == 1  # half a metre: no class that size
     assert out["all"] == {"known_objects": 12, "nonclass_objects": 2, "known_views": 10, "named_right": 5,
                           "nonclass_views": 2, "nonclass_flagged": 2}
+
+
+@pytest.mark.slow
+def test_calibrate_cli_leave_one_out_fits_each_set_on_the_others(tmp_path):
+    """`geomdet calibrate --leave-one-out` on posecnn-nv + single: the tolerance it reports for held-out `single`
+    is the one a plain calibration on posecnn-nv alone fits, and each set's counts are its labelled objects."""
+    import json
+    import subprocess
+    import sys
+
+    from geomdet.evaluation.real import load_labels, shipped_labels
+
+    if not (REAL / "posecnn-nv" / "gt.json").exists():
+        pytest.skip(f"real-dev frames not found at {REAL}")
+    gts = ["--gt", str(REAL / "posecnn-nv" / "gt.json"), "--gt", str(shipped_labels())]
+
+    def calibrate_cli(*args):
+        p = subprocess.run([sys.executable, "-m", "geomdet.cli", "calibrate", "--model", "effnet", "--out",
+                            str(tmp_path / "m"), *gts, *args], capture_output=True, text=True, timeout=400)
+        assert p.returncode == 0, p.stderr
+        return json.loads(p.stdout)
+
+    alone = calibrate_cli("--frames", str(REAL / "posecnn-nv"))
+    both = calibrate_cli("--frames", str(REAL / "posecnn-nv"), "--frames", str(REAL / "single"), "--leave-one-out")
+    loo = both["leave_one_out"]
+    assert loo["single"]["grow"] == pytest.approx(alone["grow"], abs=1e-4)
+    labels = load_labels([REAL / "posecnn-nv" / "gt.json", shipped_labels()])
+    for name in ("posecnn-nv", "single"):
+        objs = [o for rows in labels[name].values() for o in rows if not o.ignore]
+        assert loo[name]["nonclass_objects"] == sum(o.cls == "unknown" for o in objs)
+        assert loo[name]["known_objects"] + loo[name]["nonclass_objects"] == len(objs)
+        assert loo[name]["named_right"] <= loo[name]["known_views"] <= loo[name]["known_objects"]
