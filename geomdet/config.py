@@ -114,6 +114,9 @@ class SupportConfig:
     """base voxels a candidate needs to qualify ..."""
     min_base_share: float = 0.02
     """... and at least this fraction of its load."""
+    dominant_without_bases: bool = True
+    """with no candidate qualified by its bases, the dominant free plane qualifies by its load alone unless a
+    rival with a load shows bases: hidden bases (steep views, round objects) are no evidence against a plane."""
     parallel_cosine: float = 0.9
     """|cos| between normals above which two planes are parallel."""
     face_share_parallel: float = 0.5

@@ -19,7 +19,10 @@ by this rule (see `choose_support`):
    the height band (a table above the floor) needs no bases: steep views hide the bases of tall or round
    objects. With none qualifying, a candidate with a load that is parallel to any other candidate farther by
    more than the height band qualifies (a single ball on a table whose legs hide from view: neither shows
-   bases).
+   bases). Still with none, the dominant free candidate (most pixels) qualifies by its load alone unless
+   another candidate with a load shows bases (``dominant_without_bases``): bases choose between loaded
+   surfaces, and their absence is no evidence against the only one (a steep view onto a table filling the
+   image hides the bases of a lone ball, or of a few tall or wide objects whose load dwarfs them).
 4. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
    Nearest is judged where the surfaces are (`nearer`: the other's points lie beyond this plane), falling back
    to the smaller plane offset d; a small floor patch past a table's edge can fit a tilted plane with a smaller
@@ -301,6 +304,13 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: Suppo
         supported = [c for c in candidates
                      if any(abs(c.fit.normal @ o.fit.normal) > parallel and c.fit.d < o.fit.d - max_height
                             for o in real)]
+    if not supported and candidates and cfg.dominant_without_bases:
+        # still none: bases are evidence for choosing between loaded surfaces, and their absence is no evidence
+        # against a surface (a steep view hides the bases of tall or round objects; a lone ball shows none).
+        # Without a rival, the paper's choice stands: the dominant free plane, if it carries a load
+        dominant = max(free, key=lambda c: c.pixels)
+        if id(dominant) in counted and not any(c is not dominant and counted[id(c)] > 0 for c in candidates):
+            supported = [dominant]
     if supported:
         return nearest(supported, points, cfg.base_band), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False

@@ -300,12 +300,13 @@ def run_config(name: str, proposal: dict, args, meshes, work: Path, done: list[d
             perception = Perception(client, args.want)
             names = sorted(meshes)
             record = Path(args.record) / name if args.record else None
-            for s in tqdm(range(args.scenes), desc=f"sim pick [{name}]", unit="scene", disable=args.quiet):
+            ids = args.only or range(args.scenes)
+            for s in tqdm(ids, desc=f"sim pick [{name}]", unit="scene", disable=args.quiet):
                 rng = np.random.default_rng([args.seed, s])
                 n = int(rng.integers(args.objects[0], args.objects[1] + 1))
                 chosen = [names[i] for i in rng.choice(len(names), n, replace=False)]
                 scenes.append(run_scene(cell, arm, camera, perception, publish, rng, s, chosen, args.want,
-                                        record if (record and s < args.record_scenes) else None))
+                                        record if (record and len(scenes) < args.record_scenes) else None))
                 if args.json:  # after every scene, so that an interrupted run keeps what it measured
                     write_json(args.json, [*done, summarize(name, proposal, scenes)])
     finally:
@@ -365,6 +366,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        description=__doc__.split("\n")[0])
     p.add_argument("--scenes", type=int, default=50, help="seeded scenes per configuration (default 50)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scene set (default 0)")
+    p.add_argument("--only", type=_ids, metavar="I,J,...",
+                   help="run only these scenes of the seeded set (0-based; overrides --scenes), e.g. to rerun failures")
     p.add_argument("--objects", type=_range, default=(1, 8), metavar="MIN-MAX",
                    help="objects per scene (default 1-8)")
     p.add_argument("--configs", default="default,paper",
@@ -393,6 +396,16 @@ def _range(text: str) -> tuple[int, int]:
     if not 1 <= a <= b:
         raise argparse.ArgumentTypeError(f"need 1 <= MIN <= MAX, got {text!r}")
     return a, b
+
+
+def _ids(text: str) -> list[int]:
+    try:
+        ids = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected scene numbers like 3,17,44, got {text!r}") from None
+    if not ids or min(ids) < 0:
+        raise argparse.ArgumentTypeError(f"expected scene numbers >= 0, got {text!r}")
+    return ids
 
 
 def paper_config() -> dict:

@@ -1,0 +1,72 @@
+"""The support rule (geomdet.proposals.plane.choose_support) on steep views whose objects show few or no bases:
+analytic ray casting of balls on a table that fills the view (no floor to compare with), through geomdet's
+Kinect model (projector shadows and ragged edges eat the bases), against the balls' known geometry."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geomdet import CameraModel, Frame
+from geomdet.pipeline import Pipeline, ProposalConfig
+from geomdet.synth.sensor import SensorConfig, depth_sensor
+from scenes import KINECT, Scene, look_at, render
+
+EYE, TARGET = (0.0, -0.4, 0.85), (0.0, 0.0, 0.0)  # 0.85 m above the table, looking down ~65 degrees
+
+
+def _sphere(o, d, centre, radius):
+    """Ray entry distance into a sphere (inf when missed), vectorised over rays d (N, 3) from origin o."""
+    oc = o - centre
+    a, b, c = (d * d).sum(1), d @ oc, oc @ oc - radius * radius
+    disc = b * b - a * c
+    t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
+def balls_frame(balls, seed: int = 0) -> Frame:
+    """Balls ((x, y) metres, radius) resting on a 4 x 4 m table, seen from EYE through the Kinect model."""
+    z = render(Scene(table=(4.0, 4.0)), EYE, TARGET, KINECT).astype(np.float64).ravel()
+    R, c = look_at(EYE, TARGET)
+    v, u = np.mgrid[0:KINECT.height, 0:KINECT.width]
+    d = np.stack([(u - KINECT.cx) / KINECT.fx, (v - KINECT.cy) / KINECT.fy, np.ones(u.shape)], -1).reshape(-1, 3)
+    d = d @ R.T  # world directions; the ray parameter is the depth
+    for (x, y), r in balls:
+        t = _sphere(c, d, np.array([x, y, r]), r)
+        z = np.where(np.isfinite(t) & ((z == 0) | (t < z)), t, z)
+    mm = depth_sensor(z.reshape(KINECT.height, KINECT.width).astype(np.float32), None, KINECT, SensorConfig(),
+                      np.random.default_rng(seed))
+    return Frame.from_arrays(mm.astype(np.float32) / 1000, np.zeros((KINECT.height, KINECT.width, 3), np.uint8),
+                             CameraModel(KINECT))
+
+
+@pytest.mark.parametrize("balls, bases_hidden", [
+    ([((0.1, 0.2), 0.037)], True),  # a lone baseball ~0.95 m away
+    ([((0.0, 0.1), 0.05)], True),  # a lone softball
+    ([((-0.15, 0.15), 0.037), ((0.15, 0.3), 0.05)], False),  # two balls show enough bases: unchanged
+])
+def test_balls_without_bases_on_a_table_filling_the_view_are_found(balls, bases_hidden):
+    """Each ball is found once, where it is and as high as it is. Without the dominant-plane fallback a lone
+    ball's frame gives "nothing stands on the plane" (these views hide the bases the rule asks for), while
+    two balls qualify the table by their bases alone."""
+    frame = balls_frame(balls)
+    det = Pipeline().detect(frame)
+    assert det.warnings == []
+    R, c = look_at(EYE, TARGET)
+    assert abs(np.asarray(det.plane.normal) @ R.T @ [0, 0, 1]) > 0.999
+    assert len(det.objects) == len(balls)
+    for (x, y), r in balls:
+        near = [o for o in det.objects if np.linalg.norm((np.asarray(o.position) @ R.T + c)[:2] - [x, y]) < r]
+        assert len(near) == 1, f"ball at ({x}, {y}): {len(near)} detections within its radius"
+        assert near[0].extent[2] == pytest.approx(2 * r, abs=0.012)
+    strict = Pipeline(ProposalConfig.from_dict({"support": {"dominant_without_bases": False}})).detect(frame)
+    if bases_hidden:
+        assert strict.objects == [] and strict.warnings == ["nothing stands on the plane"]
+    else:
+        assert [o.position for o in strict.objects] == [o.position for o in det.objects]
+
+
+def test_an_empty_table_in_the_same_view_stays_empty():
+    """The fallback needs a load: the bare table of the same steep view yields nothing."""
+    det = Pipeline().detect(balls_frame([]))
+    assert det.objects == []
+    assert det.plane is not None
