@@ -22,6 +22,10 @@ PARK = (-2.2, -0.5, 0.0, -2.5, 0.0, 2.0, 0.785)
 """joint angles (radians) of the parked arm: folded behind it, away from the tray, out of the camera's view."""
 YAWS = tuple(np.linspace(-np.pi, np.pi, 12, endpoint=False))
 """hand yaw angles (radians) tried for clearance."""
+HALF_YAWS = tuple(np.linspace(-np.pi / 2, np.pi / 2, 6, endpoint=False))
+"""yaws tried for a tilted approach: the hand looks the same turned by half a turn."""
+DOWN = (0.0, 0.0, -1.0)
+"""the vertical approach (base frame)."""
 WRIST_LINKS = (4, 5, 6, 7, 8, 9, 10)
 REST = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785)
 """IK null-space rest pose (radians)."""
@@ -64,6 +68,7 @@ class PandaArm:
         self._lower = [i[8] for i in info]
         self._upper = [i[9] for i in info]
         self.yaw = 0.0
+        self.approach = np.array(DOWN)
         self.grip: int | None = None
         self.held: int | None = None
         for j in FINGERS:
@@ -92,12 +97,25 @@ class PandaArm:
     def tcp(self) -> np.ndarray:
         return np.array(self.pb.getLinkState(self.robot, TCP, computeForwardKinematics=True)[4])
 
-    def solve(self, target, seed=None, yaw: float | None = None) -> np.ndarray:
-        """Joint angles putting the cup at ``target`` (metres, base frame) pointing down, the hand turned by
-        ``yaw`` (radians; default: the arm's current ``yaw``); Unreachable when the best solution stays more
-        than ``ik_tolerance`` away."""
+    def orientation(self, yaw: float, approach) -> tuple:
+        """The hand's quaternion with the cup pointing along ``approach`` (unit, base frame), turned by ``yaw``
+        (radians) about it: the downward hand at that yaw, tilted by the shortest rotation onto ``approach``."""
+        down = self.pb.getQuaternionFromEuler([math.pi, 0.0, yaw])
+        a = np.asarray(approach, dtype=np.float64) / np.linalg.norm(approach)
+        axis = np.cross(DOWN, a)
+        sin = float(np.linalg.norm(axis))
+        if sin < 1e-9:
+            return down
+        tilt = self.pb.getQuaternionFromAxisAngle((axis / sin).tolist(), math.atan2(sin, float(np.dot(DOWN, a))))
+        return self.pb.multiplyTransforms([0, 0, 0], tilt, [0, 0, 0], down)[1]
+
+    def solve(self, target, seed=None, yaw: float | None = None, approach=None) -> np.ndarray:
+        """Joint angles putting the cup at ``target`` (metres, base frame) pointing along ``approach`` (default:
+        the arm's current ``approach``, straight down unless a grasp tilted it), the hand turned by ``yaw``
+        (radians; default: the arm's current ``yaw``); Unreachable when the best solution stays more than
+        ``ik_tolerance`` away."""
         seed = self.joints() if seed is None else seed
-        down = self.pb.getQuaternionFromEuler([math.pi, 0.0, self.yaw if yaw is None else yaw])
+        down = self.orientation(self.yaw if yaw is None else yaw, self.approach if approach is None else approach)
         best, best_err = None, np.inf
         for start in (seed, *SEEDS):
             q, err = self._ik(target, down, start)
@@ -136,26 +154,51 @@ class PandaArm:
                 break
         return q, err
 
-    def clearest_yaw(self, target, obstacles, seed) -> float:
-        """The hand yaw (of YAWS) whose wrist, hand and fingers, with the cup at ``target``, stay farthest from the
-        obstacles, upright cylinders [(centre xy, radius, top z), ...] (metres, base frame); Unreachable when no yaw
-        reaches ``target``."""
+    def clearest_yaw(self, target, obstacles, seed, approach=DOWN, yaws=YAWS) -> tuple[float, float]:
+        """The hand yaw (of ``yaws``) whose wrist, hand and fingers, with the cup at ``target`` pointing along
+        ``approach``, stay farthest from the obstacles, upright cylinders [(centre xy, radius, top z), ...]
+        (metres, base frame), and that gap (metres, negative: overlap). A pose whose wrist or hand (not a
+        fingertip) dips below the table top does not count. Unreachable when no yaw reaches ``target``."""
         best, best_gap = None, -np.inf
-        for yaw in YAWS:
+        for yaw in yaws:
             try:
-                self.solve(target, seed=seed, yaw=yaw)
+                self.solve(target, seed=seed, yaw=yaw, approach=approach)
             except Unreachable:
                 continue
             gap = np.inf
             for link in WRIST_LINKS:
                 lo, hi = (np.array(v) for v in self.ik.getAABB(self.ik_robot, link))
+                if link not in FINGERS and lo[2] < 0.0:
+                    gap = -np.inf
                 for centre, radius, top in obstacles:
                     gap = min(gap, _cylinder_gap(lo, hi, centre, radius, top))
-            if gap > best_gap + 1e-4:
+            if best is None or gap > best_gap + 1e-4:
                 best, best_gap = yaw, gap
         if best is None:
             raise Unreachable(f"no hand yaw reaches {np.round(target, 3).tolist()}")
-        return float(best)
+        return float(best), float(best_gap)
+
+    def clearest_pose(self, target, obstacles, seed, approaches, margin: float = 0.01) -> tuple[float, np.ndarray]:
+        """(yaw, approach) for the cup at ``target``: straight down (the first of ``approaches``) at its clearest
+        yaw while that keeps ``margin`` metres from every obstacle, else the approach of the others (tilted
+        ones) that keeps farthest, if it gains more than ``margin`` over straight down. Unreachable when none
+        reaches ``target``."""
+        options = []
+        for k, a in enumerate(approaches):
+            try:
+                yaw, gap = self.clearest_yaw(target, obstacles, seed, a, YAWS if k == 0 else HALF_YAWS)
+            except Unreachable:
+                continue
+            options.append((gap, k, yaw, np.asarray(a, dtype=np.float64)))
+            if k == 0 and gap >= margin:
+                break
+        if not options:
+            raise Unreachable(f"no hand pose reaches {np.round(target, 3).tolist()}")
+        first = options[0] if options[0][1] == 0 else None
+        gap, _, yaw, a = max(options, key=lambda o: o[0])
+        if first is not None and gap < first[0] + margin:
+            gap, _, yaw, a = first
+        return yaw, a
 
     # -- motions -----------------------------------------------------------------------------------------
 

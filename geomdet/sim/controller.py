@@ -28,6 +28,20 @@ class Grasp:
     pre_grasp: np.ndarray
     height: float
     obstacles: list
+    clearance: float = 0.12
+
+    def tilted(self, approach) -> "Grasp":
+        """The same grasp along another approach direction (unit, base frame): the pre-grasp point lies
+        ``clearance`` back from the top along it."""
+        a = np.asarray(approach, dtype=np.float64)
+        return Grasp(self.label, self.position, self.top, a, self.top - self.clearance * a, self.height,
+                     self.obstacles, self.clearance)
+
+    def lowest(self, normal) -> np.ndarray:
+        """The deepest point of the descent (base frame): 1.5 cm above the table along the approach."""
+        n = np.asarray(normal, dtype=np.float64)
+        depth = max(self.height - 0.015, 0.0) / max(float(-self.approach @ n), 0.5)
+        return self.top + depth * self.approach
 
 
 def plan_grasp(obj: Detection, plane: Plane, others=(), clearance: float = 0.12) -> Grasp:
@@ -40,7 +54,24 @@ def plan_grasp(obj: Detection, plane: Plane, others=(), clearance: float = 0.12)
     top = p - plane.height(p) * n + height * n
     boxes = [obstacle(o, plane) for o in others if o is not obj]
     return Grasp(obj.label, np.asarray(obj.position, dtype=np.float64), top, -n, top + clearance * n, float(height),
-                 boxes)
+                 boxes, clearance)
+
+
+def approaches(normal, tilts=(np.radians(25.0), np.radians(40.0)), azimuths: int = 8) -> list[np.ndarray]:
+    """Approach directions for the cup (unit vectors, base frame): straight down the table's unit ``normal``
+    first, then
+    tilted from it by each of ``tilts`` (radians) toward ``azimuths`` evenly spaced directions along the table.
+    A tilted approach keeps the hand, which trails behind the cup, off the neighbours on the other side; the
+    cup still meets an upward face within the seal's 45 degrees."""
+    n = np.asarray(normal, dtype=np.float64)
+    e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    out = [-n]
+    for t in tilts:
+        for phi in np.linspace(0.0, 2 * np.pi, azimuths, endpoint=False):
+            out.append(-np.cos(t) * n + np.sin(t) * (np.cos(phi) * e1 + np.sin(phi) * e2))
+    return out
 
 
 def obstacle(obj: Detection, plane: Plane) -> tuple[np.ndarray, float, float]:
@@ -102,13 +133,25 @@ class Perception:
             time.sleep(0.01)
 
 
+def crowded(obj: Detection, others, plane: Plane, gap: float = 0.05, taller: float = 0.02) -> bool:
+    """Whether a neighbour more than ``taller`` metres higher stands within ``gap`` metres of the object's
+    centre (horizontally, past the neighbour's radius): the hand, coming down to the object's top, would pass
+    beside it. Cylinders from the replies (see `obstacle`)."""
+    centre, _, top = obstacle(obj, plane)
+    return any(np.linalg.norm(c - centre) - r < gap and t > top + taller
+               for c, r, t in (obstacle(o, plane) for o in others if o is not obj))
+
+
 def choose(result: DetectResult, failed: list[np.ndarray], radius: float = 0.03) -> Detection | None:
     """The object to pick next: the one nearest the robot base (base-frame distance) among those with the fewest
     failed picks within ``radius`` metres of their position (``failed``: where picks failed), so that an object
-    the hand could not reach past a neighbour waits until the neighbour is gone; never one that failed twice."""
+    the hand could not reach past a neighbour waits until the neighbour is gone, and among those the ones no
+    taller neighbour crowds (`crowded`) first; never one that failed twice."""
     def fails(o: Detection) -> int:
         return sum(np.linalg.norm(np.asarray(o.position) - f) < radius for f in failed)
 
-    ranked = [(fails(o), o.distance, i) for i, o in enumerate(result.objects)]
+    objs = result.objects
+    ranked = [(fails(o), result.plane is not None and crowded(o, objs, result.plane), o.distance, i)
+              for i, o in enumerate(objs)]
     best = min((r for r in ranked if r[0] < 2), default=None)
-    return None if best is None else result.objects[best[2]]
+    return None if best is None else objs[best[3]]

@@ -47,6 +47,8 @@ class Attempt:
     sealed: bool
     body: str | None
     sim_s: float
+    tilt_deg: float = 0.0
+    """the approach's tilt from straight down the table normal (degrees)."""
 
 
 @dataclass
@@ -116,9 +118,9 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
         grasp = plan_grasp(target, result.plane, result.objects)
         covered = judge.covered(target, remaining)
         aimed = judge.matched(np.asarray(target.position), remaining)
-        cause, sealed, held = None, False, None
+        cause, sealed, held, tilt = None, False, None, 0.0
         try:
-            cause, sealed, held = _execute(cell, arm, grasp, slot=len(placed))
+            cause, sealed, held, tilt = _execute(cell, arm, grasp, slot=len(placed))
         except Unreachable:
             cause = "unreachable"
             arm.release()
@@ -139,7 +141,7 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
         att = Attempt(scene, k, target.label, [round(x, 4) for x in target.position], look.queries,
                       round(float(sum(look.latencies_ms)), 2), float(result.timing_ms.get("service", 0.0)), ok,
                       cause, sealed, held_obj.name if held_obj is not None else None,
-                      round(time.perf_counter() - t0, 3))
+                      round(time.perf_counter() - t0, 3), round(tilt, 1))
         res.attempts.append(att)
         if record is not None:
             _record(record, color, result, target, att)
@@ -154,12 +156,20 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
 
 
 def _execute(cell, arm, grasp, slot: int):
-    """Reach, descend, seal, lift, carry to tray slot ``slot`` and release; (cause or None, sealed, held body)."""
-    from .arm import FINGERS, PARK, REST
+    """Reach, descend, seal, lift, carry to tray slot ``slot`` and release; (cause or None, sealed, held body,
+    the approach's tilt in degrees)."""
+    from .arm import DOWN, FINGERS, PARK, REST
+    from .controller import approaches
 
     cfg = cell.config
-    low = grasp.top + max(grasp.height - 0.015, 0.0) * grasp.approach  # down to 1.5 cm above the table at most
-    arm.yaw = arm.clearest_yaw(low, grasp.obstacles, seed=np.array(REST))
+    normal = -grasp.approach
+    # the hand's pose where the cup meets the top (1 cm pressed in): straight down at the clearest yaw, or
+    # tilted away from the neighbours when they crowd it
+    touch = grasp.top + 0.01 * grasp.approach
+    arm.yaw, a = arm.clearest_pose(touch, grasp.obstacles, np.array(REST), approaches(normal))
+    arm.approach = a
+    grasp = grasp.tilted(a)
+    low = grasp.lowest(normal)  # down to 1.5 cm above the table at most
     q_low = arm.solve(low, seed=np.array(REST))
     q_pre = arm.solve(grasp.pre_grasp, seed=q_low)
     arm.move_free(q_pre)
@@ -172,6 +182,7 @@ def _execute(cell, arm, grasp, slot: int):
     lift[2] = min(max(grasp.top[2] + 0.1, 0.3 + grasp.height), 0.6)
     held = arm.held
     arm.linear(here, lift, arm.config.lift_speed)
+    arm.approach = np.array(DOWN)
     if sealed:
         above, q_above = _tray_approach(arm, cfg, slot, lift[2])
         arm.move_physics(q_above, arm.config.carry_s)
@@ -182,7 +193,8 @@ def _execute(cell, arm, grasp, slot: int):
         cell.step(int(0.2 / cfg.time_step))
     arm.set_joints(PARK)
     cell.settle(0.8, min_s=0.1)
-    return ("unreachable" if blocked else None), sealed, held
+    tilt = float(np.degrees(np.arccos(np.clip(-a @ normal, -1.0, 1.0))))
+    return ("unreachable" if blocked else None), sealed, held, tilt
 
 
 def _tray_approach(arm, cfg, slot: int, z: float):
@@ -448,7 +460,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_pick(args: argparse.Namespace) -> int:
-    from geomdet.clients import DetectError
     from geomdet.pipeline import ProposalConfig
 
     from .objects import SimError, list_meshes
@@ -473,19 +484,37 @@ def run_pick(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rows = []
-    with tempfile.TemporaryDirectory(prefix="geomdet-sim-") as tmp:
-        for name, proposal in configs:
-            try:
-                rows.append(run_config(name, proposal, args, meshes, Path(tmp), rows))
-            except (RuntimeError, OSError, DetectError) as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 1
-            except KeyboardInterrupt:
-                print("interrupted; the service was stopped", file=sys.stderr)
-                return 130
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops the service as Ctrl-C does
+    try:
+        with tempfile.TemporaryDirectory(prefix="geomdet-sim-") as tmp:
+            status = _run_configs(configs, args, meshes, Path(tmp), rows)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if status:
+        return status
     print(table(rows))
     if args.json:
         write_json(args.json, rows)
+    return 0
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _run_configs(configs, args, meshes, tmp: Path, rows: list[dict]) -> int:
+    """Run every configuration, appending its summary to ``rows``; the exit status (0: all ran)."""
+    from geomdet.clients import DetectError
+
+    for name, proposal in configs:
+        try:
+            rows.append(run_config(name, proposal, args, meshes, tmp, rows))
+        except (RuntimeError, OSError, DetectError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print("interrupted; the service was stopped", file=sys.stderr)
+            return 130
     return 0
 
 
