@@ -235,3 +235,147 @@ def test_geomdet_sim_pick_gives_up_on_a_service_that_does_not_come_up():
                            "--ycb", str(YCB), "--service-timeout", "0.01", "-q"],
                           capture_output=True, text=True, timeout=180)
     assert proc.returncode == 1 and "did not come up" in proc.stderr, proc.stderr[-2000:]
+
+
+# -- grasp planning from the replies -------------------------------------------------------------------------
+
+
+def _reply(centre, size, extent=None):
+    """A detect reply's object (base frame, metres): a 3D box of ``size`` standing on the table around ``centre``."""
+    from geomdet.clients import Detection
+    from geomdet.clients.results import Box3D
+
+    (x, y), (sx, sy, sz) = centre, size
+    return Detection("object", 0.0, False, (0, 0, 1, 1), (0, 0, 1, 1), (x, y, sz / 2),
+                     Box3D((x - sx / 2, y - sy / 2, 0.0), (x + sx / 2, y + sy / 2, sz)), 100,
+                     extent if extent is not None else (max(sx, sy), min(sx, sy), sz))
+
+
+def _table():
+    from geomdet.clients import Plane
+
+    return Plane((0.0, 0.0, 1.0), 0.0)
+
+
+def test_approaches_are_unit_vectors_tilted_from_the_table_normal():
+    from geomdet.sim.controller import approaches
+
+    n = np.array([0.1, -0.05, 1.0])
+    n /= np.linalg.norm(n)
+    a = np.array(approaches(n, tilts=(np.radians(25), np.radians(40)), azimuths=8))
+    assert a.shape == (17, 3) and np.allclose(np.linalg.norm(a, axis=1), 1.0)
+    tilt = np.degrees(np.arccos(np.clip(a @ -n, -1.0, 1.0)))
+    assert tilt[0] == pytest.approx(0.0, abs=1e-6)
+    np.testing.assert_allclose(np.sort(tilt[1:]), [25.0] * 8 + [40.0] * 8, atol=1e-6)
+    side = a[1:9] + np.cos(np.radians(25)) * n  # the along-table parts: 8 directions 45 degrees apart
+    ang = np.sort(np.degrees(np.arctan2(side @ np.cross(n, side[0]), side @ side[0])) % 360)
+    np.testing.assert_allclose(np.diff(ang), 45.0, atol=1e-6)
+
+
+def test_crowded_means_a_taller_neighbour_beside_the_object():
+    from geomdet.sim.controller import choose, crowded
+    from geomdet.clients import DetectResult
+
+    low = _reply((0.50, 0.00), (0.06, 0.06, 0.04))
+    tall = _reply((0.50, 0.07), (0.06, 0.06, 0.20))  # its side 4 cm from the centre, 16 cm taller
+    far = _reply((0.50, 0.30), (0.06, 0.06, 0.20))
+    plane = _table()
+    assert crowded(low, [low, tall], plane) and not crowded(tall, [low, tall], plane)
+    assert not crowded(low, [low, far], plane)
+    # the low object is nearer the robot base but waits for its taller neighbour
+    result = DetectResult((low, tall), plane, {})
+    assert choose(result, []) is tall
+    assert choose(DetectResult((low, far), plane, {}), []) is low
+
+
+def test_tilted_hand_points_the_cup_along_the_approach(cell):
+    """PyBullet's forward kinematics of the solved joints puts the cup at the target with the hand's axis along
+    each approach direction."""
+    from geomdet.sim.arm import TCP, PandaArm
+    from geomdet.sim.controller import approaches
+
+    arm = PandaArm(cell)
+    try:
+        target = np.array([0.55, 0.05, 0.08])
+        for a in approaches(np.array([0.0, 0.0, 1.0]), azimuths=4):
+            arm.solve(target, approach=a, yaw=0.3)
+            pos, orn = arm.ik.getLinkState(arm.ik_robot, TCP, computeForwardKinematics=True)[4:6]
+            axis = np.array(arm.ik.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 2]
+            assert np.linalg.norm(np.array(pos) - target) < 0.01
+            assert axis @ a > np.cos(np.radians(2)), (a, axis)
+    finally:
+        arm.close()
+
+
+def test_a_crowded_grasp_tilts_the_hand_off_the_neighbour(cell):
+    """A 4 cm object with a 25 cm neighbour 8 cm beside it, both as replies: straight down, every yaw's hand
+    touches the neighbour (PyBullet's contact test on a real cylinder there); the tilted pose chosen does not."""
+    from geomdet.sim.arm import DOWN, REST, PandaArm
+    from geomdet.sim.controller import approaches, obstacle
+
+    pb = cell.pb
+    cell.clear()
+    target, tall = _reply((0.55, 0.0), (0.05, 0.05, 0.04)), _reply((0.55, 0.08), (0.07, 0.07, 0.25))
+    c, r, top = obstacle(tall, _table())
+    body = pb.createMultiBody(0, pb.createCollisionShape(pb.GEOM_CYLINDER, radius=r, height=top),
+                              basePosition=[c[0], c[1], top / 2])
+    arm = PandaArm(cell)
+    try:
+        touch = np.array([0.55, 0.0, 0.03])
+
+        def touches(yaw, a) -> bool:
+            arm.yaw, arm.approach = yaw, a
+            arm.set_joints(arm.solve(touch, seed=np.array(REST)))
+            pb.performCollisionDetection()
+            return bool(pb.getClosestPoints(arm.robot, body, 0.0))
+
+        yaw, gap = arm.clearest_yaw(touch, [(c, r, top)], np.array(REST))
+        assert gap < 0 and touches(yaw, np.array(DOWN))
+        yaw, a = arm.clearest_pose(touch, [(c, r, top)], np.array(REST), approaches(np.array([0.0, 0.0, 1.0])))
+        assert a @ DOWN < 0.99, "the hand tilts"
+        assert a[1] > 0, "the cup comes toward the neighbour, so the hand trails away from it"
+        assert not touches(yaw, a)
+    finally:
+        arm.close()
+        pb.removeBody(body)
+
+
+@pytest.mark.slow
+def test_geomdet_sim_pick_stops_its_service_on_sigterm():
+    """`kill` of a running `geomdet sim pick` ends it and the `geomdet serve` it started, within deadlines."""
+    import signal
+    import time
+
+    if not (YCB / "CLASSES.md").exists():
+        pytest.skip(f"YCB meshes not found at {YCB}")
+    proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "sim", "pick", "--scenes", "3", "--configs",
+                             "default", "--ycb", str(YCB), "-q"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    def children() -> list[int]:
+        out = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == proc.pid and b"serve" in (stat.parent / "cmdline").read_bytes():
+                out.append(int(stat.parent.name))
+        return out
+
+    try:
+        deadline = time.monotonic() + 120
+        while not (served := children()) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert served, "geomdet serve never started"
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 130
+        assert b"the service was stopped" in proc.stderr.read()
+        deadline = time.monotonic() + 20
+        while Path(f"/proc/{served[0]}").exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not Path(f"/proc/{served[0]}").exists(), "geomdet serve outlived its simulator"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
