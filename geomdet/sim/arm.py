@@ -178,23 +178,25 @@ class PandaArm:
             raise Unreachable(f"no hand yaw reaches {np.round(target, 3).tolist()}")
         return float(best), float(best_gap)
 
-    def clearest_pose(self, target, obstacles, seed, approaches, margin: float = 0.01) -> tuple[float, np.ndarray]:
-        """(yaw, approach) for the cup at ``target``: straight down (the first of ``approaches``) at its clearest
-        yaw while that keeps ``margin`` metres from every obstacle, else the approach of the others (tilted
-        ones) that keeps farthest, if it gains more than ``margin`` over straight down. Unreachable when none
-        reaches ``target``."""
+    def clearest_pose(self, target, obstacles, seed, approaches, margin: float = 0.01,
+                      straight: bool = True) -> tuple[float, np.ndarray]:
+        """(yaw, approach) for the cup at ``target``: with ``straight``, the first of ``approaches`` (straight down)
+        at its clearest yaw while that keeps ``margin`` metres from every obstacle, else the approach of the
+        others (tilted ones) that keeps farthest, if it gains more than ``margin`` over straight down; without,
+        the approach that keeps farthest. Unreachable when none reaches ``target``."""
         options = []
         for k, a in enumerate(approaches):
+            preferred = straight and k == 0
             try:
-                yaw, gap = self.clearest_yaw(target, obstacles, seed, a, YAWS if k == 0 else HALF_YAWS)
+                yaw, gap = self.clearest_yaw(target, obstacles, seed, a, YAWS if preferred else HALF_YAWS)
             except Unreachable:
                 continue
-            options.append((gap, k, yaw, np.asarray(a, dtype=np.float64)))
-            if k == 0 and gap >= margin:
+            options.append((gap, preferred, yaw, np.asarray(a, dtype=np.float64)))
+            if preferred and gap >= margin:
                 break
         if not options:
             raise Unreachable(f"no hand pose reaches {np.round(target, 3).tolist()}")
-        first = options[0] if options[0][1] == 0 else None
+        first = options[0] if options[0][1] else None
         gap, _, yaw, a = max(options, key=lambda o: o[0])
         if first is not None and gap < first[0] + margin:
             gap, _, yaw, a = first

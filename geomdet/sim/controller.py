@@ -44,12 +44,14 @@ class Grasp:
         return self.top + depth * self.approach
 
 
-def plan_grasp(obj: Detection, plane: Plane, others=(), clearance: float = 0.12) -> Grasp:
+def plan_grasp(obj: Detection, plane: Plane, others=(), clearance: float = 0.12, retry: bool = False) -> Grasp:
     """Grasp an object from above, aimed at its 3D box's centre (the middle of what the camera sees, less biased
-    toward the camera than the centroid of the visible points); its top is that point's foot on the table plus
-    the object's height (extent[2]) along the normal; the pre-grasp point is ``clearance`` above the top."""
+    toward the camera than the centroid of the visible points), or with ``retry`` (a pick failed there before)
+    at the centroid of its visible points, so as not to repeat the failed move; the top is the aim's foot on
+    the table plus the object's height (extent[2]) along the normal; the pre-grasp point is ``clearance`` above
+    the top."""
     n = np.asarray(plane.normal, dtype=np.float64)
-    p = np.asarray(obj.box3d.center, dtype=np.float64)
+    p = np.asarray(obj.position if retry else obj.box3d.center, dtype=np.float64)
     height = obj.extent[2] if obj.extent is not None else 2 * plane.height(obj.position)
     top = p - plane.height(p) * n + height * n
     boxes = [obstacle(o, plane) for o in others if o is not obj]
@@ -142,13 +144,19 @@ def crowded(obj: Detection, others, plane: Plane, gap: float = 0.05, taller: flo
                for c, r, t in (obstacle(o, plane) for o in others if o is not obj))
 
 
+def failures_at(obj: Detection, failed: list[np.ndarray], radius: float = 0.03) -> int:
+    """How many of the failed picks (their aimed positions, ``failed``) lie within ``radius`` metres of the
+    object's position."""
+    return int(sum(np.linalg.norm(np.asarray(obj.position) - f) < radius for f in failed))
+
+
 def choose(result: DetectResult, failed: list[np.ndarray], radius: float = 0.03) -> Detection | None:
     """The object to pick next: the one nearest the robot base (base-frame distance) among those with the fewest
     failed picks within ``radius`` metres of their position (``failed``: where picks failed), so that an object
     the hand could not reach past a neighbour waits until the neighbour is gone, and among those the ones no
     taller neighbour crowds (`crowded`) first; never one that failed twice."""
     def fails(o: Detection) -> int:
-        return sum(np.linalg.norm(np.asarray(o.position) - f) < radius for f in failed)
+        return failures_at(o, failed, radius)
 
     objs = result.objects
     ranked = [(fails(o), result.plane is not None and crowded(o, objs, result.plane), o.distance, i)

@@ -100,7 +100,7 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
     arm.release()
     arm.set_joints(PARK)
     judge = Judge(cell)
-    placed, last_cause, fails = [], {}, []
+    placed, last_cause, fails, felt_at = [], {}, [], []
     res = SceneResult(scene, [o.name for o in objs], 0, {})
     max_attempts = max_attempts or 2 * len(objs) + 2
     by_body = {o.body: o for o in objs}
@@ -115,12 +115,15 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
         if target is None:
             break
         t0 = time.perf_counter()
-        grasp = plan_grasp(target, result.plane, result.objects)
+        # what the robot itself felt at this place before (its IK or its hand blocked, or no seal) changes
+        # the move instead of repeating it
+        felt = {f for p, f in zip(fails, felt_at) if np.linalg.norm(np.asarray(target.position) - p) < 0.03}
+        grasp = plan_grasp(target, result.plane, result.objects, retry="no_seal" in felt)
         covered = judge.covered(target, remaining)
         aimed = judge.matched(np.asarray(target.position), remaining)
         cause, sealed, held, tilt = None, False, None, 0.0
         try:
-            cause, sealed, held, tilt = _execute(cell, arm, grasp, slot=len(placed))
+            cause, sealed, held, tilt = _execute(cell, arm, grasp, slot=len(placed), tilted="blocked" in felt)
         except Unreachable:
             cause = "unreachable"
             arm.release()
@@ -136,6 +139,7 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
             cause = "dropped" if sealed else "merged" if len(covered) >= 2 else "position_off"
         if not ok:
             fails.append(np.asarray(target.position))
+            felt_at.append("blocked" if cause == "unreachable" else "no_seal" if not sealed else "lost")
             for o in (covered or ([aimed] if aimed is not None else [])):
                 last_cause[o.body] = cause
         att = Attempt(scene, k, target.label, [round(x, 4) for x in target.position], look.queries,
@@ -155,9 +159,9 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
     return res
 
 
-def _execute(cell, arm, grasp, slot: int):
+def _execute(cell, arm, grasp, slot: int, tilted: bool = False):
     """Reach, descend, seal, lift, carry to tray slot ``slot`` and release; (cause or None, sealed, held body,
-    the approach's tilt in degrees)."""
+    the approach's tilt in degrees). ``tilted``: only tilted approaches (straight down was blocked here)."""
     from .arm import DOWN, FINGERS, PARK, REST
     from .controller import approaches
 
@@ -166,7 +170,8 @@ def _execute(cell, arm, grasp, slot: int):
     # the hand's pose where the cup meets the top (1 cm pressed in): straight down at the clearest yaw, or
     # tilted away from the neighbours when they crowd it
     touch = grasp.top + 0.01 * grasp.approach
-    arm.yaw, a = arm.clearest_pose(touch, grasp.obstacles, np.array(REST), approaches(normal))
+    arm.yaw, a = arm.clearest_pose(touch, grasp.obstacles, np.array(REST), approaches(normal)[1 if tilted else 0:],
+                                   straight=not tilted)
     arm.approach = a
     grasp = grasp.tilted(a)
     low = grasp.lowest(normal)  # down to 1.5 cm above the table at most
