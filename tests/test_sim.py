@@ -272,6 +272,30 @@ def test_approaches_are_unit_vectors_tilted_from_the_table_normal():
     np.testing.assert_allclose(np.diff(ang), 45.0, atol=1e-6)
 
 
+def test_grasp_geometry_on_a_tilted_table_from_the_reply_alone():
+    """Top = the aim's foot on the table plane + the height along the normal: first the 3D box's centre, on a
+    retry the centroid; pre-grasp 12 cm back along the approach; the deepest point 1.5 cm above the table."""
+    from geomdet.clients import Plane
+    from geomdet.sim.controller import approaches, plan_grasp
+
+    n = np.array([0.08, -0.05, 1.0])
+    n /= np.linalg.norm(n)
+    plane = Plane(tuple(n), -0.02)
+    obj = _reply((0.5, 0.1), (0.06, 0.08, 0.12), extent=(0.08, 0.06, 0.12))
+    obj = type(obj)(**{**obj.__dict__, "position": (0.49, 0.085, 0.07)})  # the centroid: toward the camera
+    for retry, aim in ((False, np.array(obj.box3d.center)), (True, np.array(obj.position))):
+        g = plan_grasp(obj, plane, [obj], retry=retry)
+        assert plane.height(g.top) == pytest.approx(0.12)
+        off = g.top - aim
+        assert np.linalg.norm(np.cross(off, n)) < 1e-9, "the top lies on the aim's normal line"
+        np.testing.assert_allclose(g.pre_grasp, g.top + 0.12 * n)
+        assert g.obstacles == []
+        for a in approaches(n)[::5]:
+            t = g.tilted(a)
+            np.testing.assert_allclose(t.pre_grasp, g.top - 0.12 * a)
+            assert plane.height(t.lowest(n)) == pytest.approx(0.015)
+
+
 def test_crowded_means_a_taller_neighbour_beside_the_object():
     from geomdet.sim.controller import choose, crowded
     from geomdet.clients import DetectResult
