@@ -335,7 +335,7 @@ def test_a_crowded_grasp_tilts_the_hand_off_the_neighbour(cell):
     """A 4 cm object with a 25 cm neighbour 8 cm beside it, both as replies: straight down, every yaw's hand
     touches the neighbour (PyBullet's contact test on a real cylinder there); the tilted pose chosen does not."""
     from geomdet.sim.arm import DOWN, REST, PandaArm
-    from geomdet.sim.controller import approaches, obstacle
+    from geomdet.sim.controller import approaches, obstacle, plan_grasp
 
     pb = cell.pb
     cell.clear()
@@ -345,7 +345,11 @@ def test_a_crowded_grasp_tilts_the_hand_off_the_neighbour(cell):
                               basePosition=[c[0], c[1], top / 2])
     arm = PandaArm(cell)
     try:
-        touch = np.array([0.55, 0.0, 0.03])
+        grasp = plan_grasp(target, _table(), [target, tall])
+        [(c2, r2, top2)] = grasp.obstacles
+        assert np.allclose(c2, c) and (r2, top2) == (r, top)
+        touch = grasp.top + 0.01 * grasp.approach  # where the cup meets the top, as the simulator asks
+        np.testing.assert_allclose(touch, [0.55, 0.0, 0.03])
 
         def touches(yaw, a) -> bool:
             arm.yaw, arm.approach = yaw, a
