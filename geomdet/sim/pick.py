@@ -47,6 +47,8 @@ class Attempt:
     sealed: bool
     body: str | None
     sim_s: float
+    tilt_deg: float = 0.0
+    """the approach's tilt from straight down the table normal (degrees)."""
 
 
 @dataclass
@@ -98,7 +100,7 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
     arm.release()
     arm.set_joints(PARK)
     judge = Judge(cell)
-    placed, last_cause, fails = [], {}, []
+    placed, last_cause, fails, felt_at = [], {}, [], []
     res = SceneResult(scene, [o.name for o in objs], 0, {})
     max_attempts = max_attempts or 2 * len(objs) + 2
     by_body = {o.body: o for o in objs}
@@ -113,12 +115,15 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
         if target is None:
             break
         t0 = time.perf_counter()
-        grasp = plan_grasp(target, result.plane, result.objects)
+        # what the robot itself felt at this place before (its IK or its hand blocked, or no seal) changes
+        # the move instead of repeating it
+        felt = {f for p, f in zip(fails, felt_at) if np.linalg.norm(np.asarray(target.position) - p) < 0.03}
+        grasp = plan_grasp(target, result.plane, result.objects, retry="no_seal" in felt)
         covered = judge.covered(target, remaining)
         aimed = judge.matched(np.asarray(target.position), remaining)
-        cause, sealed, held = None, False, None
+        cause, sealed, held, tilt = None, False, None, 0.0
         try:
-            cause, sealed, held = _execute(cell, arm, grasp, slot=len(placed))
+            cause, sealed, held, tilt = _execute(cell, arm, grasp, slot=len(placed), tilted="blocked" in felt)
         except Unreachable:
             cause = "unreachable"
             arm.release()
@@ -134,12 +139,13 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
             cause = "dropped" if sealed else "merged" if len(covered) >= 2 else "position_off"
         if not ok:
             fails.append(np.asarray(target.position))
+            felt_at.append("blocked" if cause == "unreachable" else "no_seal" if not sealed else "lost")
             for o in (covered or ([aimed] if aimed is not None else [])):
                 last_cause[o.body] = cause
         att = Attempt(scene, k, target.label, [round(x, 4) for x in target.position], look.queries,
                       round(float(sum(look.latencies_ms)), 2), float(result.timing_ms.get("service", 0.0)), ok,
                       cause, sealed, held_obj.name if held_obj is not None else None,
-                      round(time.perf_counter() - t0, 3))
+                      round(time.perf_counter() - t0, 3), round(tilt, 1))
         res.attempts.append(att)
         if record is not None:
             _record(record, color, result, target, att)
@@ -153,13 +159,22 @@ def run_scene(cell, arm, camera, perception, publish, rng, scene: int, names: li
     return res
 
 
-def _execute(cell, arm, grasp, slot: int):
-    """Reach, descend, seal, lift, carry to tray slot ``slot`` and release; (cause or None, sealed, held body)."""
-    from .arm import FINGERS, PARK, REST
+def _execute(cell, arm, grasp, slot: int, tilted: bool = False):
+    """Reach, descend, seal, lift, carry to tray slot ``slot`` and release; (cause or None, sealed, held body,
+    the approach's tilt in degrees). ``tilted``: only tilted approaches (straight down was blocked here)."""
+    from .arm import DOWN, FINGERS, PARK, REST
+    from .controller import approaches
 
     cfg = cell.config
-    low = grasp.top + max(grasp.height - 0.015, 0.0) * grasp.approach  # down to 1.5 cm above the table at most
-    arm.yaw = arm.clearest_yaw(low, grasp.obstacles, seed=np.array(REST))
+    normal = -grasp.approach
+    # the hand's pose where the cup meets the top (1 cm pressed in): straight down at the clearest yaw, or
+    # tilted away from the neighbours when they crowd it
+    touch = grasp.top + 0.01 * grasp.approach
+    arm.yaw, a = arm.clearest_pose(touch, grasp.obstacles, np.array(REST), approaches(normal)[1 if tilted else 0:],
+                                   straight=not tilted)
+    arm.approach = a
+    grasp = grasp.tilted(a)
+    low = grasp.lowest(normal)  # down to 1.5 cm above the table at most
     q_low = arm.solve(low, seed=np.array(REST))
     q_pre = arm.solve(grasp.pre_grasp, seed=q_low)
     arm.move_free(q_pre)
@@ -172,6 +187,7 @@ def _execute(cell, arm, grasp, slot: int):
     lift[2] = min(max(grasp.top[2] + 0.1, 0.3 + grasp.height), 0.6)
     held = arm.held
     arm.linear(here, lift, arm.config.lift_speed)
+    arm.approach = np.array(DOWN)
     if sealed:
         above, q_above = _tray_approach(arm, cfg, slot, lift[2])
         arm.move_physics(q_above, arm.config.carry_s)
@@ -182,7 +198,8 @@ def _execute(cell, arm, grasp, slot: int):
         cell.step(int(0.2 / cfg.time_step))
     arm.set_joints(PARK)
     cell.settle(0.8, min_s=0.1)
-    return ("unreachable" if blocked else None), sealed, held
+    tilt = float(np.degrees(np.arccos(np.clip(-a @ normal, -1.0, 1.0))))
+    return ("unreachable" if blocked else None), sealed, held, tilt
 
 
 def _tray_approach(arm, cfg, slot: int, z: float):
@@ -300,12 +317,13 @@ def run_config(name: str, proposal: dict, args, meshes, work: Path, done: list[d
             perception = Perception(client, args.want)
             names = sorted(meshes)
             record = Path(args.record) / name if args.record else None
-            for s in tqdm(range(args.scenes), desc=f"sim pick [{name}]", unit="scene", disable=args.quiet):
+            ids = args.only or range(args.scenes)
+            for s in tqdm(ids, desc=f"sim pick [{name}]", unit="scene", disable=args.quiet):
                 rng = np.random.default_rng([args.seed, s])
                 n = int(rng.integers(args.objects[0], args.objects[1] + 1))
                 chosen = [names[i] for i in rng.choice(len(names), n, replace=False)]
                 scenes.append(run_scene(cell, arm, camera, perception, publish, rng, s, chosen, args.want,
-                                        record if (record and s < args.record_scenes) else None))
+                                        record if (record and len(scenes) < args.record_scenes) else None))
                 if args.json:  # after every scene, so that an interrupted run keeps what it measured
                     write_json(args.json, [*done, summarize(name, proposal, scenes)])
     finally:
@@ -365,6 +383,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        description=__doc__.split("\n")[0])
     p.add_argument("--scenes", type=int, default=50, help="seeded scenes per configuration (default 50)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scene set (default 0)")
+    p.add_argument("--only", type=_ids, metavar="I,J,...",
+                   help="run only these scenes of the seeded set (0-based; overrides --scenes), e.g. to rerun failures")
     p.add_argument("--objects", type=_range, default=(1, 8), metavar="MIN-MAX",
                    help="objects per scene (default 1-8)")
     p.add_argument("--configs", default="default,paper",
@@ -393,6 +413,16 @@ def _range(text: str) -> tuple[int, int]:
     if not 1 <= a <= b:
         raise argparse.ArgumentTypeError(f"need 1 <= MIN <= MAX, got {text!r}")
     return a, b
+
+
+def _ids(text: str) -> list[int]:
+    try:
+        ids = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected scene numbers like 3,17,44, got {text!r}") from None
+    if not ids or min(ids) < 0:
+        raise argparse.ArgumentTypeError(f"expected scene numbers >= 0, got {text!r}")
+    return ids
 
 
 def paper_config() -> dict:
@@ -435,7 +465,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_pick(args: argparse.Namespace) -> int:
-    from geomdet.clients import DetectError
     from geomdet.pipeline import ProposalConfig
 
     from .objects import SimError, list_meshes
@@ -460,19 +489,37 @@ def run_pick(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rows = []
-    with tempfile.TemporaryDirectory(prefix="geomdet-sim-") as tmp:
-        for name, proposal in configs:
-            try:
-                rows.append(run_config(name, proposal, args, meshes, Path(tmp), rows))
-            except (RuntimeError, OSError, DetectError) as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 1
-            except KeyboardInterrupt:
-                print("interrupted; the service was stopped", file=sys.stderr)
-                return 130
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops the service as Ctrl-C does
+    try:
+        with tempfile.TemporaryDirectory(prefix="geomdet-sim-") as tmp:
+            status = _run_configs(configs, args, meshes, Path(tmp), rows)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if status:
+        return status
     print(table(rows))
     if args.json:
         write_json(args.json, rows)
+    return 0
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _run_configs(configs, args, meshes, tmp: Path, rows: list[dict]) -> int:
+    """Run every configuration, appending its summary to ``rows``; the exit status (0: all ran)."""
+    from geomdet.clients import DetectError
+
+    for name, proposal in configs:
+        try:
+            rows.append(run_config(name, proposal, args, meshes, tmp, rows))
+        except (RuntimeError, OSError, DetectError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 1
+        except KeyboardInterrupt:
+            print("interrupted; the service was stopped", file=sys.stderr)
+            return 130
     return 0
 
 
