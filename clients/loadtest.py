@@ -50,6 +50,7 @@ class Sample:
     latency_ms: float | None
     outcome: str
     instance: str = ""
+    timing_ms: dict | None = None
 
 
 def load_payloads(folder: str | Path, camera: str | Path | None, encoding: str) -> tuple[list[bytes], tuple[int, int]]:
@@ -66,7 +67,7 @@ async def _one(client: AsyncDetectClient, payload: bytes, t0: float, timeout: fl
     t = time.perf_counter()
     try:
         r = await client.detect_payload(payload, timeout=timeout)
-        out.append(Sample(t - t0, r.latency_ms, "ok", r.instance))
+        out.append(Sample(t - t0, r.latency_ms, "ok", r.instance, r.timing_ms))
     except DetectTimeout:
         out.append(Sample(t - t0, None, "lost"))
     except DetectError as e:
@@ -150,7 +151,25 @@ def summarize(samples: list[Sample], cfg: LoadConfig) -> dict:
             "latency_ms": {"p50": pct(50), "p90": pct(90), "p99": pct(99),
                            "max": round(float(lat.max()), 2) if lat.size else None,
                            "mean": round(float(lat.mean()), 2) if lat.size else None},
-            "replies_by_instance": instances}
+            "replies_by_instance": instances, "breakdown_ms": breakdown(ok)}
+
+
+def breakdown(ok: list[Sample]) -> dict:
+    """Where an answered query's time went, p50 and p99 (ms) of each part: ``queue`` (waiting for a worker),
+    ``decode`` (the frame message), ``detect`` (the pipeline, classification included), ``service`` (arrival to
+    reply built), ``transport`` (the client's latency minus ``service``: sending, zenoh, both processes' callback
+    threads and this event loop)."""
+    parts: dict[str, list[float]] = {k: [] for k in ("queue", "decode", "detect", "service", "transport")}
+    for s in ok:
+        t = s.timing_ms or {}
+        if "service" not in t:
+            continue
+        for k, v in (("queue", t.get("queue")), ("decode", t.get("decode")), ("detect", t.get("total")),
+                     ("service", t["service"]), ("transport", s.latency_ms - t["service"])):
+            if v is not None:
+                parts[k].append(float(v))
+    return {k: {"p50": round(float(np.percentile(v, 50)), 2), "p99": round(float(np.percentile(v, 99)), 2)}
+            for k, v in parts.items() if v}
 
 
 def plot(samples: list[Sample], report: dict, path: str | Path) -> None:
@@ -276,6 +295,8 @@ def format_report(r: dict) -> str:
                                                          for k in ("p50", "p90", "p99", "max")) + " ms"),
             ("service CPU", f"{r['service_cpu_pct_total']:.0f} % of one core ({r['cpu_count']} cores)"),
             ("load generator CPU", f"{r['client_cpu_pct']:.0f} %"),
+            ("where the time went p50 / p99", ", ".join(f"{k} {v['p50']:.1f} / {v['p99']:.1f}"
+                                                       for k, v in r.get("breakdown_ms", {}).items()) + " ms"),
             ("replies by instance", ", ".join(f"{k[:8]}: {v}" for k, v in r["replies_by_instance"].items())),
             ("frames", f"{r['frame_size'][0]}x{r['frame_size'][1]}, {r['encoding']}, {r['payload_bytes']} B")]
     width = max(len(k) for k, _ in rows)

@@ -3,8 +3,9 @@
 Under ``geomdet/<camera-id>/`` it declares ``detect`` (queryable: a frame in, the detect JSON out; an empty
 payload means "the latest published frame"), ``frames`` (subscriber: a camera driver publishes frames here),
 ``info`` (queryable: version, model, classes, parameters, device, counters) and the liveliness token
-``alive/<instance>``. Detect queries go to a bounded queue served by one worker thread per pipeline; a full queue
-answers ``busy`` at once. docs/service.md describes the service, docs/wire.md the messages.
+``alive/<instance>``. Detect queries go to a bounded queue served by one worker thread per pipeline (`geomdet serve`:
+each thread hands its queries to a worker process, service/workers.py); a full queue answers ``busy`` at once.
+docs/service.md describes the service, docs/wire.md the messages.
 """
 from __future__ import annotations
 
@@ -29,7 +30,8 @@ from geomdet.clients.wire import VERSION as WIRE_VERSION
 from geomdet.clients.wire import Keys, WireError, WireLimits, decode_frame, encode_error
 from geomdet.io.rerun_view import ViewerError, open_viewer
 
-from .handling import LatestFrame, RequestError, Stats, client_wait, detect_reply, parse_params, to_frame
+from .handling import LatestFrame, RequestError, Stats, client_wait, parse_params, to_frame
+from .workers import InlineWorker, Job, PipelineSpec, ProcessWorker
 
 log = logging.getLogger("geomdet.service")
 STALL_CLOSE_MS = 500
@@ -54,7 +56,8 @@ class DetectService:
     """Serve detect/info/frames on an open zenoh session; one worker thread per pipeline.
 
     pipelines: objects with ``detect(frame) -> geomdet.result.Detection`` (e.g. `geomdet.pipeline.Pipeline`),
-    one per worker, each used by one thread only; calibration: the camera used for frames that carry none.
+    one per worker, each used by one thread only, or started `ProcessWorker`s (a pipeline in a process of its
+    own; closed with the service); calibration: the camera used for frames that carry none.
     """
 
     def __init__(self, session: zenoh.Session, pipelines: list, config: ServiceConfig = ServiceConfig(),
@@ -68,7 +71,8 @@ class DetectService:
         self.calibration = calibration
         self.stats = Stats()
         self.latest = LatestFrame()
-        self._pipelines = list(pipelines)
+        self._pipelines = [p if isinstance(p, ProcessWorker) else InlineWorker(p, calibration, config.limits)
+                           for p in pipelines]
         self._jobs: queue.Queue = queue.Queue(maxsize=max(1, config.queue))
         self._lock = threading.Lock()
         self._closing = False
@@ -108,6 +112,8 @@ class DetectService:
         if any(t.is_alive() for t in self._workers):
             log.warning("a worker is still busy after %g s; closing anyway", timeout)
         self._undeclare(reversed(self._declared[:-1]))
+        for worker in self._pipelines:
+            worker.close()
 
     @staticmethod
     def _undeclare(entities) -> None:
@@ -182,7 +188,7 @@ class DetectService:
             finally:
                 del query, job  # dropping the query finalizes it (zenoh ends the client's wait)
 
-    def _answer(self, pipeline, query: zenoh.Query, key: str, t_arrival: float) -> None:
+    def _answer(self, worker, query: zenoh.Query, key: str, t_arrival: float) -> None:
         waited = time.perf_counter() - t_arrival
         wait = client_wait(query.parameters)
         if wait is not None and waited > wait:  # the client has given up: under overload, work only for live ones
@@ -193,17 +199,17 @@ class DetectService:
             params = parse_params(query.parameters)
             payload = query.payload
             if payload is None or len(payload) == 0:
-                wf, age = self.latest.get(params.max_age)
+                job = Job(params, *self.latest.get(params.max_age))
             else:
-                wf, age = decode_frame(payload.to_bytes(), self.config.limits), None
-            frame = to_frame(wf, self.calibration)
-            det = pipeline.detect(frame)
-            ms = (time.perf_counter() - t_arrival) * 1e3
-            body = detect_reply(det, wf, params, instance=self.instance, age_s=age, service_ms=ms, camera=frame.camera)
+                job = Job(params, payload.to_bytes(), None)
+            body, decode_ms = worker.answer(job)
         except (WireError, RequestError) as e:
             return self._reply_err(query, e.code, e.message)
         except ValueError as e:  # FrameError and the pipeline's own checks
             return self._reply_err(query, "bad_frame", str(e))
+        ms = (time.perf_counter() - t_arrival) * 1e3
+        body["instance"] = self.instance
+        body["timing_ms"].update(service=round(ms, 3), queue=round(waited * 1e3, 3), decode=round(decode_ms, 3))
         if self._reply(query, key, json.dumps(body).encode()):
             self.stats.replied(ms)
 
@@ -224,22 +230,20 @@ class DetectService:
 
     def info(self) -> dict:
         """The ``info`` reply."""
-        first = self._pipelines[0]
-        classifier = getattr(first, "classifier", None)
-        proposal = getattr(first, "config", None)
+        first = self._pipelines[0].description
         times = os.times()
         age = self.latest.age()
         return {"service": "geomdet", "version": __version__, "wire_version": WIRE_VERSION,
                 "camera_id": self.config.camera_id, "instance": self.instance, "pid": os.getpid(),
-                "device": str(getattr(first, "device", "cpu")), "model": self.config.model,
-                "classes": list(getattr(classifier, "classes", [])) if classifier is not None else [],
-                "params": proposal.to_dict() if hasattr(proposal, "to_dict") else {},
+                "device": first["device"], "model": self.config.model, "classes": first["classes"],
+                "params": first["params"], "worker_pids": [w.pid for w in self._pipelines],
                 "workers": len(self._workers), "queue": self._jobs.maxsize, "waiting": self.waiting,
                 "max_payload_bytes": self.config.limits.max_payload_bytes,
                 "stored_camera": self.calibration.to_dict() if self.calibration is not None else None,
                 "latest_frame_age_s": None if age is None else round(age, 4),
                 "uptime_s": round(time.time() - self._started, 3),
-                "cpu_s": round(times.user + times.system, 3), "cpu_count": os.cpu_count(),
+                "cpu_s": round(times.user + times.system + sum(w.cpu_s() for w in self._pipelines), 3),
+                "cpu_count": os.cpu_count(),
                 **self.stats.snapshot()}
 
 
@@ -265,7 +269,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              '(e.g. {"split": {"enabled": false}}; ProposalConfig.paper().to_dict() is the paper\'s '
                              'pipeline) or the flat keys of earlier versions (e.g. {"split": false}); '
                              "default: ProposalConfig()")
-    parser.add_argument("--workers", type=int, default=2, help="detect queries processed at once (default 2)")
+    parser.add_argument("--workers", type=int, default=2, help="detect queries processed at once, each in a worker "
+                                                               "process of its own (default 2)")
+    parser.add_argument("--worker-threads", action="store_true",
+                        help="run the workers as threads of the service process instead (less memory, but they take "
+                             "turns on Python's interpreter lock; always so with --rerun*)")
     parser.add_argument("--queue", type=int, default=4, help="queries that may wait for a worker (default 4)")
     parser.add_argument("--max-payload-mb", type=float, default=32.0, help="largest accepted frame message (MiB)")
     parser.add_argument("--replay", metavar="PATH", help="also act as a camera driver: publish the NAME-color.png / "
@@ -296,7 +304,10 @@ def run(args: argparse.Namespace) -> int:
         if args.config and not os.path.isfile(args.config):
             raise FileNotFoundError(f"zenoh config file not found: {args.config}")
         zconfig, listen, connect = session_config(args)  # before the slow part: endpoint mistakes end at once
-        pipelines = build_pipelines(args.workers, args.device, args.model, proposal)
+        viewed = bool(args.rerun or args.rerun_save or args.rerun_connect)
+        in_process = args.worker_threads or viewed
+        pipelines = (build_pipelines(args.workers, args.device, args.model, proposal) if in_process else
+                     start_workers(args.workers, args.device, args.model, proposal, calibration, limits))
         session = zenoh.open(zconfig)
         try:
             viewer = open_viewer(args, "geomdet serve")
@@ -316,10 +327,10 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     service.start()
     log.info("serving %s/{detect,frames,info} as instance %s; listening on %s, connecting to %s (%s, multicast "
-             "%s); %d workers, queue %d, device %s, model %s", f"geomdet/{config.camera_id}", service.instance,
+             "%s); %d worker %s, queue %d, device %s, model %s", f"geomdet/{config.camera_id}", service.instance,
              ", ".join(listening_addresses(listen)) or "nothing", ", ".join(connect) or "nothing",
-             json.loads(zconfig.get_json("mode")), "on" if args.multicast else "off", args.workers, args.queue,
-             pipelines[0].device, args.model or "none")
+             json.loads(zconfig.get_json("mode")), "on" if args.multicast else "off", args.workers,
+             "threads" if in_process else "processes", args.queue, service.info()["device"], args.model or "none")
     replayer = None
     if recorded is not None:
         count, publish = recorded
@@ -465,20 +476,48 @@ class ViewedPipeline:
         return det
 
 
-def build_pipelines(n: int, device: str, model: str | None, config=None) -> list:
+def build_pipelines(n: int, device: str, model: str | None, config=None, threads: int | None = None) -> list:
     """n warmed-up pipelines on ``device`` with ProposalConfig ``config`` (None: defaults) sharing one classifier
-    (or none), whose onnxruntime threads split the CPU cores between the workers. Raises ValueError/ImportError
-    with a message for the user."""
+    (or none) with ``threads`` onnxruntime threads (None: the CPU cores split between the workers). Raises
+    ValueError/ImportError with a message for the user."""
     from geomdet.pipeline import Pipeline, ProposalConfig
 
     config = config or ProposalConfig()
-    classifier = load_classifier(model, threads=max(1, (os.cpu_count() or 1) // n)) if model else None
+    threads = threads if threads is not None else max(1, (os.cpu_count() or 1) // n)
+    classifier = load_classifier(model, threads=threads) if model else None
     try:
         pipelines = [Pipeline(config, device=device, classifier=classifier) for _ in range(n)]
     except Exception as e:  # Warp raises plain exceptions for unknown or unavailable devices
         raise ValueError(f"cannot use device {device!r}: {e}") from None
     pipelines[0].warmup()
     return pipelines
+
+
+def start_workers(n: int, device: str, model: str | None, config, calibration: CameraModel | None,
+                  limits: WireLimits) -> list[ProcessWorker]:
+    """n worker processes, each with a warmed-up pipeline and a one-thread classifier (n processes share the
+    cores), started side by side. Raises ValueError with the first one's reason when any fails to start."""
+    spec = PipelineSpec(device, model, config.to_dict() if config is not None else None,
+                        max(1, (os.cpu_count() or 1) // n))
+    workers = [ProcessWorker(spec, calibration, limits) for _ in range(n)]
+    errors: list[Exception] = []
+
+    def start(worker):
+        try:
+            worker.start()
+        except (ValueError, OSError) as e:
+            errors.append(e)
+
+    starters = [threading.Thread(target=start, args=(w,), daemon=True) for w in workers]
+    for t in starters:
+        t.start()
+    for t in starters:
+        t.join()
+    if errors:
+        for worker in workers:
+            worker.close()
+        raise ValueError(str(errors[0]))
+    return workers
 
 
 def load_classifier(model_dir: str, threads: int):

@@ -1,9 +1,12 @@
 """Shared by the zenoh tests: a free loopback endpoint, the bundled frames, the bound on waits, pipeline
-stand-ins and wire helpers."""
+stand-ins, wire helpers and a `geomdet serve` subprocess."""
 import json
 import socket
+import subprocess
+import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -73,3 +76,40 @@ class Quick:
         if self.fail is not None:
             raise self.fail
         return Detection([], None, {"total": 0.0})
+
+
+class ServeProcess:
+    """A running `geomdet serve` (``proc``) on ``endpoint``; ``output`` is everything it printed so far (stdout and
+    stderr together, read by a thread so that the process never blocks on a full pipe)."""
+
+    def __init__(self, cmd: list[str], endpoint: str):
+        self.endpoint = endpoint
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self._lines: list[str] = []
+        self._reader = threading.Thread(target=lambda: self._lines.extend(self.proc.stdout), daemon=True)
+        self._reader.start()
+
+    @property
+    def output(self) -> str:
+        return "".join(self._lines)
+
+    def finish(self) -> None:
+        """Kill the process if it still runs, and wait for the rest of its output."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(WAIT)
+        self._reader.join(WAIT)
+
+
+@contextmanager
+def serve_process(*args, endpoint: str | None = None, argv: list[str] | None = None):
+    """`geomdet serve --listen ENDPOINT ARGS...` as a subprocess (``argv``: the command line up to and including
+    ``serve`` instead of ``python -m geomdet.cli serve``); yields a `ServeProcess`. Whatever happens in the block,
+    a process still running at its end is killed, so a failing test leaves no service behind."""
+    endpoint = endpoint or free_endpoint()
+    cmd = [*(argv or [sys.executable, "-m", "geomdet.cli", "serve"]), "--listen", endpoint, *map(str, args)]
+    served = ServeProcess(cmd, endpoint)
+    try:
+        yield served
+    finally:
+        served.finish()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bags import COLOR, DEPTH, INFO, T0_NS, write_rgbd_bag
-from loopback import MOSD, free_endpoint
+from loopback import MOSD, serve_process
 from geomdet.camera import CameraModel
 from geomdet.frame import Frame, read_color, read_depth
 from geomdet.io.bag import BagError, BagSource, is_bag
@@ -214,12 +214,8 @@ def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objec
         for i, (c, d) in enumerate(frames):
             cv2.imwrite(str(path / f"frame{i:06d}-color.png"), cv2.cvtColor(c, cv2.COLOR_RGB2BGR))
             cv2.imwrite(str(path / f"frame{i:06d}-depth.png"), d)
-    endpoint = free_endpoint()
-    proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "serve", "--listen", endpoint, "--workers", "1",
-                             "--replay", str(path), "--replay-fps", "20"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        with DetectClient("cam0", connect=[endpoint]) as client:
+    with serve_process("--workers", "1", "--replay", path, "--replay-fps", "20") as served:
+        with DetectClient("cam0", connect=[served.endpoint]) as client:
             client.wait_for_service(timeout=120)
             seen, deadline = set(), time.monotonic() + 120
             for _ in range(20):
@@ -238,12 +234,9 @@ def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objec
                 if len(seen) == 3:
                     break
             assert seen == {0, 1, 2}
-        proc.terminate()
-        assert proc.wait(timeout=60) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        out = proc.communicate()[0]
+        served.proc.terminate()
+        assert served.proc.wait(timeout=60) == 0
+    out = served.output
     assert "stopped after" in out and "replaying 3 frames" in out, out
     if source == "bag":
         assert "3 frames from 3 depth and 3 colour messages" in out, out

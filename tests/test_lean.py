@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from geomdet import CameraModel, load_png_pair
-from loopback import MOSD, free_endpoint
+from loopback import MOSD, serve_process
 
 BLOCKED = ("jax", "jaxlib", "open3d", "onnx", "rosbags", "rerun", "pyrealsense2", "matplotlib", "torch")
 LEAN = f"""
@@ -30,11 +30,8 @@ sys.exit(code)
 """
 
 
-def lean(*args, **kw) -> subprocess.Popen | subprocess.CompletedProcess:
-    cmd = [sys.executable, "-c", LEAN, *map(str, args)]
-    if kw.pop("background", False):
-        return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+def lean(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", LEAN, *map(str, args)], capture_output=True, text=True, timeout=300)
 
 
 @pytest.mark.slow
@@ -69,19 +66,14 @@ def test_serve_runs_without_jax_open3d_and_the_extras():
     from geomdet.clients import DetectClient
     from geomdet.frame import read_color, read_depth
 
-    endpoint = free_endpoint()
-    proc = lean("serve", "--listen", endpoint, "--workers", "1", "--model", MOSD.parent.parent / "models" / "default",
-                "--camera", MOSD / "camera.json", background=True)
-    try:
-        with DetectClient("cam0", connect=[endpoint]) as client:
+    # worker threads: the pipeline then runs in the process whose imports are checked
+    with serve_process("--workers", "1", "--worker-threads", "--model", MOSD.parent.parent / "models" / "default",
+                       "--camera", MOSD / "camera.json", argv=[sys.executable, "-c", LEAN, "serve"]) as served:
+        with DetectClient("cam0", connect=[served.endpoint]) as client:
             client.wait_for_service(timeout=120)
             r = client.detect(read_color(MOSD / "learn0-color.png"), read_depth(MOSD / "learn0-depth.png"),
                               timeout=30)
             assert r.objects
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=60) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        out = proc.communicate()[0]
-    assert "blocked modules loaded: []" in out, out
+        served.proc.send_signal(signal.SIGTERM)
+        assert served.proc.wait(timeout=60) == 0
+    assert "blocked modules loaded: []" in served.output, served.output

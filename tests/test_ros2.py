@@ -8,8 +8,6 @@ import json
 import queue
 import signal
 import struct
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -22,7 +20,7 @@ from geomdet.io import ros2_messages as rm
 from geomdet.io.ros2 import Attachment, Node, Ros2Error, dds_type_name, topic_key
 from geomdet.io.ros2_bridge import Ros2Detector, Ros2Topics
 from geomdet.clients import open_session
-from loopback import MOSD, free_endpoint
+from loopback import MOSD, free_endpoint, serve_process
 
 CAM = json.loads((MOSD / "camera.json").read_text())
 WAIT = 30.0
@@ -183,12 +181,9 @@ def test_serve_ros2_announces_detects_answers_detect_latest_and_stops_on_sigterm
 
     color, depth = read_color(MOSD / "learn5-color.png"), read_depth(MOSD / "learn5-depth.png")
     want = pipeline.detect(Frame.from_arrays(depth, color, CameraModel.from_dict(CAM))).objects
-    endpoint = free_endpoint()
-    proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "serve", "--listen", endpoint, "--workers", "1",
-                             "--ros2", "--domain", "7", "--ros2-color", "/cam/color", "--ros2-depth", "/cam/depth",
-                             "--ros2-info", "/cam/info"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        with open_session(connect=[endpoint]) as s:
+    with serve_process("--workers", "1", "--ros2", "--domain", "7", "--ros2-color", "/cam/color", "--ros2-depth",
+                       "/cam/depth", "--ros2-info", "/cam/info") as served:
+        with open_session(connect=[served.endpoint]) as s:
             deadline, tokens = time.monotonic() + 120, []
             while time.monotonic() < deadline and len(tokens) < 7:
                 time.sleep(0.5)
@@ -218,12 +213,9 @@ def test_serve_ros2_announces_detects_answers_detect_latest_and_stops_on_sigterm
                 r = client.detect_latest(timeout=WAIT, max_age=60.0)
             assert [list(o.box) for o in r.objects] == [o.box for o in want] and r.frame_id == "cam"
             sub.undeclare()
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=60) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        out = proc.communicate()[0]
+        served.proc.send_signal(signal.SIGTERM)
+        assert served.proc.wait(timeout=60) == 0
+    out = served.output
     assert "ROS 2 node geomdet on domain 7" in out and "stopped after" in out, out
 
 

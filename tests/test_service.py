@@ -6,6 +6,8 @@ import signal
 import subprocess
 import sys
 import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 import numpy as np
@@ -14,10 +16,11 @@ import pytest
 from geomdet.clients import DetectClient, DetectError, ServiceBusy, open_session
 from geomdet.clients import wire
 from geomdet.clients.wire import WireLimits, encode_frame
-from geomdet.frame import read_color, read_depth
+from geomdet.camera import CameraModel
+from geomdet.frame import Frame, read_color, read_depth
 from geomdet.pipeline import Pipeline, ProposalConfig
 from geomdet.service.server import DetectService, ServiceConfig
-from loopback import CAMERA, MOSD, WAIT, Gate, free_endpoint, get, rewrite
+from loopback import CAMERA, MOSD, WAIT, Gate, free_endpoint, get, rewrite, serve_process
 
 @pytest.fixture(scope="module")
 def frame():
@@ -188,23 +191,80 @@ def test_info_describes_the_instance(pipelines, frame):
 @pytest.mark.slow
 def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
     color, depth = frame
-    endpoint = free_endpoint()
-    proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "serve", "--listen", endpoint, "--camera-id",
-                             "sub", "--workers", "1", "--camera", str(MOSD / "camera.json")],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        with DetectClient("sub", connect=[endpoint]) as client:
+    with serve_process("--camera-id", "sub", "--workers", "1", "--camera", MOSD / "camera.json") as served:
+        with DetectClient("sub", connect=[served.endpoint]) as client:
             client.wait_for_service(timeout=120)
             result = client.detect(color, depth, None, timeout=WAIT)  # the stored calibration is used
             assert result.objects and result.instance
-            proc.send_signal(signal.SIGTERM)
-            assert proc.wait(timeout=60) == 0
+            served.proc.send_signal(signal.SIGTERM)
+            assert served.proc.wait(timeout=60) == 0
             assert not list(client.session.liveliness().get(client.keys.alive_all, timeout=2.0))
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        out = proc.communicate()[0]
-    assert "stopped after" in out, out
+    assert "stopped after" in served.output, served.output
+
+
+def _parent(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("PPid:"):
+            return int(line.split()[1])
+    raise KeyError(pid)
+
+
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie whose threads have all ended (until they have, its parent cannot
+    collect it: a killed worker still counts as running)."""
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+        return state != "Z" or len(os.listdir(f"/proc/{pid}/task")) > 1
+    except FileNotFoundError:
+        return False
+
+
+def _gone(pids, seconds: float = WAIT) -> bool:
+    deadline = time.monotonic() + seconds
+    while any(_running(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return not any(_running(p) for p in pids)
+
+
+@pytest.mark.slow
+def test_serve_worker_processes_answer_as_the_pipeline_does_and_a_killed_one_is_replaced(frame, pipelines):
+    color, depth = frame
+    want = [o.to_dict() for o in pipelines[0].detect(Frame.from_arrays(depth, color,
+                                                                       CameraModel.from_dict(CAMERA))).objects]
+    assert want
+
+    def same(results):
+        return all(r.raw["objects"] == want for r in results)
+
+    with serve_process("--camera-id", "procs", "--workers", "2") as served, \
+            DetectClient("procs", connect=[served.endpoint], timeout=WAIT) as client, ThreadPoolExecutor(2) as pool:
+        client.wait_for_service(timeout=120)
+        pids = client.info().raw["worker_pids"]
+        assert len(set(pids)) == 2 and served.proc.pid not in pids
+        assert all(_parent(p) == served.proc.pid for p in pids)
+        ask = lambda _: client.detect(color, depth, CAMERA)  # noqa: E731
+        assert same(pool.map(ask, range(8)))  # two at a time: both workers answer
+        os.kill(pids[0], signal.SIGKILL)
+        assert _gone([pids[0]])
+        assert same(pool.map(ask, range(8)))  # the dead worker is started again before its next query
+        now = client.info().raw["worker_pids"]
+        assert pids[0] not in now and pids[1] in now and all(_parent(p) == served.proc.pid for p in now)
+        assert client.info().counters["errors"] == 0
+        served.proc.send_signal(signal.SIGTERM)
+        assert served.proc.wait(timeout=60) == 0
+    assert _gone(now), "worker processes outlived the service"
+    assert "2 worker processes" in served.output and "stopped after" in served.output, served.output
+
+
+@pytest.mark.slow
+def test_a_killed_service_leaves_no_worker_process():
+    with serve_process("--workers", "2") as served, DetectClient(connect=[served.endpoint]) as client:
+        client.wait_for_service(timeout=120)
+        pids = client.info().raw["worker_pids"]
+        assert all(_running(p) for p in pids)
+        served.proc.kill()  # no chance to stop them: they see their pipe close
+        served.proc.wait(WAIT)
+        assert _gone(pids), "worker processes outlived a killed service"
 
 
 @pytest.mark.slow

@@ -1,0 +1,232 @@
+"""Where a detect query is computed: in the service's own process (`InlineWorker`, a pipeline run by a worker
+thread) or in a worker process of its own (`ProcessWorker`, the default of ``geomdet serve``).
+
+Python runs one thread of a process at a time, so two worker threads and zenoh's callbacks take turns on the
+interpreter lock: a detect whose Warp kernels, onnxruntime and numpy calls release and re-take the lock dozens of
+times waits up to the switch interval (5 ms) at each turn while the other worker runs Python. A worker process has
+its own interpreter, so two detects run on two cores at once and the service's callbacks never wait for a detect.
+"""
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import threading
+import time
+from dataclasses import dataclass
+
+from geomdet.camera import CameraModel
+from geomdet.clients.wire import WireError, WireFrame, WireLimits, decode_frame
+
+from .handling import DetectParams, RequestError, detect_reply, to_frame
+
+log = logging.getLogger("geomdet.service")
+START_TIMEOUT_S = 300.0
+"""Longest wait (seconds) for a worker process to build and warm up its pipeline (Warp may compile kernels)."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One detect query for a worker: its parsed parameters, the frame (the message's bytes, or the latest frame
+    already decoded) and that frame's age in seconds (None for a frame sent with the query)."""
+
+    params: DetectParams
+    frame: bytes | WireFrame
+    age_s: float | None
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended while computing a query (it is restarted for the next one)."""
+
+
+def compute(pipeline, job: Job, calibration: CameraModel | None, limits: WireLimits) -> tuple[dict, float]:
+    """(reply body, decode milliseconds) for one job; the service adds its instance and times. Raises WireError
+    and RequestError for bad requests, ValueError for frames the pipeline refuses."""
+    t0 = time.perf_counter()
+    wf = decode_frame(job.frame, limits) if isinstance(job.frame, bytes) else job.frame
+    frame = to_frame(wf, calibration)
+    decode_ms = (time.perf_counter() - t0) * 1e3
+    det = pipeline.detect(frame)
+    body = detect_reply(det, wf, job.params, instance="", age_s=job.age_s, service_ms=0.0, camera=frame.camera)
+    return body, decode_ms
+
+
+def describe(pipeline) -> dict:
+    """What ``info`` reports of a pipeline: device, classes and proposal parameters."""
+    classifier = getattr(pipeline, "classifier", None)
+    proposal = getattr(pipeline, "config", None)
+    return {"device": str(getattr(pipeline, "device", "cpu")),
+            "classes": list(getattr(classifier, "classes", [])) if classifier is not None else [],
+            "params": proposal.to_dict() if hasattr(proposal, "to_dict") else {}}
+
+
+class InlineWorker:
+    """A pipeline run by a worker thread of the service process (one thread per pipeline)."""
+
+    def __init__(self, pipeline, calibration: CameraModel | None, limits: WireLimits):
+        self.pipeline, self.calibration, self.limits = pipeline, calibration, limits
+        self.description = describe(pipeline)
+        self.pid = os.getpid()
+
+    def start(self) -> "InlineWorker":
+        return self
+
+    def answer(self, job: Job) -> tuple[dict, float]:
+        return compute(self.pipeline, job, self.calibration, self.limits)
+
+    def cpu_s(self) -> float:
+        """CPU seconds of its own (none: they are the service process's)."""
+        return 0.0
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class PipelineSpec:
+    """How a worker process builds its pipeline: Warp device, model directory (None: no classifier), proposal
+    parameters (ProposalConfig.to_dict()), onnxruntime threads."""
+
+    device: str = "cpu"
+    model: str | None = None
+    proposal: dict | None = None
+    threads: int = 1
+
+
+class ProcessWorker:
+    """A pipeline in a worker process of its own (started with ``spawn``: zenoh's threads do not survive a fork).
+
+    `answer` sends the job through a pipe and waits for the body; the process exits when the pipe closes (the
+    service stopped or died). A process that dies mid-query costs that query (`WorkerDied`) and is started again.
+    """
+
+    def __init__(self, spec: PipelineSpec, calibration: CameraModel | None, limits: WireLimits,
+                 start_timeout: float = START_TIMEOUT_S):
+        self.spec, self.calibration, self.limits, self.start_timeout = spec, calibration, limits, start_timeout
+        self.description: dict = {}
+        self._proc = None
+        self._conn = None
+        self._lock = threading.Lock()
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def start(self) -> "ProcessWorker":
+        """Start the process and wait until its pipeline is warm. Raises ValueError with the process's reason."""
+        ctx = multiprocessing.get_context("spawn")
+        ours, theirs = ctx.Pipe()
+        proc = ctx.Process(target=_child, args=(theirs, self.spec, self.calibration, self.limits),
+                           name="geomdet-worker", daemon=True)
+        proc.start()
+        theirs.close()
+        try:
+            if not ours.poll(self.start_timeout):
+                raise ValueError(f"a worker process did not build its pipeline within {self.start_timeout:g} s")
+            kind, value = ours.recv()
+        except (EOFError, OSError):
+            kind, value = "failed", f"the worker process exited with status {proc.exitcode} while starting"
+        except ValueError:
+            proc.kill()
+            proc.join(5)
+            raise
+        if kind != "ready":
+            proc.join(5)
+            raise ValueError(value)
+        self._proc, self._conn, self.description = proc, ours, value
+        return self
+
+    def answer(self, job: Job) -> tuple[dict, float]:
+        with self._lock:
+            if not self._proc.is_alive():  # it died between queries (killed, out of memory): this one need not fail
+                self._restart()
+            try:
+                self._conn.send(job)
+                kind, *value = self._conn.recv()
+            except (EOFError, OSError):
+                self._proc.join(1)
+                code = self._proc.exitcode
+                self._restart()
+                raise WorkerDied(f"the worker process ended while computing the query (exit status {code})") \
+                    from None
+        if kind == "ok":
+            return value[0], value[1]
+        if kind == "request":
+            raise RequestError(*value)
+        if kind == "wire":
+            raise WireError(*value)
+        if kind == "value":
+            raise ValueError(value[0])
+        raise RuntimeError(value[0])
+
+    def _restart(self) -> None:
+        self._conn.close()
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5)
+        log.warning("worker process %s ended (status %s); starting another", self._proc.pid, self._proc.exitcode)
+        self.start()
+
+    def cpu_s(self) -> float:
+        """CPU seconds (user + system) the process has used so far (Linux /proc; 0 where it cannot be read)."""
+        try:
+            with open(f"/proc/{self._proc.pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, AttributeError, IndexError, ValueError):
+            return 0.0
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Ask the process to exit (it finishes its query first), kill it after ``timeout`` seconds."""
+        if self._proc is None:
+            return
+        try:
+            self._conn.send(None)
+        except OSError:
+            pass
+        self._proc.join(timeout)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5)
+        self._conn.close()
+
+
+def _child(conn, spec: PipelineSpec, calibration: CameraModel | None, limits: WireLimits) -> None:
+    """The worker process: build the pipeline, report ready, then answer jobs until None or the pipe closes."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the service stops us
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s geomdet serve worker: %(message)s")
+    try:
+        from geomdet.config import ProposalConfig
+
+        from .server import build_pipelines
+
+        config = ProposalConfig.from_dict(spec.proposal) if spec.proposal else None
+        pipeline = build_pipelines(1, spec.device, spec.model, config, threads=spec.threads)[0]
+    except Exception as e:  # the parent reports it and stops with status 2
+        conn.send(("failed", str(e)))
+        return
+    conn.send(("ready", describe(pipeline)))
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        if job is None:
+            return
+        try:
+            reply = ("ok", *compute(pipeline, job, calibration, limits))
+        except RequestError as e:
+            reply = ("request", e.code, e.message)
+        except WireError as e:
+            reply = ("wire", e.code, e.message)
+        except ValueError as e:
+            reply = ("value", str(e))
+        except Exception as e:  # a bug must cost one reply, never the worker
+            log.exception("unexpected failure answering a detect query")
+            reply = ("bug", type(e).__name__)
+        try:
+            conn.send(reply)
+        except OSError:
+            return
