@@ -43,11 +43,12 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 @dataclass(frozen=True)
 class ServiceConfig:
     """camera_id: the key chunk in ``geomdet/<camera_id>/...``; queue: detect queries (>= 1) that may wait for a
-    worker before new ones get ``busy``; limits: wire-format bounds (bytes, pixels); model: model directory
-    (reported by ``info``)."""
+    worker before new ones get ``busy`` (a refusal is not free: the whole frame has crossed the network first, so
+    the default lets 8 closed-loop clients of 2 workers wait rather than be refused and resend); limits: wire-format
+    bounds (bytes, pixels); model: model directory (reported by ``info``)."""
 
     camera_id: str = "cam0"
-    queue: int = 4
+    queue: int = 8
     limits: WireLimits = field(default_factory=WireLimits)
     model: str | None = None
 
@@ -274,7 +275,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--worker-threads", action="store_true",
                         help="run the workers as threads of the service process instead (less memory, but they take "
                              "turns on Python's interpreter lock; always so with --rerun*)")
-    parser.add_argument("--queue", type=int, default=4, help="queries that may wait for a worker (default 4)")
+    parser.add_argument("--queue", type=int, default=8, help="queries that may wait for a worker (default 8)")
     parser.add_argument("--max-payload-mb", type=float, default=32.0, help="largest accepted frame message (MiB)")
     parser.add_argument("--replay", metavar="PATH", help="also act as a camera driver: publish the NAME-color.png / "
                                                          "NAME-depth.png frames of folder PATH, or the colour/depth "

@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 import threading
+import time
 from contextlib import contextmanager
 
 import pytest
@@ -111,8 +112,7 @@ def test_detect_latest_after_publishing(pipeline, recorded):
             client.detect_latest()
         assert e.value.code == "no_frame"
         name, color, depth = frames[2]
-        client.publish_frame(color, depth, cam, frame_id=name, stamp=5.0)
-        result = _latest(client)
+        result = _latest(client, lambda: client.publish_frame(color, depth, cam, frame_id=name, stamp=5.0))
         assert (result.frame_id, result.stamp) == (name, 5.0) and 0 <= result.age_s < WAIT
         assert result.objects == client.detect(color, depth, cam).objects
         threading.Event().wait(0.05)
@@ -121,14 +121,19 @@ def test_detect_latest_after_publishing(pipeline, recorded):
         assert e.value.code == "stale_frame" and "old" in e.value.message
 
 
-def _latest(client) -> DetectResult:
-    for _ in range(400):
-        try:
-            return client.detect_latest()
-        except DetectError as e:
-            if e.code != "no_frame":
-                raise
-        threading.Event().wait(0.02)
+def _latest(client, publish) -> DetectResult:
+    """detect_latest once a published frame has reached the service. ``publish()`` is repeated every 0.2 s: a put
+    made before the client's session has learnt of the service's subscriber goes nowhere (zenoh drops it)."""
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        publish()
+        for _ in range(10):
+            try:
+                return client.detect_latest()
+            except DetectError as e:
+                if e.code != "no_frame":
+                    raise
+            threading.Event().wait(0.02)
     pytest.fail("the published frame never reached the service")
 
 

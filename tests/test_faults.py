@@ -53,20 +53,42 @@ class Serve:
                 self.instance = line.split(" as instance ")[1].split(";")[0]
                 self.ready.set()
 
+    def pids(self) -> list[int]:
+        """The service process and its worker processes."""
+        return [self.proc.pid, *_children(self.proc.pid)]
+
     def rss_mb(self) -> float:
-        return _status(self.proc.pid, "VmRSS") / 1024
+        return sum(_status(p, "VmRSS") for p in self.pids()) / 1024
 
     def peak_mb(self) -> float:
-        return _status(self.proc.pid, "VmHWM") / 1024
+        """Sum of each process's peak (at least the peak of their sum)."""
+        return sum(_status(p, "VmHWM") for p in self.pids()) / 1024
 
     def cpu_s(self) -> float:
-        fields = open(f"/proc/{self.proc.pid}/stat").read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        """CPU seconds of the service and its workers, those it has collected (restarted ones) included."""
+        total = 0
+        for p in self.pids():
+            fields = open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()
+            total += sum(int(f) for f in fields[11:15 if p == self.proc.pid else 13])
+        return total / os.sysconf("SC_CLK_TCK")
 
     def stop(self, sig=signal.SIGTERM) -> int:
         if self.proc.poll() is None:
             self.proc.send_signal(sig)
         return self.proc.wait(WAIT)
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                if int(open(f"/proc/{name}/stat").read().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(name))
+            except (OSError, IndexError, ValueError):  # ended meanwhile
+                continue
+    return out
 
 
 def _status(pid: int, key: str) -> int:
@@ -264,7 +286,8 @@ while True:
 """
 
 
-def test_clients_killed_mid_query_and_overload(served):
+def test_clients_killed_mid_query_and_overload():
+    served = Serve("--queue", "2")  # 7 closed-loop clients, 2 workers and 2 places: some are refused and retry
     procs = [subprocess.Popen([sys.executable, "-c", CLIENT, served.endpoint], stdout=subprocess.PIPE, text=True,
                               cwd=ROOT) for _ in range(6)]
     lost, answered, latencies = 0, 0, []
@@ -290,9 +313,10 @@ def test_clients_killed_mid_query_and_overload(served):
         for p in procs:
             p.kill()
             p.wait(WAIT)
+        assert served.stop() == 0
     report("killed clients + overload", killed=len(procs), answered=answered, lost=lost,
            p99_ms=f"{np.percentile(latencies, 99) * 1e3:.0f}", service_busy=info["busy"], service_errors=info["errors"])
-    assert lost == 0 and served.proc.poll() is None
+    assert lost == 0 and info["busy"] > 0
 
 
 # -- restarts, two instances, a router ----------------------------------------------------------------------------
@@ -331,9 +355,10 @@ def test_two_instances_one_killed_and_a_restart_under_load():
             t_down = time.monotonic()
             b.stop(signal.SIGTERM)  # now nobody serves until b is back on its endpoint
             b2 = Serve(endpoint=b.endpoint)
-            deadline = time.monotonic() + WAIT  # zenoh re-dials the endpoint with its own backoff (1 s, 2 s, 4 s)
+            deadline = time.monotonic() + START  # zenoh re-dials with its own backoff (1, 2, 4, ... s; longer loaded)
             while b2.instance not in client.instances and time.monotonic() < deadline:
                 time.sleep(0.01)
+            assert b2.instance in client.instances, f"the client never saw the restarted instance within {START} s"
             t_up = time.monotonic()  # the client sees the restarted instance
             time.sleep(3.0)
             stop.set()
