@@ -18,6 +18,7 @@ import re
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import zenoh
@@ -80,6 +81,7 @@ class DetectService:
         self._declared: list = []
         self._workers: list[threading.Thread] = []
         self._started = time.time()
+        self._compute_s: deque = deque(maxlen=64)  # recent seconds a worker took per answered query
 
     def start(self) -> "DetectService":
         """Start the workers, declare the key expressions, then the liveliness token."""
@@ -123,6 +125,13 @@ class DetectService:
                 entity.undeclare()
             except zenoh.ZError as e:  # the session is already closed
                 log.debug("undeclare: %s", e)
+
+    def typical_compute_s(self) -> float:
+        """The median time (seconds) a worker took for recent answered queries (0 before the first): a query that
+        has waited so long that this would take it past its client's wait is answered ``expired`` at once."""
+        with self._lock:
+            recent = sorted(self._compute_s)
+        return recent[len(recent) // 2] if recent else 0.0
 
     @property
     def waiting(self) -> int:
@@ -192,10 +201,12 @@ class DetectService:
     def _answer(self, worker, query: zenoh.Query, key: str, t_arrival: float) -> None:
         waited = time.perf_counter() - t_arrival
         wait = client_wait(query.parameters)
-        if wait is not None and waited > wait:  # the client has given up: under overload, work only for live ones
+        typical = self.typical_compute_s()
+        if wait is not None and waited + typical > wait:  # under overload, work only for replies that can arrive
             self.stats.count("expired")
-            return self._reply_err(query, "expired", f"the query waited {waited:.3f} s for a worker, longer than "
-                                                     f"the {wait:g} s its client waits")
+            return self._reply_err(query, "expired", f"the query waited {waited:.3f} s for a worker; with the "
+                                                     f"{typical:.3f} s a detect typically takes here, its reply would "
+                                                     f"come after the {wait:g} s its client waits")
         try:
             params = parse_params(query.parameters)
             payload = query.payload
@@ -203,7 +214,10 @@ class DetectService:
                 job = Job(params, *self.latest.get(params.max_age))
             else:
                 job = Job(params, payload.to_bytes(), None)
+            t_work = time.perf_counter()
             body, decode_ms = worker.answer(job)
+            with self._lock:
+                self._compute_s.append(time.perf_counter() - t_work)
         except (WireError, RequestError) as e:
             return self._reply_err(query, e.code, e.message)
         except ValueError as e:  # FrameError and the pipeline's own checks

@@ -295,6 +295,40 @@ def test_queries_whose_client_gave_up_are_skipped():
         assert srv.service.stats.snapshot()["counters"]["replies"] == 2
 
 
+class Counting(Quick):
+    """Quick, counting its detects."""
+
+    def __init__(self, delay: float):
+        super().__init__(delay)
+        self.calls = 0
+
+    def detect(self, frame):
+        self.calls += 1
+        return super().detect(frame)
+
+
+def test_a_query_whose_reply_would_come_too_late_is_not_computed():
+    slow = Counting(0.5)
+    with Serving([slow], queue=4) as srv, DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        for _ in range(3):  # the service learns that a detect takes 0.5 s here
+            client.detect(None, SMALL_DEPTH, SMALL_CAM)
+        assert 0.5 <= srv.service.typical_compute_s() < 0.5 + WAIT
+        holder = threading.Thread(target=client.detect, args=(None, SMALL_DEPTH, SMALL_CAM))
+        holder.start()
+        deadline = time.monotonic() + WAIT
+        while slow.calls < 4 and time.monotonic() < deadline:  # the only worker is busy for the next 0.5 s
+            time.sleep(0.001)
+        t0 = time.perf_counter()
+        with pytest.raises(DetectError) as e:  # waits ~0.5 s for the worker, then would need 0.5 s more: > 0.9 s
+            client.detect(None, SMALL_DEPTH, SMALL_CAM, timeout=0.9)
+        elapsed = time.perf_counter() - t0
+        holder.join(WAIT)
+    assert e.value.code == "expired" and "typically takes" in e.value.message
+    assert elapsed < 0.9  # answered when the worker took it up, not left to time out
+    assert slow.calls == 4  # and never computed
+
+
 def test_backoff_pauses_are_jittered_and_grow():
     with DetectClient(connect=[free_endpoint()], timeout=WAIT) as client:
         t0 = time.perf_counter()
