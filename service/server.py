@@ -319,8 +319,8 @@ def run(args: argparse.Namespace) -> int:
         if args.config and not os.path.isfile(args.config):
             raise FileNotFoundError(f"zenoh config file not found: {args.config}")
         zconfig, listen, connect = session_config(args)  # before the slow part: endpoint mistakes end at once
-        viewed = bool(args.rerun or args.rerun_save or args.rerun_connect)
-        in_process = args.worker_threads or viewed
+        viewed = any(getattr(args, k, None) for k in ("rerun", "rerun_save", "rerun_connect"))
+        in_process = getattr(args, "worker_threads", False) or viewed  # the viewer lives in this process
         pipelines = (build_pipelines(args.workers, args.device, args.model, proposal) if in_process else
                      start_workers(args.workers, args.device, args.model, proposal, calibration, limits))
         session = zenoh.open(zconfig)
