@@ -1,6 +1,7 @@
 """The zenoh service over real sessions on loopback: error replies, busy, shutdown, two instances, the CLI."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -20,7 +21,7 @@ from geomdet.camera import CameraModel
 from geomdet.frame import Frame, read_color, read_depth
 from geomdet.pipeline import Pipeline, ProposalConfig
 from geomdet.service.server import DetectService, ServiceConfig
-from loopback import CAMERA, MOSD, WAIT, Gate, free_endpoint, get, rewrite, serve_process
+from loopback import CAMERA, MOSD, WAIT, Gate, Quick, free_endpoint, get, rewrite, serve_process
 
 @pytest.fixture(scope="module")
 def frame():
@@ -282,3 +283,39 @@ def test_detect_error_carries_the_service_message(pipelines, frame):
         with pytest.raises(DetectError) as e:
             client.detect(color, depth, None)
     assert e.value.code == "no_camera" and "stored calibration" in e.value.message
+
+
+@pytest.mark.slow
+def test_loadtest_counts_every_query_and_says_where_the_time_went():
+    slow = Quick(0.02)
+    with serving([slow, Quick(0.02)]) as (svc, ep):
+        before = svc.stats.snapshot()["counters"]["replies"]
+        proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "loadtest", "--connect", ep, "--clients", "2",
+                               "--rate", "20", "--duration", "3", "--warmup", "0.5", "--json", "--no-progress"],
+                              capture_output=True, text=True, timeout=120)
+        served = svc.stats.snapshot()["counters"]["replies"] - before
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(proc.stdout)
+    assert r["sent"] == 60 and r["replies"] == 60 and r["errors"] == 0 and r["lost"] == 0  # 20 Hz for 3 s
+    assert served == 60 + 10  # and the 0.5 s warm-up's 10, all answered by the service
+    b = r["breakdown_ms"]
+    assert set(b) == {"queue", "decode", "detect", "service", "transport"}
+    assert b["service"]["p50"] >= 20.0  # each detect sleeps 20 ms
+    assert b["service"]["p50"] + b["transport"]["p50"] == pytest.approx(r["latency_ms"]["p50"], rel=0.5)
+    assert all(v["p50"] >= 0 and v["p99"] >= v["p50"] for v in b.values())
+
+
+def test_breakdown_is_the_percentiles_of_each_part():
+    from geomdet.clients.loadtest import Sample, breakdown
+
+    rng = np.random.default_rng(1)
+    service, queue, latency = rng.uniform(10, 50, 200), rng.uniform(0, 5, 200), rng.uniform(60, 90, 200)
+    samples = [Sample(0.0, float(lat), "ok", "i", {"service": float(s), "queue": float(q), "decode": 1.0,
+                                                      "total": float(s - q - 1)})
+               for s, q, lat in zip(service, queue, latency)]
+    samples.append(Sample(0.0, 5.0, "ok", "i", {}))  # a reply without timings is left out
+    b = breakdown(samples)
+    assert b["service"] == {"p50": round(float(np.percentile(service, 50)), 2),
+                            "p99": round(float(np.percentile(service, 99)), 2)}
+    assert b["transport"]["p50"] == round(float(np.percentile(latency - service, 50)), 2)
+    assert b["detect"]["p99"] == round(float(np.percentile(service - queue - 1, 99)), 2)
