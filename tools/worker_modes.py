@@ -1,0 +1,120 @@
+"""Benchmark: why `geomdet serve` computes detects in worker processes rather than threads.
+
+    .venv/bin/python tools/worker_modes.py [--frames DIR] [--model default] [--count 40]
+
+Prints, on the bundled 640x480 mOSD frames:
+1. the median detect time alone, and beside a thread that only runs Python (the interpreter lock's convoy: a
+   detect releases and re-takes the lock at every Warp launch, onnxruntime and OpenCV call, and waits up to the
+   switch interval each time), with their ratio;
+2. detects per second of two workers as threads of this process (`InlineWorker`) and as two worker processes
+   (`ProcessWorker`), each fed the same encoded frames from two threads as the service does, with their ratio.
+Both comparisons run in the same process one after the other, so run it more than once on a shared machine.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from geomdet.clients.replay import load_frames
+from geomdet.clients.wire import WireLimits, decode_frame, encode_frame
+from geomdet.service.handling import parse_params, to_frame
+from geomdet.service.server import build_pipelines
+from geomdet.service.workers import InlineWorker, Job, PipelineSpec, ProcessWorker
+
+MOSD = Path(__file__).resolve().parents[1] / "geomdet" / "data" / "mosd"
+
+
+def convoy(pipeline, frames, count: int) -> tuple[float, float]:
+    """(median ms of a detect alone, beside a Python-only thread)."""
+    def timed():
+        out = []
+        for i in tqdm(range(count), desc="detects", leave=False, file=sys.stderr):
+            t = time.perf_counter()
+            pipeline.detect(frames[i % len(frames)])
+            out.append((time.perf_counter() - t) * 1e3)
+        return float(np.median(out))
+
+    alone = timed()
+    stop = threading.Event()
+
+    def spin():
+        n = 0
+        while not stop.is_set():
+            n += 1
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+    try:
+        beside = timed()
+    finally:
+        stop.set()
+        spinner.join()
+    return alone, beside
+
+
+def rate(workers, payloads, count: int) -> float:
+    """Detects per second of the workers, one feeding thread each (as the service's worker threads)."""
+    params = parse_params([])
+    bar = tqdm(total=count * len(workers), desc="queries", leave=False, file=sys.stderr)
+
+    def feed(worker, k):
+        for i in range(count):
+            worker.answer(Job(params, payloads[(i + k) % len(payloads)], None))
+            bar.update()
+
+    feeders = [threading.Thread(target=feed, args=(w, k)) for k, w in enumerate(workers)]
+    t = time.perf_counter()
+    for f in feeders:
+        f.start()
+    for f in feeders:
+        f.join()
+    bar.close()
+    return count * len(workers) / (time.perf_counter() - t)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", default=str(MOSD), help="folder of NAME-color.png / NAME-depth.png + camera.json")
+    ap.add_argument("--model", default="default", help="model directory or shipped name; 'none' for no classifier")
+    ap.add_argument("--count", type=int, default=40, help="detects per measurement and worker (default 40)")
+    args = ap.parse_args()
+    model = None if args.model == "none" else args.model
+    cam, recorded = load_frames(args.frames)
+    payloads = [encode_frame(c, d, cam, frame_id=n) for n, c, d in recorded]
+    limits = WireLimits()
+
+    one = build_pipelines(1, "cpu", model, threads=1)[0]
+    frames = [to_frame(decode_frame(p, limits), None) for p in payloads]
+    for f in frames:
+        one.detect(f)
+    alone, beside = convoy(one, frames, args.count)
+
+    threads = [InlineWorker(p, None, limits) for p in build_pipelines(2, "cpu", model, threads=1)]
+    spec = PipelineSpec("cpu", model, None, 1)
+    procs = [ProcessWorker(spec, None, limits).start() for _ in range(2)]
+    try:
+        for w in threads + procs:  # warm
+            w.answer(Job(parse_params([]), payloads[0], None))
+        thread_rate = rate(threads, payloads, args.count)
+        process_rate = rate(procs, payloads, args.count)
+    finally:
+        for w in procs:
+            w.close()
+    load = os.getloadavg()[0]
+    print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f}; model {model or 'none'}; {len(payloads)} frames")
+    print(f"detect alone                      {alone:8.1f} ms (median of {args.count})")
+    print(f"detect beside a Python thread     {beside:8.1f} ms   ratio {beside / alone:.2f}x (a fair share: <= 2x)")
+    print(f"2 worker threads                  {thread_rate:8.1f} detects/s")
+    print(f"2 worker processes                {process_rate:8.1f} detects/s   ratio {process_rate / thread_rate:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
