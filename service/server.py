@@ -10,6 +10,7 @@ docs/service.md describes the service, docs/wire.md the messages.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import os
@@ -19,7 +20,7 @@ import signal
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import zenoh
 
@@ -39,6 +40,8 @@ STALL_CLOSE_MS = 500
 """A peer that stops reading its socket holds a blocking message (a reply, a declaration) at most this long (ms)
 before zenoh closes its link, instead of zenoh's 5 s, so it cannot hold up a worker and every other client."""
 JSON = zenoh.Encoding.APPLICATION_JSON
+LATEST_REPLIES = 16
+"""Distinct parameter sets (classes, min_score, frame) whose detect_latest reply is kept for the latest frame."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,7 @@ class DetectService:
         self._workers: list[threading.Thread] = []
         self._started = time.time()
         self._compute_s: deque = deque(maxlen=64)  # recent seconds a worker took per answered query
+        self._latest_replies: tuple = (None, {})  # (latest frame, {params: reply body}) of detect_latest
 
     def start(self) -> "DetectService":
         """Start the workers, declare the key expressions, then the liveliness token."""
@@ -125,6 +129,28 @@ class DetectService:
                 entity.undeclare()
             except zenoh.ZError as e:  # the session is already closed
                 log.debug("undeclare: %s", e)
+
+    def _latest_body(self, job: Job) -> dict | None:
+        """The reply body already computed for this latest frame with these parameters (a copy, its age updated),
+        or None: detect_latest queries that come faster than the camera publishes cost one detect per frame and
+        filter (``max_age`` changes no reply)."""
+        with self._lock:
+            frame, bodies = self._latest_replies
+            done = bodies.get(replace(job.params, max_age=None)) if frame is job.frame else None
+        if done is None:
+            return None
+        body = copy.deepcopy(done)
+        body["frame"]["age_s"] = round(job.age_s, 4)
+        return body
+
+    def _keep_latest(self, job: Job, body: dict) -> None:
+        """Remember a detect_latest reply for `_latest_body` (the caller holds the lock); a new frame forgets the
+        last one's, and at most LATEST_REPLIES are kept."""
+        frame, bodies = self._latest_replies
+        if frame is not job.frame:
+            self._latest_replies = frame, bodies = job.frame, {}
+        if len(bodies) < LATEST_REPLIES:
+            bodies[replace(job.params, max_age=None)] = copy.deepcopy(body)
 
     def typical_compute_s(self) -> float:
         """The median time (seconds) a worker took for recent answered queries (0 before the first): a query that
@@ -212,12 +238,16 @@ class DetectService:
             payload = query.payload
             if payload is None or len(payload) == 0:
                 job = Job(params, *self.latest.get(params.max_age))
+                body, decode_ms = self._latest_body(job), 0.0
             else:
-                job = Job(params, payload.to_bytes(), None)
-            t_work = time.perf_counter()
-            body, decode_ms = worker.answer(job)
-            with self._lock:
-                self._compute_s.append(time.perf_counter() - t_work)
+                job, body = Job(params, payload.to_bytes(), None), None
+            if body is None:
+                t_work = time.perf_counter()
+                body, decode_ms = worker.answer(job)
+                with self._lock:
+                    self._compute_s.append(time.perf_counter() - t_work)
+                    if not isinstance(job.frame, bytes):
+                        self._keep_latest(job, body)
         except (WireError, RequestError) as e:
             return self._reply_err(query, e.code, e.message)
         except ValueError as e:  # FrameError and the pipeline's own checks

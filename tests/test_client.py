@@ -121,6 +121,37 @@ def test_detect_latest_after_publishing(pipeline, recorded):
         assert e.value.code == "stale_frame" and "old" in e.value.message
 
 
+class Counted:
+    """A pipeline that counts its detects."""
+
+    def __init__(self, pipeline):
+        self.pipeline, self.device, self.calls = pipeline, pipeline.device, 0
+
+    def detect(self, frame):
+        self.calls += 1
+        return self.pipeline.detect(frame)
+
+
+def test_detect_latest_computes_each_published_frame_once(pipeline, recorded):
+    cam, frames = recorded
+    counted = Counted(pipeline)
+    with serving([counted]) as (svc, ep), DetectClient(connect=[ep], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        (a, ca, da), (b, cb, db) = frames[0][:3], frames[1][:3]
+        first = _latest(client, lambda: client.publish_frame(ca, da, cam, frame_id=a))
+        again = [client.detect_latest() for _ in range(4)]  # faster than the camera: the same frame's reply
+        assert counted.calls == 1
+        assert all(r.objects == first.objects and r.frame_id == a and r.age_s >= first.age_s for r in again)
+        assert client.detect_latest(classes=["object"]).objects == first.objects and counted.calls == 2
+        assert client.detect_latest(max_age=WAIT).frame_id == a and counted.calls == 2  # max_age changes nothing
+        deadline = time.monotonic() + WAIT
+        while client.detect_latest().frame_id != b and time.monotonic() < deadline:  # a new frame is computed
+            client.publish_frame(cb, db, cam, frame_id=b)
+            threading.Event().wait(0.05)
+        assert client.detect_latest().objects == client.detect(cb, db, cam).objects
+    assert counted.calls >= 4 and svc.stats.snapshot()["counters"]["errors"] == 0
+
+
 def _latest(client, publish) -> DetectResult:
     """detect_latest once a published frame has reached the service. ``publish()`` is repeated every 0.2 s: a put
     made before the client's session has learnt of the service's subscriber goes nowhere (zenoh drops it)."""
