@@ -164,11 +164,14 @@ def test_frames_subscriber_rejects_bad_frames_and_keeps_the_last_good_one(pipeli
     with serving(pipelines[:1]) as (svc, ep), connected(ep) as s:
         ok, err = get(s, svc.keys.detect, b"")
         assert err["code"] == "no_frame"
-        s.put(svc.keys.frames, encode_frame(color, depth, CAMERA, frame_id="first"))
+        frames = lambda: svc.stats.snapshot()["counters"]["frames"]  # noqa: E731
+        good = encode_frame(color, depth, CAMERA, frame_id="first")
+        deadline = time.monotonic() + WAIT
+        while frames() == 0 and time.monotonic() < deadline:  # a put before the session knows the subscriber
+            s.put(svc.keys.frames, good)                        # goes nowhere: repeat the good one until it lands
+            threading.Event().wait(0.05)
         s.put(svc.keys.frames, b"not a frame")
-        for _ in range(400):
-            if svc.stats.snapshot()["counters"]["frames"] >= 2:
-                break
+        while svc.stats.snapshot()["counters"]["frames_rejected"] == 0 and time.monotonic() < deadline:
             threading.Event().wait(0.01)
         ok, err = get(s, svc.keys.detect, b"")
         assert err is None and ok["frame"]["id"] == "first" and ok["frame"]["age_s"] >= 0
