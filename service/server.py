@@ -287,7 +287,8 @@ class DetectService:
                 "stored_camera": self.calibration.to_dict() if self.calibration is not None else None,
                 "latest_frame_age_s": None if age is None else round(age, 4),
                 "uptime_s": round(time.time() - self._started, 3),
-                "cpu_s": round(times.user + times.system + sum(w.cpu_s() for w in self._pipelines), 3),
+                "cpu_s": round(times.user + times.system + times.children_user + times.children_system
+                               + sum(w.cpu_s() for w in self._pipelines), 3),
                 "cpu_count": os.cpu_count(),
                 **self.stats.snapshot()}
 

@@ -23,6 +23,9 @@ from .handling import DetectParams, RequestError, detect_reply, to_frame
 log = logging.getLogger("geomdet.service")
 START_TIMEOUT_S = 300.0
 """Longest wait (seconds) for a worker process to build and warm up its pipeline (Warp may compile kernels)."""
+JOB_TIMEOUT_S = 60.0
+"""Longest wait (seconds) for one query's answer; past it the worker process is killed and started again. The
+per-query bound keeps a detect within about a second of CPU, so only a hung process waits this long."""
 
 
 @dataclass(frozen=True)
@@ -97,12 +100,14 @@ class ProcessWorker:
     """A pipeline in a worker process of its own (started with ``spawn``: zenoh's threads do not survive a fork).
 
     `answer` sends the job through a pipe and waits for the body; the process exits when the pipe closes (the
-    service stopped or died). A process that dies mid-query costs that query (`WorkerDied`) and is started again.
+    service stopped or died). A process that dies mid-query, or gives no answer within ``job_timeout`` seconds
+    (then it is killed), costs that query (`WorkerDied`) and is started again.
     """
 
     def __init__(self, spec: PipelineSpec, calibration: CameraModel | None, limits: WireLimits,
-                 start_timeout: float = START_TIMEOUT_S):
-        self.spec, self.calibration, self.limits, self.start_timeout = spec, calibration, limits, start_timeout
+                 start_timeout: float = START_TIMEOUT_S, job_timeout: float = JOB_TIMEOUT_S):
+        self.spec, self.calibration, self.limits = spec, calibration, limits
+        self.start_timeout, self.job_timeout = start_timeout, job_timeout
         self.description: dict = {}
         self._proc = None
         self._conn = None
@@ -142,6 +147,9 @@ class ProcessWorker:
                 self._restart()
             try:
                 self._conn.send(job)
+                if not self._conn.poll(self.job_timeout):
+                    self._restart()  # kills it
+                    raise WorkerDied(f"the worker process gave no answer within {self.job_timeout:g} s; restarted")
                 kind, *value = self._conn.recv()
             except (EOFError, OSError):
                 self._proc.join(1)

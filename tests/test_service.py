@@ -322,3 +322,28 @@ def test_breakdown_is_the_percentiles_of_each_part():
                             "p99": round(float(np.percentile(service, 99)), 2)}
     assert b["transport"]["p50"] == round(float(np.percentile(latency - service, 50)), 2)
     assert b["detect"]["p99"] == round(float(np.percentile(service - queue - 1, 99)), 2)
+
+
+@pytest.mark.slow
+def test_a_worker_process_that_gives_no_answer_in_time_is_killed_and_replaced(frame, pipelines):
+    from geomdet.service.handling import parse_params
+    from geomdet.service.workers import Job, PipelineSpec, ProcessWorker, WorkerDied
+
+    color, depth = frame
+    job = Job(parse_params([]), encode_frame(color, depth, CAMERA), None)
+    worker = ProcessWorker(PipelineSpec(), None, WireLimits(), job_timeout=WAIT).start()
+    try:
+        want, _ = worker.answer(job)
+        assert want["objects"] == [o.to_dict() for o in pipelines[0].detect(
+            Frame.from_arrays(depth, color, CameraModel.from_dict(CAMERA))).objects]
+        first = worker.pid
+        worker.job_timeout = 0.001  # no detect is that quick: the worker is taken for hung
+        with pytest.raises(WorkerDied, match="no answer within"):
+            worker.answer(job)
+        assert not _running(first) or _gone([first])
+        assert worker.pid != first and _running(worker.pid)
+        worker.job_timeout = WAIT
+        assert worker.answer(job)[0]["objects"] == want["objects"]  # the new process answers
+    finally:
+        worker.close()
+    assert _gone([worker.pid])
