@@ -340,7 +340,7 @@ def test_a_worker_process_that_gives_no_answer_in_time_is_killed_and_replaced(fr
         worker.job_timeout = 0.001  # no detect is that quick: the worker is taken for hung
         with pytest.raises(WorkerDied, match="no answer within"):
             worker.answer(job)
-        assert not _running(first) or _gone([first])
+        assert _gone([first])
         assert worker.pid != first and _running(worker.pid)
         worker.job_timeout = WAIT
         assert worker.answer(job)[0]["objects"] == want["objects"]  # the new process answers
