@@ -149,7 +149,7 @@ def test_detect_latest_computes_each_published_frame_once(pipeline, recorded):
             client.publish_frame(cb, db, cam, frame_id=b)
             threading.Event().wait(0.05)
         assert client.detect_latest().objects == client.detect(cb, db, cam).objects
-    assert counted.calls >= 4 and svc.stats.snapshot()["counters"]["errors"] == 0
+    assert counted.calls >= 4 and set(svc.stats.snapshot()["errors_by_code"]) <= {"no_frame"}  # before it landed
 
 
 def _latest(client, publish) -> DetectResult:
