@@ -9,6 +9,7 @@ import json
 import subprocess
 import sys
 import threading
+import time
 from contextlib import contextmanager
 
 import pytest
@@ -111,8 +112,7 @@ def test_detect_latest_after_publishing(pipeline, recorded):
             client.detect_latest()
         assert e.value.code == "no_frame"
         name, color, depth = frames[2]
-        client.publish_frame(color, depth, cam, frame_id=name, stamp=5.0)
-        result = _latest(client)
+        result = _latest(client, lambda: client.publish_frame(color, depth, cam, frame_id=name, stamp=5.0))
         assert (result.frame_id, result.stamp) == (name, 5.0) and 0 <= result.age_s < WAIT
         assert result.objects == client.detect(color, depth, cam).objects
         threading.Event().wait(0.05)
@@ -121,14 +121,50 @@ def test_detect_latest_after_publishing(pipeline, recorded):
         assert e.value.code == "stale_frame" and "old" in e.value.message
 
 
-def _latest(client) -> DetectResult:
-    for _ in range(400):
-        try:
-            return client.detect_latest()
-        except DetectError as e:
-            if e.code != "no_frame":
-                raise
-        threading.Event().wait(0.02)
+class Counted:
+    """A pipeline that counts its detects."""
+
+    def __init__(self, pipeline):
+        self.pipeline, self.device, self.calls = pipeline, pipeline.device, 0
+
+    def detect(self, frame):
+        self.calls += 1
+        return self.pipeline.detect(frame)
+
+
+def test_detect_latest_computes_each_published_frame_once(pipeline, recorded):
+    cam, frames = recorded
+    counted = Counted(pipeline)
+    with serving([counted]) as (svc, ep), DetectClient(connect=[ep], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        (a, ca, da), (b, cb, db) = frames[0][:3], frames[1][:3]
+        first = _latest(client, lambda: client.publish_frame(ca, da, cam, frame_id=a))
+        again = [client.detect_latest() for _ in range(4)]  # faster than the camera: the same frame's reply
+        assert counted.calls == 1
+        assert all(r.objects == first.objects and r.frame_id == a and r.age_s >= first.age_s for r in again)
+        assert client.detect_latest(classes=["object"]).objects == first.objects and counted.calls == 2
+        assert client.detect_latest(max_age=WAIT).frame_id == a and counted.calls == 2  # max_age changes nothing
+        deadline = time.monotonic() + WAIT
+        while client.detect_latest().frame_id != b and time.monotonic() < deadline:  # a new frame is computed
+            client.publish_frame(cb, db, cam, frame_id=b)
+            threading.Event().wait(0.05)
+        assert client.detect_latest().objects == client.detect(cb, db, cam).objects
+    assert counted.calls >= 4 and set(svc.stats.snapshot()["errors_by_code"]) <= {"no_frame"}  # before it landed
+
+
+def _latest(client, publish) -> DetectResult:
+    """detect_latest once a published frame has reached the service. ``publish()`` is repeated every 0.2 s: a put
+    made before the client's session has learnt of the service's subscriber goes nowhere (zenoh drops it)."""
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        publish()
+        for _ in range(10):
+            try:
+                return client.detect_latest()
+            except DetectError as e:
+                if e.code != "no_frame":
+                    raise
+            threading.Event().wait(0.02)
     pytest.fail("the published frame never reached the service")
 
 

@@ -1,11 +1,14 @@
 """The zenoh service over real sessions on loopback: error replies, busy, shutdown, two instances, the CLI."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
 import sys
 import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 import numpy as np
@@ -14,10 +17,11 @@ import pytest
 from geomdet.clients import DetectClient, DetectError, ServiceBusy, open_session
 from geomdet.clients import wire
 from geomdet.clients.wire import WireLimits, encode_frame
-from geomdet.frame import read_color, read_depth
+from geomdet.camera import CameraModel
+from geomdet.frame import Frame, read_color, read_depth
 from geomdet.pipeline import Pipeline, ProposalConfig
 from geomdet.service.server import DetectService, ServiceConfig
-from loopback import CAMERA, MOSD, WAIT, Gate, free_endpoint, get, rewrite
+from loopback import CAMERA, MOSD, WAIT, Gate, Quick, free_endpoint, get, rewrite, serve_process
 
 @pytest.fixture(scope="module")
 def frame():
@@ -160,11 +164,14 @@ def test_frames_subscriber_rejects_bad_frames_and_keeps_the_last_good_one(pipeli
     with serving(pipelines[:1]) as (svc, ep), connected(ep) as s:
         ok, err = get(s, svc.keys.detect, b"")
         assert err["code"] == "no_frame"
-        s.put(svc.keys.frames, encode_frame(color, depth, CAMERA, frame_id="first"))
+        frames = lambda: svc.stats.snapshot()["counters"]["frames"]  # noqa: E731
+        good = encode_frame(color, depth, CAMERA, frame_id="first")
+        deadline = time.monotonic() + WAIT
+        while frames() == 0 and time.monotonic() < deadline:  # a put before the session knows the subscriber
+            s.put(svc.keys.frames, good)                        # goes nowhere: repeat the good one until it lands
+            threading.Event().wait(0.05)
         s.put(svc.keys.frames, b"not a frame")
-        for _ in range(400):
-            if svc.stats.snapshot()["counters"]["frames"] >= 2:
-                break
+        while svc.stats.snapshot()["counters"]["frames_rejected"] == 0 and time.monotonic() < deadline:
             threading.Event().wait(0.01)
         ok, err = get(s, svc.keys.detect, b"")
         assert err is None and ok["frame"]["id"] == "first" and ok["frame"]["age_s"] >= 0
@@ -188,23 +195,80 @@ def test_info_describes_the_instance(pipelines, frame):
 @pytest.mark.slow
 def test_geomdet_serve_stops_cleanly_on_sigterm(frame):
     color, depth = frame
-    endpoint = free_endpoint()
-    proc = subprocess.Popen([sys.executable, "-m", "geomdet.cli", "serve", "--listen", endpoint, "--camera-id",
-                             "sub", "--workers", "1", "--camera", str(MOSD / "camera.json")],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        with DetectClient("sub", connect=[endpoint]) as client:
+    with serve_process("--camera-id", "sub", "--workers", "1", "--camera", MOSD / "camera.json") as served:
+        with DetectClient("sub", connect=[served.endpoint]) as client:
             client.wait_for_service(timeout=120)
             result = client.detect(color, depth, None, timeout=WAIT)  # the stored calibration is used
             assert result.objects and result.instance
-            proc.send_signal(signal.SIGTERM)
-            assert proc.wait(timeout=60) == 0
+            served.proc.send_signal(signal.SIGTERM)
+            assert served.proc.wait(timeout=60) == 0
             assert not list(client.session.liveliness().get(client.keys.alive_all, timeout=2.0))
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        out = proc.communicate()[0]
-    assert "stopped after" in out, out
+    assert "stopped after" in served.output, served.output
+
+
+def _parent(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("PPid:"):
+            return int(line.split()[1])
+    raise KeyError(pid)
+
+
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie whose threads have all ended (until they have, its parent cannot
+    collect it: a killed worker still counts as running)."""
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+        return state != "Z" or len(os.listdir(f"/proc/{pid}/task")) > 1
+    except FileNotFoundError:
+        return False
+
+
+def _gone(pids, seconds: float = WAIT) -> bool:
+    deadline = time.monotonic() + seconds
+    while any(_running(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return not any(_running(p) for p in pids)
+
+
+@pytest.mark.slow
+def test_serve_worker_processes_answer_as_the_pipeline_does_and_a_killed_one_is_replaced(frame, pipelines):
+    color, depth = frame
+    want = [o.to_dict() for o in pipelines[0].detect(Frame.from_arrays(depth, color,
+                                                                       CameraModel.from_dict(CAMERA))).objects]
+    assert want
+
+    def same(results):
+        return all(r.raw["objects"] == want for r in results)
+
+    with serve_process("--camera-id", "procs", "--workers", "2") as served, \
+            DetectClient("procs", connect=[served.endpoint], timeout=WAIT) as client, ThreadPoolExecutor(2) as pool:
+        client.wait_for_service(timeout=120)
+        pids = client.info().raw["worker_pids"]
+        assert len(set(pids)) == 2 and served.proc.pid not in pids
+        assert all(_parent(p) == served.proc.pid for p in pids)
+        ask = lambda _: client.detect(color, depth, CAMERA)  # noqa: E731
+        assert same(pool.map(ask, range(8)))  # two at a time: both workers answer
+        os.kill(pids[0], signal.SIGKILL)
+        assert _gone([pids[0]])
+        assert same(pool.map(ask, range(8)))  # the dead worker is started again before its next query
+        now = client.info().raw["worker_pids"]
+        assert pids[0] not in now and pids[1] in now and all(_parent(p) == served.proc.pid for p in now)
+        assert client.info().counters["errors"] == 0
+        served.proc.send_signal(signal.SIGTERM)
+        assert served.proc.wait(timeout=60) == 0
+    assert _gone(now), "worker processes outlived the service"
+    assert "2 worker processes" in served.output and "stopped after" in served.output, served.output
+
+
+@pytest.mark.slow
+def test_a_killed_service_leaves_no_worker_process():
+    with serve_process("--workers", "2") as served, DetectClient(connect=[served.endpoint]) as client:
+        client.wait_for_service(timeout=120)
+        pids = client.info().raw["worker_pids"]
+        assert all(_running(p) for p in pids)
+        served.proc.kill()  # no chance to stop them: they see their pipe close
+        served.proc.wait(WAIT)
+        assert _gone(pids), "worker processes outlived a killed service"
 
 
 @pytest.mark.slow
@@ -222,3 +286,64 @@ def test_detect_error_carries_the_service_message(pipelines, frame):
         with pytest.raises(DetectError) as e:
             client.detect(color, depth, None)
     assert e.value.code == "no_camera" and "stored calibration" in e.value.message
+
+
+@pytest.mark.slow
+def test_loadtest_counts_every_query_and_says_where_the_time_went():
+    slow = Quick(0.02)
+    with serving([slow, Quick(0.02)]) as (svc, ep):
+        before = svc.stats.snapshot()["counters"]["replies"]
+        proc = subprocess.run([sys.executable, "-m", "geomdet.cli", "loadtest", "--connect", ep, "--clients", "2",
+                               "--rate", "20", "--duration", "3", "--warmup", "0.5", "--json", "--no-progress"],
+                              capture_output=True, text=True, timeout=120)
+        served = svc.stats.snapshot()["counters"]["replies"] - before
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(proc.stdout)
+    assert r["sent"] == 60 and r["replies"] == 60 and r["errors"] == 0 and r["lost"] == 0  # 20 Hz for 3 s
+    assert served == 60 + 10  # and the 0.5 s warm-up's 10, all answered by the service
+    b = r["breakdown_ms"]
+    assert set(b) == {"queue", "decode", "detect", "service", "transport"}
+    assert b["service"]["p50"] >= 20.0  # each detect sleeps 20 ms
+    assert b["service"]["p50"] + b["transport"]["p50"] == pytest.approx(r["latency_ms"]["p50"], rel=0.5)
+    assert all(v["p50"] >= 0 and v["p99"] >= v["p50"] for v in b.values())
+
+
+def test_breakdown_is_the_percentiles_of_each_part():
+    from geomdet.clients.loadtest import Sample, breakdown
+
+    rng = np.random.default_rng(1)
+    service, queue, latency = rng.uniform(10, 50, 200), rng.uniform(0, 5, 200), rng.uniform(60, 90, 200)
+    samples = [Sample(0.0, float(lat), "ok", "i", {"service": float(s), "queue": float(q), "decode": 1.0,
+                                                      "total": float(s - q - 1)})
+               for s, q, lat in zip(service, queue, latency)]
+    samples.append(Sample(0.0, 5.0, "ok", "i", {}))  # a reply without timings is left out
+    b = breakdown(samples)
+    assert b["service"] == {"p50": round(float(np.percentile(service, 50)), 2),
+                            "p99": round(float(np.percentile(service, 99)), 2)}
+    assert b["transport"]["p50"] == round(float(np.percentile(latency - service, 50)), 2)
+    assert b["detect"]["p99"] == round(float(np.percentile(service - queue - 1, 99)), 2)
+
+
+@pytest.mark.slow
+def test_a_worker_process_that_gives_no_answer_in_time_is_killed_and_replaced(frame, pipelines):
+    from geomdet.service.handling import parse_params
+    from geomdet.service.workers import Job, PipelineSpec, ProcessWorker, WorkerDied
+
+    color, depth = frame
+    job = Job(parse_params([]), encode_frame(color, depth, CAMERA), None)
+    worker = ProcessWorker(PipelineSpec(), None, WireLimits(), job_timeout=WAIT).start()
+    try:
+        want, _ = worker.answer(job)
+        assert want["objects"] == [o.to_dict() for o in pipelines[0].detect(
+            Frame.from_arrays(depth, color, CameraModel.from_dict(CAMERA))).objects]
+        first = worker.pid
+        worker.job_timeout = 0.001  # no detect is that quick: the worker is taken for hung
+        with pytest.raises(WorkerDied, match="no answer within"):
+            worker.answer(job)
+        assert _gone([first])
+        assert worker.pid != first and _running(worker.pid)
+        worker.job_timeout = WAIT
+        assert worker.answer(job)[0]["objects"] == want["objects"]  # the new process answers
+    finally:
+        worker.close()
+    assert _gone([worker.pid])
