@@ -225,11 +225,23 @@ class SplitConfig:
     not junctions: they do not cut."""
     crease_link: float = 1.5
     """crease voxels within this many leaf sizes form one crease."""
+    patch_reach: int = 3
+    """crease voxels within this many cells of a crease voxel whose kept neighbours within this many cells are
+    all creases lie in a concave patch (a bowl's inside, a morphological opening of the crease mask): they do
+    not cut, while a junction line running into the patch still does (0: off)."""
+    patch_grow: int = 3
+    """cells a concave patch grows beyond its opening through its crease (the rim of a bowl's inside, which the
+    opening leaves, would cut the bowl in two)."""
+    min_patch: int = 20
+    """voxels the inside of a concave patch needs (fewer: a pocket where several objects meet, which cuts)."""
     grow_steps: int = 4
     """cells crease and dissolved voxels grow into the nearest piece of their cluster."""
 
     def __post_init__(self):
-        _at_least_one(self, "min_voxels", "min_piece")
+        _at_least_one(self, "min_voxels", "min_piece", "min_patch")
+        for name in ("patch_reach", "patch_grow"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"SplitConfig.{name} must be >= 0 cells, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)

@@ -67,3 +67,47 @@ def dilate(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask
                 if j >= 0 and mask_in[j] != 0:
                     mask_out[i] = 1
                     return
+
+
+@wp.kernel
+def erode(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask_in: wp.array(dtype=wp.int32),
+          keep: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int,
+          mask_out: wp.array(dtype=wp.int32)):
+    """mask_out[i] = 1 where kept voxel i (listed in index; mask_out starts at 0) and every kept voxel within
+    `reach` cells of it are set in mask_in: the inside of a crease patch, never a crease line between two
+    surfaces (whose sides are not creases)."""
+    i = index[wp.tid()]
+    if mask_in[i] == 0:
+        return
+    g = grid[i] - origin
+    lo = window_lo(g, reach)
+    hi = window_hi(dense, g, reach)
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                j = dense[x, y, z]
+                if j >= 0 and keep[j] != 0 and mask_in[j] == 0:
+                    return
+    mask_out[i] = 1
+
+
+@wp.kernel
+def dilate_within(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask_in: wp.array(dtype=wp.int32),
+                  within: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32),
+                  mask_out: wp.array(dtype=wp.int32)):
+    """mask_out[i] = 1 where voxel i (listed in index; mask_out starts at 0) is set in mask_in, or is set in
+    `within` and one of its 26 neighbours is set in mask_in (growth that stays inside `within`)."""
+    i = index[wp.tid()]
+    mask_out[i] = mask_in[i]
+    if mask_in[i] != 0 or within[i] == 0:
+        return
+    g = grid[i] - origin
+    lo = window_lo(g, 1)
+    hi = window_hi(dense, g, 1)
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                j = dense[x, y, z]
+                if j >= 0 and mask_in[j] != 0:
+                    mask_out[i] = 1
+                    return

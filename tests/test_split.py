@@ -77,3 +77,38 @@ def test_single_ycb_objects_are_not_split(synthesizer, mesh):
         frame = synthesizer.render(scene, synthesizer.poses(scene, 1)[0], np.random.default_rng(index))
         det = pipe.detect(Frame.from_arrays(frame.depth, frame.color, synthesizer.camera))
         assert len(det.objects) == 1, f"{mesh} view {index}: {len(det.objects)} objects"
+
+
+def found_once(labels: np.ndarray, mask: np.ndarray) -> list[int]:
+    """Ground-truth ids (mask values) found as exactly one proposal: one proposal holds more than half of the
+    object's pixels and more than half of no other object's (geomdet.evaluation.segmentation's count)."""
+    ids = [int(g) for g in np.unique(mask[mask > 0])]
+    found = []
+    for g in ids:
+        gm = mask == g
+        pieces = [p for p in np.unique(labels[gm]) if p and ((labels == p) & gm).sum() > 0.5 * gm.sum()]
+        if len(pieces) == 1:
+            pm = labels == pieces[0]
+            if not any(h != g and ((mask == h) & pm).sum() > 0.5 * (mask == h).sum() for h in ids):
+                found.append(g)
+    return found
+
+
+@pytest.mark.slow
+def test_bowl_touching_a_can_stays_whole_and_apart(synthesizer):
+    """A bowl's inside is a concave patch, not a junction: it must not cut the bowl, and the crease where a can
+    touches the bowl (which runs into that patch) must still cut. Without the patch rule the bowl's inside and
+    the junction form one wide crease and the bowl is not found as one object."""
+    from geomdet.synth import Synthesizer
+    from geomdet.synth.placement import SceneConfig
+
+    touching = Synthesizer(synthesizer.library, scene=SceneConfig(touching=True), light_shadows=False)
+    scene = touching.scene(seed=7, index=0, names=["024_bowl", "005_tomato_soup_can"])
+    frame = touching.render(scene, touching.poses(scene, 1)[0], np.random.default_rng(0))
+    rgbd = Frame.from_arrays(frame.depth, frame.color, touching.camera)
+    assert sorted(np.unique(frame.mask[frame.mask > 0]).tolist()) == [1, 2]
+    without = Pipeline(ProposalConfig.from_dict({"split": {"patch_reach": 0}})).detect(rgbd)
+    assert len(found_once(without.labels, frame.mask)) < 2, "the case the rule is for"
+    det = Pipeline().detect(rgbd)
+    assert len(det.objects) == 2
+    assert found_once(det.labels, frame.mask) == [1, 2]

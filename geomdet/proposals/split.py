@@ -33,6 +33,35 @@ def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: fl
     return wide
 
 
+def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, index: wp.array, grid: tuple,
+                    cfg: SplitConfig, device: str) -> np.ndarray:
+    """Crease voxels in concave patches (a bowl's inside): the crease mask opened by cfg.patch_reach cells,
+    from cores (crease voxels whose kept neighbours within cfg.patch_reach cells are all creases) of at least
+    cfg.min_patch voxels. A junction between two objects is a crease line with the objects' own surfaces on both
+    sides, and a pocket where several objects meet a small core: opening removes them, also where they run into
+    a patch."""
+    n, reach = len(voxels), int(cfg.patch_reach)
+    origin, dense = grid
+    core = wp.zeros(n, dtype=wp.int32, device=device)
+    wp.launch(ks.erode, dim=index.shape[0], inputs=[index, voxels.wp_grid, crease, wp_keep, origin, dense, reach],
+              outputs=[core], device=device)
+    inner = core.numpy() != 0
+    if not inner.any():
+        return inner
+    label = link_components(voxels, inner, cfg.crease_link * voxels.leaf, grid, device)
+    size = np.bincount(np.compress(inner, label), minlength=n)
+    inner &= size[np.maximum(label, 0)] >= cfg.min_patch
+    if not inner.any():
+        return inner
+    core = mask_to_warp(inner, device)
+    for _ in range(reach + int(cfg.patch_grow)):
+        grown = wp.zeros(n, dtype=wp.int32, device=device)
+        wp.launch(ks.dilate_within, dim=index.shape[0], inputs=[index, voxels.wp_grid, core, crease, origin, dense],
+                  outputs=[grown], device=device)
+        core = grown
+    return core.numpy() != 0
+
+
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
                    max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
@@ -65,6 +94,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     cut = keep & (crease.numpy() != 0)
     if not cut.any():
         return root
+    if cfg.patch_reach > 0:
+        cut &= ~_crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
     crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
     cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
     label = link_components(voxels, keep & ~cut, tolerance, grid, device)
