@@ -212,8 +212,9 @@ class SplitConfig:
     """a voxel whose neighbours sit this far (metres) in front of its tangent plane lies in a crease."""
     min_voxels: int = 100
     """clusters of at least this many voxels are split (room for two objects)."""
-    min_piece: int = 50
-    """pieces under this many voxels are dissolved into their neighbours."""
+    min_piece: int = 25
+    """pieces under this many voxels (at 1 cm voxels, 25 cm2 of visible surface, half an apple's) are dissolved
+    into their neighbours."""
     normal_reach: int = 2
     """cells around a voxel its tangent plane is fitted over."""
     min_neighbours: int = 8
