@@ -112,3 +112,9 @@ def test_bowl_touching_a_can_stays_whole_and_apart(synthesizer):
     det = Pipeline().detect(rgbd)
     assert len(det.objects) == 2
     assert found_once(det.labels, frame.mask) == [1, 2]
+
+
+@pytest.mark.parametrize("field, value", [("patch_reach", -1), ("patch_grow", -2), ("min_patch", 0)])
+def test_patch_parameters_are_checked(field, value):
+    with pytest.raises(ValueError, match=f"SplitConfig.{field}"):
+        ProposalConfig.from_dict({"split": {field: value}})

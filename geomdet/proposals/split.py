@@ -3,7 +3,9 @@
 Each object alone is mostly convex; where two objects touch or one stands on another, their surfaces meet in
 a concave crease. Crease voxels are set aside, the rest of each cluster falls into pieces by connected
 components, small pieces are dissolved, and crease and dissolved voxels join the nearest piece of their
-cluster. A cluster with no crease stays whole. The parameters are geomdet.config.SplitConfig's fields.
+cluster. A cluster with no crease stays whole. A concave surface of one object (a bowl's inside) is a crease
+patch, not a line: patches (the crease mask's morphological opening) and creases wider than a junction do not
+cut. The parameters are geomdet.config.SplitConfig's fields.
 """
 from __future__ import annotations
 
@@ -66,11 +68,11 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
                    max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
-    metres in front of their tangent plane, grown by cfg.crease_dilation cells to close gaps. Creases wider than
-    cfg.max_crease_width metres are concave surfaces and do not cut. Pieces under cfg.min_piece voxels are
-    dissolved into their neighbours; crease voxels no piece reaches in cfg.grow_steps cells join their cluster's
-    largest piece. Pieces connect within `tolerance` metres. `grid`: a `dense_grid` holding at least the
-    clusters' voxels (else one is built)."""
+    metres in front of their tangent plane, grown by cfg.crease_dilation cells to close gaps. Concave patches
+    (`_crease_patches`) and creases wider than cfg.max_crease_width metres are concave surfaces and do not cut.
+    Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
+    cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
+    `dense_grid` holding at least the clusters' voxels (else one is built)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
