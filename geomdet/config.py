@@ -212,9 +212,9 @@ class SplitConfig:
     """a voxel whose neighbours sit this far (metres) in front of its tangent plane lies in a crease."""
     min_voxels: int = 100
     """clusters of at least this many voxels are split (room for two objects)."""
-    min_piece: int = 25
-    """pieces under this many voxels (at 1 cm voxels, 25 cm2 of visible surface, half an apple's) are dissolved
-    into their neighbours."""
+    min_piece: int = 50
+    """pieces under this many voxels (at 1 cm voxels, 50 cm2 of visible surface) are dissolved into their
+    neighbours (25 separates more small touching objects: docs/segmentation.md)."""
     normal_reach: int = 2
     """cells around a voxel its tangent plane is fitted over."""
     min_neighbours: int = 8
@@ -230,7 +230,7 @@ class SplitConfig:
     """crease voxels within this many cells of a crease voxel whose kept neighbours within this many cells are
     all creases lie in a concave patch (a bowl's inside, a morphological opening of the crease mask): they do
     not cut, while a junction line running into the patch still does (0: off)."""
-    patch_grow: int = 3
+    patch_grow: int = 6
     """cells a concave patch grows beyond its opening through its crease (the rim of a bowl's inside, which the
     opening leaves, would cut the bowl in two)."""
     min_patch: int = 20

@@ -47,9 +47,7 @@ def test_nested_form_round_trips_through_json():
 def test_flat_files_of_earlier_versions_still_read():
     old = ProposalConfig.from_dict(FLAT_DEFAULTS)
     assert old.band.min_height == 0.005 and old.cut_height == ProposalConfig().cut_height  # below it: no effect
-    assert old.split.min_piece == 50  # the file's min_cluster_size: the split's pieces as before (default now 25)
-    assert replace(old, band=ProposalConfig().band, split=ProposalConfig().split) == ProposalConfig()
-    assert replace(old.split, min_piece=ProposalConfig().split.min_piece) == ProposalConfig().split
+    assert replace(old, band=ProposalConfig().band) == ProposalConfig()
     cfg = ProposalConfig.from_dict({"split": False, "merge_occluded": False, "leaf_size": 0.02,
                                     "workspace": [[-1, -1, 0], [1, 1, 2]]})
     assert not cfg.split.enabled and not cfg.merge.enabled and cfg.voxels.leaf_size == 0.02
