@@ -8,6 +8,7 @@ import numpy as np
 import warp as wp
 
 from .config import ProposalConfig
+from .device_path import FrameVoxels
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
@@ -47,13 +48,17 @@ class Pipeline:
     boxes; extents: table-frame sizes in metres) and an optional ``border`` attribute (e.g.
     geomdet.recognition.Classifier); without one every object is labelled ``object``.
 
+    voxels: the voxel stage, a callable like geomdet.proposals.voxels.VoxelHasher (default: on a GPU
+    geomdet.device_path.FrameVoxels, which keeps the frame on the device and replays its launches from a graph;
+    on the CPU a VoxelHasher).
+
     opencv_threads: the thread count set on OpenCV (process-wide) at construction, None to leave it. The
     pipeline's OpenCV calls work on grids of a few thousand cells, where a thread pool costs more than it gives:
     one thread saves ~0.2 ms a frame on a 2-core CPU.
     """
 
     def __init__(self, config: ProposalConfig | None = None, device: str = "cpu", classifier=None,
-                 opencv_threads: int | None = 1):
+                 opencv_threads: int | None = 1, voxels=None):
         wp.init()
         if opencv_threads is not None:
             import cv2
@@ -62,7 +67,14 @@ class Pipeline:
         self.config = config or ProposalConfig()
         self.device = str(wp.get_device(device))
         self.classifier = classifier
-        self._hasher = VoxelHasher(self.device)
+        if voxels is None:
+            voxels = FrameVoxels(self.device) if wp.get_device(self.device).is_cuda else VoxelHasher(self.device)
+        self._hasher = voxels
+
+    @property
+    def voxel_device_ms(self) -> float | None:
+        """Device time (ms) of the last frame's voxel stage where the stage measures it (FrameVoxels on a GPU)."""
+        return getattr(self._hasher, "device_ms", None)
 
     def warmup(self) -> None:
         """Preload the kernels for this pipeline's device."""

@@ -1,16 +1,24 @@
-"""The same kernels on CUDA give the CPU's answers (runs only where Warp sees a CUDA device)."""
+"""The same kernels on CUDA give the CPU's answers, and the device-resident single-frame path
+(geomdet.device_path) gives the host path's voxels and objects. The device path's tests run on Warp's CPU
+device here and on cuda:0 where Warp sees one; the CPU-against-CUDA tests run only where it does."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import warp as wp
 
-from geomdet import CameraModel, load_png_pair
+from geomdet import CameraModel, Intrinsics, load_png_pair
 from geomdet.proposals.cluster import cluster_voxels
 from geomdet.pipeline import Pipeline
+from geomdet.result import Detection
 from geomdet.proposals.plane import segment_plane
+from geomdet.device_path import FrameVoxels
 from geomdet.proposals.voxels import VoxelHasher
 
 wp.init()
-pytestmark = pytest.mark.skipif(not wp.get_cuda_device_count(), reason="no CUDA device")
+CUDA = bool(wp.get_cuda_device_count())
+needs_cuda = pytest.mark.skipif(not CUDA, reason="no CUDA device")
+DEVICES = ["cpu"] + (["cuda:0"] if CUDA else [])
 NAMES = ["learn0", "learn12", "learn20", "learn36", "learn42"]
 
 
@@ -26,6 +34,7 @@ def by_key(v):
     return v.grid[order], v.counts[order], v.centroids[order]
 
 
+@needs_cuda
 @pytest.mark.parametrize("stride", [1, 2])
 def test_voxels_cuda_equal_cpu(frame, stride):
     a = by_key(VoxelHasher("cpu")(frame.depth, frame.camera.depth, 0.01, stride=stride))
@@ -35,6 +44,7 @@ def test_voxels_cuda_equal_cpu(frame, stride):
     np.testing.assert_allclose(a[2], b[2], atol=1e-6)
 
 
+@needs_cuda
 def test_plane_and_clusters_cuda_equal_cpu(frame):
     cpu = VoxelHasher("cpu")(frame.depth, frame.camera.depth, 0.01)
     gpu = VoxelHasher("cuda:0")(frame.depth, frame.camera.depth, 0.01)
@@ -54,6 +64,7 @@ def test_plane_and_clusters_cuda_equal_cpu(frame):
                       f"{sorted(len(x) for x in pg - pc)}")
 
 
+@needs_cuda
 def test_pipeline_cuda_matches_cpu_and_repeats(frame):
     c = Pipeline(device="cpu").detect(frame)
     g1 = Pipeline(device="cuda:0").detect(frame)
@@ -65,6 +76,7 @@ def test_pipeline_cuda_matches_cpu_and_repeats(frame):
         assert abs(a.n_points - b.n_points) <= 0.02 * a.n_points
 
 
+@needs_cuda
 def test_batch_cuda_equals_cpu(samples):
     """geomdet.batch gives the same proposals on both devices: the same voxels, planes and objects, its sums being
     fixed point over the same lanes."""
@@ -82,3 +94,117 @@ def test_batch_cuda_equals_cpu(samples):
         assert [o.box for o in a.objects] == [o.box for o in b.objects]
         for x, y in zip(a.objects, b.objects):
             np.testing.assert_allclose(x.position, y.position, atol=1e-6)
+
+
+def key_order(v):
+    """A cloud's voxels in key order (VoxelHasher on the CPU gives them in slot order) and the pixel -> voxel map
+    renumbered to that order."""
+    order = np.lexsort(v.grid.T[::-1])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    pv = v.pixel_voxel
+    return v.grid[order], v.counts[order], v.centroids[order], np.where(pv >= 0, rank[np.maximum(pv, 0)], -1)
+
+
+def assert_same_voxels(ours, reference):
+    """FrameVoxels' cloud equals VoxelHasher's: the same cells, pixel counts and pixel -> voxel map, centroids
+    equal (fixed-point sums over the same pixels; float32 division may round differently on a GPU)."""
+    g, c, p, pv = key_order(reference)
+    np.testing.assert_array_equal(ours.grid, g)  # already in key order
+    np.testing.assert_array_equal(ours.counts, c)
+    np.testing.assert_allclose(ours.centroids, p, atol=1e-6, rtol=0)
+    np.testing.assert_array_equal(ours.pixel_voxel, pv)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("stride", [1, 2])
+def test_frame_voxels_equal_hasher(frame, device, stride):
+    """The device path's voxel stage, launched from a captured graph, gives the host path's voxels."""
+    fv = FrameVoxels(device, graphs=True)
+    assert_same_voxels(fv(frame.depth, frame.camera.depth, 0.01, stride=stride),
+                       VoxelHasher("cpu")(frame.depth, frame.camera.depth, 0.01, stride=stride))
+    if device != "cpu":
+        assert fv.graph_error is None and fv.graphs and fv.device_ms > 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_frame_voxels_replay_takes_each_frame(samples, device):
+    """Buffers and graph are reused: frames in turn each give their own voxels; new parameters (leaf, depth
+    range) or a new shape are captured anew; direct launches give the same as the graph."""
+    cam = CameraModel.load(samples / "camera.json")
+    frames = [load_png_pair(samples / f"{n}-color.png", samples / f"{n}-depth.png", cam) for n in NAMES[:2]]
+    fv, direct = FrameVoxels(device, graphs=True), FrameVoxels(device, graphs=False)
+    host = VoxelHasher("cpu")
+    for f, leaf, far in [(frames[0], 0.01, 3.5), (frames[1], 0.01, 3.5), (frames[0], 0.02, 3.5),
+                         (frames[1], 0.02, 1.2)]:
+        ref = host(f.depth, cam.depth, leaf, max_depth=far)
+        assert_same_voxels(fv(f.depth, cam.depth, leaf, max_depth=far), ref)
+        assert_same_voxels(direct(f.depth, cam.depth, leaf, max_depth=far), ref)
+    small = np.ascontiguousarray(frames[0].depth[::2, ::2])
+    i = cam.depth
+    half = Intrinsics(i.width // 2, i.height // 2, i.fx / 2, i.fy / 2, i.cx / 2, i.cy / 2)
+    assert_same_voxels(fv(small, half, 0.01), host(small, half, 0.01))
+    assert_same_voxels(fv(frames[1].depth, cam.depth, 0.01), host(frames[1].depth, cam.depth, 0.01))
+
+
+def test_frame_voxels_reject_bad_depth():
+    fv = FrameVoxels("cpu")
+    cam = CameraModel.load(Path(__file__).resolve().parents[1] / "geomdet" / "data" / "mosd" / "camera.json")
+    with pytest.raises(ValueError, match="float metres"):
+        fv(np.zeros((480, 640), np.uint16), cam.depth, 0.01)
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        fv(np.zeros((2, 480, 640), np.float32), cam.depth, 0.01)
+    with pytest.raises(ValueError, match="stride"):
+        fv(np.zeros((480, 640), np.float32), cam.depth, 0.01, stride=0)
+
+
+def match_objects(a, b):
+    """Pairs of detections' objects matched by nearest centroid (each once)."""
+    assert len(a.objects) == len(b.objects), f"{len(a.objects)} vs {len(b.objects)} objects"
+    left = list(b.objects)
+    pairs = []
+    for o in a.objects:
+        k = int(np.argmin([np.linalg.norm(np.subtract(o.position, x.position)) for x in left]))
+        pairs.append((o, left.pop(k)))
+    return pairs
+
+
+def assert_same_objects(a, b, metres=0.001, pixels=1):
+    """The same objects: centroids and 3D boxes within `metres`, image boxes and crops within `pixels`."""
+    for x, y in match_objects(a, b):
+        assert np.abs(np.subtract(x.position, y.position)).max() <= metres
+        assert np.abs(np.subtract(x.box_min, y.box_min)).max() <= metres
+        assert np.abs(np.subtract(x.box_max, y.box_max)).max() <= metres
+        assert np.abs(np.subtract(x.box, y.box)).max() <= pixels, (x.box, y.box)
+        assert np.abs(np.subtract(x.crop, y.crop)).max() <= pixels, (x.crop, y.crop)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_path_same_objects_as_host_path(frame, device):
+    """The pipeline on the device path (on the CPU: FrameVoxels on Warp's CPU device) finds the host path's
+    objects: the same number, centroids within 1 mm, and each object's voxels the same or one apart, boxes within
+    1 mm / 1 pixel where they are the same. The host path's voxels come in hash-slot order, the device path's in
+    key order, and the base regrowth is not quite independent of that order: on learn36 one object gains a
+    base voxel, which moves its box edge by 9 mm (5 pixels)."""
+    host = Pipeline(device="cpu").detect(frame)
+    dev = Pipeline(device=device, voxels=FrameVoxels(device)).detect(frame)
+    assert host.objects, "the bundled frames all have objects"
+    for x, y in match_objects(dev, host):
+        assert np.abs(np.subtract(x.position, y.position)).max() <= 0.001
+        assert abs(x.n_voxels - y.n_voxels) <= 1
+    same = [(x, y) for x, y in match_objects(dev, host) if x.n_voxels == y.n_voxels]
+    assert len(same) >= len(host.objects) - 1
+    assert_same_objects(Detection([x for x, _ in same], None), Detection([y for _, y in same], None))
+
+
+@needs_cuda
+def test_cuda_device_path_equals_cpu_in_key_order(frame):
+    """Where the arithmetic is the same (voxels in key order on both devices) the GPU's objects are the CPU's."""
+    cpu = Pipeline(device="cpu", voxels=FrameVoxels("cpu")).detect(frame)
+    gpu = Pipeline(device="cuda:0").detect(frame)
+    assert [o.n_voxels for o in gpu.objects] == [o.n_voxels for o in cpu.objects]
+    assert [o.n_points for o in gpu.objects] == [o.n_points for o in cpu.objects]
+    assert [o.box for o in gpu.objects] == [o.box for o in cpu.objects]
+    np.testing.assert_array_equal(gpu.labels, cpu.labels)
+    for x, y in zip(gpu.objects, cpu.objects):
+        np.testing.assert_allclose(x.position, y.position, atol=1e-6)

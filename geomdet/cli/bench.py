@@ -106,11 +106,20 @@ def run(args) -> int:
     ours = {s: [] for s in STAGES}
     theirs = {s: [] for s in STAGES if s not in ("split", "merge", "objects", "classify")}
     counts_ours, counts_o3d, matched = [], [], []
+    host = host_baseline(pipe, cfg, frames)
+    host_ms = {s: [] for s in STAGES}
+    device_voxels_ms = []
     for _ in tqdm(range(args.repeat), desc="bench", unit="pass", file=sys.stderr, disable=args.json):
         for f in frames:
             det = pipe.detect(f)
             for s in STAGES:
                 ours[s].append(det.timing_ms.get(s, 0.0))
+            if pipe.voxel_device_ms is not None:
+                device_voxels_ms.append(pipe.voxel_device_ms)
+            if host is not None:
+                h = host.detect(f)
+                for s in STAGES:
+                    host_ms[s].append(h.timing_ms.get(s, 0.0))
             matched.append(sum(det.timing_ms.get(s, 0.0) for s in MATCHED))
             counts_ours.append(len(det.objects))
             if not args.no_open3d:
@@ -128,6 +137,13 @@ def run(args) -> int:
               "open3d_ms": {s: med(v) for s, v in theirs.items()} if not args.no_open3d else None,
               "geomdet_matched_ms": med(matched),
               "geomdet_fps": 1e3 / med(ours["total"]), "objects_per_frame": med(counts_ours)}
+    if host is not None:
+        result["host_cpu_ms"] = {s: med(v) for s, v in host_ms.items()}
+        result["host_cpu_ratio"] = {s: (result["host_cpu_ms"][s] / result["geomdet_ms"][s]
+                                        if result["geomdet_ms"][s] else None) for s in STAGES}
+        result["device_voxels_ms"] = med(device_voxels_ms)
+        result["voxel_graph"] = getattr(pipe._hasher, "graphs", None)
+        result["voxel_graph_error"] = getattr(pipe._hasher, "graph_error", None)
     if not args.no_open3d:
         result["speedup"] = {s: theirs[s] and med(theirs[s]) / med(ours[s]) for s in theirs}
         result["speedup"]["matched"] = med(theirs["total"]) / med(matched)
@@ -161,6 +177,15 @@ def run(args) -> int:
     if not args.no_open3d:
         print(f"{'matched':10s} {result['geomdet_matched_ms']:11.2f} {result['open3d_ms']['total']:10.2f} "
               f"{result['speedup']['matched']:6.1f}x   (voxels+plane+cluster: the stages both run)")
+    if host is not None:
+        print(f"{'stage':10s} {pipe.device + ' ms':>11s} {'host cpu ms':>12s} {'cpu/dev':>8s}   (same frames, same run)")
+        for s in STAGES:
+            d, c = result["geomdet_ms"][s], result["host_cpu_ms"][s]
+            if d or s == "total":
+                print(f"{s:10s} {d:11.2f} {c:12.2f} {c / d if d else float('nan'):7.2f}x")
+        graph = "replayed from a graph" if result["voxel_graph"] else f"launched one by one ({result['voxel_graph_error']})"
+        print(f"voxel stage on {pipe.device}: {result['device_voxels_ms']:.3f} ms device time (CUDA events), "
+              f"{graph}")
     print(f"geomdet {result['geomdet_fps']:.0f} frames/s, {result['objects_per_frame']:.0f} objects/frame median"
           + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
     if args.batch:
@@ -173,6 +198,22 @@ def run(args) -> int:
         for b in result["batch_paper"]:
             print(f"{b['size']:6d} {b['ms']:9.2f} {b['fps']:9.0f}   {b['device_ms']:9.2f} {b['device_fps']:9.0f}")
     return 0
+
+
+def host_baseline(pipe, cfg, frames: list[Frame]):
+    """For a pipeline on a GPU: the same pipeline on the host CPU, warmed up on the frames, to time beside it in
+    the same run (None for a CPU pipeline)."""
+    import warp as wp
+
+    from ..pipeline import Pipeline
+
+    if not wp.get_device(pipe.device).is_cuda:
+        return None
+    host = Pipeline(cfg, device="cpu", classifier=pipe.classifier)
+    host.warmup()
+    for f in frames:
+        host.detect(f)
+    return host
 
 
 def detect_each(pipe, frames: list[Frame]) -> list:

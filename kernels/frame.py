@@ -1,0 +1,29 @@
+"""Kernels of the device-resident single-frame path (geomdet.device_path): the voxel stage's finish over a
+fixed-size buffer, whose live length (the voxel count) is read on the device, so that the launch sequence of a
+frame has the same shape every frame and can be captured once as a graph."""
+import warp as wp
+
+from .voxel import unpack_key, voxel_centroid
+
+PAD_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))  # sorts after every packed key (keys are < 2**63 - 1)
+
+
+@wp.kernel
+def finish_voxels_bounded(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(dtype=wp.int32),
+                          keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64),
+                          counts: wp.array(dtype=wp.int32), n_keys: wp.array(dtype=wp.int32),
+                          slot_voxel: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
+                          voxel_count: wp.array(dtype=wp.int32), voxel_grid: wp.array(dtype=wp.vec3i)):
+    """geomdet.kernels.voxel.finish_voxels for the first n_keys[0] of a fixed-size, key-sorted list: voxel i
+    gets its centroid (metres), pixel count and grid cell, and its slot maps back to i."""
+    i = wp.tid()
+    if i >= n_keys[0]:
+        return
+    s = voxel_slot[order[i]]
+    centroids[i] = voxel_centroid(sums, counts, s)
+    voxel_count[i] = counts[s]
+    voxel_grid[i] = unpack_key(keys[s])
+    slot_voxel[s] = i
+
+
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
