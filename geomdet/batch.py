@@ -33,6 +33,7 @@ LANES = 64  # threads per frame for the per-frame sums; the same on every device
 MAX_FRAMES = 1 << 15  # frames per batch (the key's frame field)
 MAX_CELL = (1 << 15) - 1  # largest |grid coordinate| a key holds
 MAX_SLOTS = 1 << 24  # hash table capacity the first-probe hash spreads over
+UPLOAD_CHUNK = 16  # frames per host -> device copy when a batch comes from host frames on a GPU
 
 
 class BatchProposals:
@@ -63,21 +64,32 @@ class BatchProposals:
         depths = [f.depth for f in frames]
         if not self._cuda:
             return self.propose_depth(np.stack(depths), camera)
+        for k, d in enumerate(depths):
+            if d.shape != depths[0].shape or not np.issubdtype(d.dtype, np.floating):
+                raise ValueError(f"frame {k}: depth must be float metres of frame 0's size {depths[0].shape}, got "
+                                 f"{d.dtype} {d.shape}")
         shape = (len(depths),) + depths[0].shape
         if self._staging is None or self._staging.shape != shape:
-            self._staging = wp.empty(shape, dtype=float, device="cpu", pinned=True)  # page-locked: a fast copy
-        np.stack(depths, out=self._staging.numpy())
-        return self.propose_depth(self._staging, camera)
+            self._staging = wp.empty(shape, dtype=float, device="cpu", pinned=True)  # page-locked: async copies
+            self._frames = wp.empty(shape, dtype=float, device=self.device)
+            self._copies = wp.Stream(self.device)
+        return self._propose(self._checked(self._frames, camera), camera, depths)
 
     def propose_depth(self, depth, camera: CameraModel) -> list[BatchDetection]:
         """Proposals for a (B, H, W) stack of depth images in metres (numpy, or a Warp array: no copy when it
         is on the batch's device), 0 = invalid."""
-        t_start = time.perf_counter()
         d = self._depth_stack(depth, camera)
         b = d.shape[0]
         if b > 1 and not self._cuda:  # one thread: a frame at a time keeps the hash table in cache
             return [det for k in range(b) for det in self.propose_depth(d[k:k + 1], camera)]
-        voxels = self._voxels(self._hash(d, camera), b)
+        return self._propose(d, camera)
+
+    def _propose(self, d: wp.array, camera: CameraModel, host: list | None = None) -> list[BatchDetection]:
+        """Proposals for the depth stack d on the device; with `host` (the frames' depth images) d is filled from
+        them chunk by chunk, each chunk's upload overlapping the hashing of the one before."""
+        t_start = time.perf_counter()
+        b = d.shape[0]
+        voxels = self._voxels(self._hash(d, camera, host), b)
         planes, inliers = self._planes(voxels, b)
         objects = self._objects(voxels, planes, b)
         sizes = voxels["end"].numpy() - voxels["start"].numpy()
@@ -100,7 +112,6 @@ class BatchProposals:
 
     def _depth_stack(self, depth, camera: CameraModel) -> wp.array:
         """The depth stack on the device, checked against the camera and the key's limits."""
-        cfg = self.config
         if not isinstance(depth, wp.array) and not np.issubdtype(np.asarray(depth).dtype, np.floating):
             raise ValueError(f"depth must be float metres, got {np.asarray(depth).dtype}: scale raw sensor units by "
                              "the camera's depth_scale (or pass Frames)")
@@ -110,6 +121,11 @@ class BatchProposals:
             raise ValueError(f"depth must be a (B, H, W) float32 stack, got {d.ndim} dimensions of {d.dtype}")
         if str(d.device) != self.device:
             d = wp.clone(d, device=self.device)
+        return self._checked(d, camera)
+
+    def _checked(self, d: wp.array, camera: CameraModel) -> wp.array:
+        """d, checked against the camera and the key's limits."""
+        cfg = self.config
         b, h, w = d.shape
         if (h, w) != camera.depth.shape:
             raise ValueError(f"depth images are {w}x{h} but the camera says {camera.depth.width}x"
@@ -122,8 +138,10 @@ class BatchProposals:
             raise ValueError(f"max_depth / leaf_size spans {reach:.0f} cells; batch keys hold {MAX_CELL}")
         return d
 
-    def _hash(self, d: wp.array, camera: CameraModel) -> int:
-        """Fill the hash table with the batch's voxels; their number."""
+    def _hash(self, d: wp.array, camera: CameraModel, host: list | None = None) -> int:
+        """Fill the hash table with the batch's voxels; their number. With `host` depth images, the first pass
+        uploads them into d in chunks of UPLOAD_CHUNK frames on a copy stream, hashing each chunk once it is
+        there while the host stacks the next (a pass after the table grew hashes d whole)."""
         cfg, dev, i = self.config, self.device, camera.depth
         b, h, w = d.shape
         lo, hi = (np.asarray(cfg.workspace.box, dtype=np.float32) if cfg.workspace.box is not None
@@ -131,11 +149,31 @@ class BatchProposals:
         table = self._table
         table.reserve(2 * b * 8192)
         run = min(self._run, w)
-        return table.fill(lambda: wp.launch(
-            kb.hash_frames, dim=b * h * -(-w // run),
-            inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / cfg.voxels.leaf_size, cfg.voxels.min_depth,
-                    cfg.voxels.max_depth, cfg.voxels.pixel_stride, run, wp.vec3(*lo), wp.vec3(*hi)],
-            outputs=[table.keys, table.sums, table.counts, table.n_keys], device=dev))
+
+        def launch(frames: wp.array, first: int) -> None:
+            wp.launch(kb.hash_frames, dim=frames.shape[0] * h * -(-w // run),
+                      inputs=[frames, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / cfg.voxels.leaf_size,
+                              cfg.voxels.min_depth, cfg.voxels.max_depth, cfg.voxels.pixel_stride, run,
+                              wp.vec3(*lo), wp.vec3(*hi), first],
+                      outputs=[table.keys, table.sums, table.counts, table.n_keys], device=dev)
+
+        pending = [host]
+
+        def insert() -> None:
+            frames = pending.pop() if pending else None
+            if frames is None:
+                launch(d, 0)
+                return
+            staging, compute = self._staging.numpy(), wp.get_stream(dev)
+            for k0 in range(0, b, UPLOAD_CHUNK):
+                k1 = min(k0 + UPLOAD_CHUNK, b)
+                np.stack(frames[k0:k1], out=staging[k0:k1])
+                with wp.ScopedStream(self._copies):
+                    wp.copy(d[k0:k1], self._staging[k0:k1])
+                compute.wait_event(self._copies.record_event())
+                launch(d[k0:k1], k0)
+
+        return table.fill(insert)
 
     def _voxels(self, n: int, b: int) -> dict:
         """The batch's voxels sorted by key (so by frame): centroids, cells, frames, slots, per-frame ranges."""

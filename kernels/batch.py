@@ -48,11 +48,12 @@ def inside(p: wp.vec3, lo: wp.vec3, hi: wp.vec3):
 @wp.kernel
 def hash_frames(depth: wp.array3d(dtype=float), inv_fx: float, inv_fy: float, cx: float, cy: float,
                 inv_leaf: float, min_depth: float, max_depth: float, stride: int, run: int, lo: wp.vec3,
-                hi: wp.vec3, keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64),
+                hi: wp.vec3, first: int, keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64),
                 counts: wp.array(dtype=wp.int32), n_keys: wp.array(dtype=wp.int32)):
-    """Insert every valid pixel on the stride grid of every frame (depth: (B, H, W) metres) whose point lies in
-    the pass-through box [lo, hi] into its voxel: key, fixed-point coordinate sums and pixel count. Each
-    thread walks a run of `run` pixels along a row and adds to the table when the voxel changes."""
+    """Insert every valid pixel on the stride grid of every frame (depth: (B, H, W) metres, frames first,
+    first + 1, ... of the batch) whose point lies in the pass-through box [lo, hi] into its voxel: key,
+    fixed-point coordinate sums and pixel count. Each thread walks a run of `run` pixels along a row and adds
+    to the table when the voxel changes."""
     t = wp.tid()
     height = depth.shape[1]
     width = depth.shape[2]
@@ -73,7 +74,8 @@ def hash_frames(depth: wp.array3d(dtype=float), inv_fx: float, inv_fy: float, cx
         if z >= min_depth and z <= max_depth:
             p = deproject_pixel(u, v, z, inv_fx, inv_fy, cx, cy)
             if inside(p, lo, hi):
-                key = pack_frame_key(f, cell(p[0] * inv_leaf), cell(p[1] * inv_leaf), cell(p[2] * inv_leaf))
+                key = pack_frame_key(first + f, cell(p[0] * inv_leaf), cell(p[1] * inv_leaf),
+                                     cell(p[2] * inv_leaf))
                 if key != cur_key:
                     if n > 0:
                         flush_voxel(sums, counts, cur_slot, total[0], total[1], total[2], n)

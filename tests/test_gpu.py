@@ -208,3 +208,23 @@ def test_cuda_device_path_equals_cpu_in_key_order(frame):
     np.testing.assert_array_equal(gpu.labels, cpu.labels)
     for x, y in zip(gpu.objects, cpu.objects):
         np.testing.assert_allclose(x.position, y.position, atol=1e-6)
+
+
+@needs_cuda
+def test_batch_from_host_frames_in_chunks_equals_cpu(samples):
+    """A batch of host frames larger than one upload chunk (uploads overlapped with hashing) gives each frame
+    the CPU's proposals, frame by frame in order."""
+    from geomdet.batch import UPLOAD_CHUNK, BatchProposals
+    from geomdet.cli.bench import load_frames, repeat_frames
+
+    frames = repeat_frames(load_frames(samples, CameraModel.load(samples / "camera.json")), 2 * UPLOAD_CHUNK + 3)
+    cpu = BatchProposals(device="cpu")(frames[:7])
+    gpu = BatchProposals(device="cuda:0")
+    for _ in range(2):  # buffers reused on the second call
+        out = gpu(frames)
+        assert len(out) == len(frames)
+        for k, b in enumerate(out):
+            a = cpu[k % 7]
+            assert [o.n_voxels for o in a.objects] == [o.n_voxels for o in b.objects]
+            assert [o.box for o in a.objects] == [o.box for o in b.objects]
+            assert a.plane.n_inliers == b.plane.n_inliers
