@@ -11,6 +11,9 @@ arrays.
 """
 from __future__ import annotations
 
+import contextlib
+import threading
+
 import numpy as np
 import warp as wp
 
@@ -56,7 +59,13 @@ class FrameVoxels:
     graphs: capture the per-frame launch sequence once per frame shape and parameters and replay it (default:
     on CUDA devices); where capture fails the launches run one by one (`graph_error` says why).
     After each call `device_ms` is the device time of the frame's launches (CUDA events; None on the CPU).
+
+    On a GPU the launches and the copies run on a stream of the instance's own, so that pipelines in several
+    threads (the service's workers) neither join each other's captures nor wait on each other's frames; one
+    capture runs at a time in the process.
     """
+
+    _capture_lock = threading.Lock()  # Warp keeps one capture state per device
 
     def __init__(self, device: str = "cuda:0", graphs: bool | None = None):
         wp.init()
@@ -69,6 +78,7 @@ class FrameVoxels:
         self._params = None
         self._graph = None
         self._fallback: VoxelHasher | None = None
+        self._stream = wp.Stream(self.device) if self._cuda else None
 
     def __call__(self, depth, intrinsics: Intrinsics, leaf: float, min_depth: float = VoxelConfig.min_depth,
                  max_depth: float = VoxelConfig.max_depth, stride: int = 1) -> VoxelCloud:
@@ -85,15 +95,16 @@ class FrameVoxels:
                   intrinsics.cy)
         if params != self._params:
             self._params, self._graph = params, None
-        self._load(depth)
-        start = end = None
-        if self._cuda:
-            start, end = wp.Event(self.device, enable_timing=True), wp.Event(self.device, enable_timing=True)
-            wp.record_event(start)
-        self._replay()
-        if end is not None:
-            wp.record_event(end)
-        n, overflow = (int(x) for x in self._n_keys.numpy())  # the frame's one wait
+        with wp.ScopedStream(self._stream) if self._cuda else contextlib.nullcontext():
+            self._load(depth)
+            start = end = None
+            if self._cuda:
+                start, end = wp.Event(self.device, enable_timing=True), wp.Event(self.device, enable_timing=True)
+                self._stream.record_event(start)
+            self._replay()
+            if end is not None:
+                self._stream.record_event(end)
+            n, overflow = (int(x) for x in self._n_keys.numpy())  # the frame's one wait (this stream's)
         self.device_ms = wp.get_event_elapsed_time(start, end) if end is not None else None
         if overflow:  # a probe run past MAX_PROBES: the growing table of the host path takes the frame
             if self._fallback is None:
@@ -101,11 +112,12 @@ class FrameVoxels:
             return self._fallback(np.asarray(depth.numpy() if isinstance(depth, wp.array) else depth), intrinsics,
                                   leaf, min_depth, max_depth, stride)
         copy = (lambda a: a.numpy()) if self._cuda else (lambda a: np.array(a.numpy()))  # host buffers get reused
-        return DeviceVoxelCloud(
-            centroids=copy(self._centroids[:n]).reshape(-1, 3), counts=copy(self._counts[:n]),
-            grid=copy(self._grid[:n]).reshape(-1, 3), leaf=float(leaf), wp_centroids=self._centroids[:n],
-            wp_grid=self._grid[:n], wp_keys=self._keys, wp_slot_voxel=self._slot_voxel,
-            wp_pixel_slot=self._pixel_slot)
+        with wp.ScopedStream(self._stream) if self._cuda else contextlib.nullcontext():
+            return DeviceVoxelCloud(
+                centroids=copy(self._centroids[:n]).reshape(-1, 3), counts=copy(self._counts[:n]),
+                grid=copy(self._grid[:n]).reshape(-1, 3), leaf=float(leaf), wp_centroids=self._centroids[:n],
+                wp_grid=self._grid[:n], wp_keys=self._keys, wp_slot_voxel=self._slot_voxel,
+                wp_pixel_slot=self._pixel_slot)
 
     def _allocate(self, shape: tuple, stride: int) -> None:
         """Buffers for frames of this shape and stride (the graph refers to them: it is captured anew)."""
@@ -154,15 +166,15 @@ class FrameVoxels:
             self._launches()
             return
         if self._graph is None:
+            self._launches()  # the frame itself, and any first-use allocation (sort scratch) before the capture
             try:
-                with wp.ScopedCapture(device=self.device) as capture:
+                with self._capture_lock, wp.ScopedCapture(device=self.device, stream=self._stream) as capture:
                     self._launches()
                 self._graph = capture.graph
             except Exception as e:  # capture unsupported here (driver, CPU replay of an operation): launch directly
                 self.graphs, self.graph_error = False, f"{type(e).__name__}: {e}"
-                self._launches()
-                return
-        wp.capture_launch(self._graph)
+            return
+        wp.capture_launch(self._graph, stream=self._stream)
 
     def _launches(self) -> None:
         """Hash every valid pixel, compact the occupied slots, sort them by key, finish the voxels: fixed

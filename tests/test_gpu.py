@@ -228,3 +228,25 @@ def test_batch_from_host_frames_in_chunks_equals_cpu(samples):
             assert [o.n_voxels for o in a.objects] == [o.n_voxels for o in b.objects]
             assert [o.box for o in a.objects] == [o.box for o in b.objects]
             assert a.plane.n_inliers == b.plane.n_inliers
+
+
+@needs_cuda
+def test_device_path_in_threads(samples):
+    """Pipelines in two threads (the service's workers) capture and replay their own graphs on their own streams:
+    each frame's objects are those of one pipeline alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from geomdet.cli.bench import load_frames
+
+    frames = load_frames(samples, CameraModel.load(samples / "camera.json"))
+    alone = [[o.to_dict() for o in Pipeline(device="cuda:0").detect(f).objects] for f in frames]
+    workers = [Pipeline(device="cuda:0") for _ in range(2)]
+
+    def run(k):
+        return [[o.to_dict() for o in workers[k].detect(f).objects] for f in frames * 3]
+
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(run, range(2)))
+    for r in results:
+        assert r == alone * 3
+    assert all(w._hasher.graph_error is None for w in workers)
