@@ -48,6 +48,8 @@ class Pipeline:
     boxes; extents: table-frame sizes in metres) and an optional ``border`` attribute (e.g.
     geomdet.recognition.Classifier); without one every object is labelled ``object``.
 
+    On a GPU a geomdet Classifier runs there too where JAX has that GPU (geomdet.device_recognition).
+
     voxels: the voxel stage, a callable like geomdet.proposals.voxels.VoxelHasher (default: on a GPU
     geomdet.device_path.FrameVoxels, which keeps the frame on the device and replays its launches from a graph;
     on the CPU a VoxelHasher).
@@ -66,6 +68,10 @@ class Pipeline:
             cv2.setNumThreads(int(opencv_threads))
         self.config = config or ProposalConfig()
         self.device = str(wp.get_device(device))
+        if classifier is not None and wp.get_device(self.device).is_cuda:  # crops and CNN on the same GPU
+            from .device_recognition import on_gpu
+
+            classifier = on_gpu(classifier, wp.get_device(self.device).ordinal)
         self.classifier = classifier
         if voxels is None:
             voxels = FrameVoxels(self.device) if wp.get_device(self.device).is_cuda else VoxelHasher(self.device)

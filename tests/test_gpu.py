@@ -250,3 +250,43 @@ def test_device_path_in_threads(samples):
     for r in results:
         assert r == alone * 3
     assert all(w._hasher.graph_error is None for w in workers)
+
+
+BOXES = [[10, 20, 200, 300], [100, 100, 130, 140], [300, 200, 364, 264], [0, 0, 640, 480], [50, 60, 51, 61],
+         [600, 400, 700, 500]]
+
+
+def test_crop_weights_resize_like_opencv(frame):
+    """Crops resized by weight matrices equal OpenCV's resize of the cut crop: area averaging exact up to the
+    rounding of a sum at .5, bilinear within OpenCV's 11-bit fixed point (1 level)."""
+    from geomdet.device_recognition import crop_weights
+    from geomdet.recognition.preprocess import cut, resize
+
+    h, w = frame.color.shape[:2]
+    for box in BOXES:
+        ref = resize(cut(frame.color, box), 64).astype(np.float64)
+        rows, cols = crop_weights(box, h, w, 64)
+        ours = np.round(np.einsum("th,hwc,sw->tsc", rows, frame.color.astype(np.float64), cols))
+        assert np.abs(ours - ref).max() <= 1
+        assert (ours != ref).mean() < 0.15
+    assert crop_weights([5, 5, 5, 9], h, w, 64) is None
+
+
+def test_device_classifier_scores_like_onnxruntime(frame):
+    """The JAX rebuild of the shipped ONNX classifier, fed crops resized on the device, gives onnxruntime's scores
+    on the host path's crops and the same decisions (JAX's default device: the GPU where there is one)."""
+    from geomdet.device_recognition import DeviceClassifier
+    from geomdet.recognition import Classifier
+    from geomdet.recognition.preprocess import batch
+
+    host = Classifier.load("default")
+    dev = DeviceClassifier(host)
+    det = Pipeline(device="cpu").detect(frame)
+    crops, ext = [o.crop for o in det.objects] + BOXES, [o.extent for o in det.objects] + [None] * len(BOXES)
+    images, valid = batch(frame.color, crops, host.input_size)
+    ref = host.scores(images[valid])
+    ours, ours_valid = dev.scores(frame.color, crops)
+    np.testing.assert_array_equal(ours_valid, valid)
+    np.testing.assert_allclose(ours["probs"], ref["probs"], atol=1e-3)
+    np.testing.assert_allclose(ours["cosine"], ref["cosine"], atol=5e-3)  # bilinear crops 1 level apart
+    assert [x[0] for x in dev.classify(frame.color, crops, ext)] == [x[0] for x in host.classify(frame.color, crops, ext)]
