@@ -144,6 +144,7 @@ def run(args) -> int:
         result["device_voxels_ms"] = med(device_voxels_ms)
         result["voxel_graph"] = getattr(pipe._hasher, "graphs", None)
         result["voxel_graph_error"] = getattr(pipe._hasher, "graph_error", None)
+        result["classifier"] = type(pipe.classifier).__name__ if pipe.classifier is not None else None
     if not args.no_open3d:
         result["speedup"] = {s: theirs[s] and med(theirs[s]) / med(ours[s]) for s in theirs}
         result["speedup"]["matched"] = med(theirs["total"]) / med(matched)
@@ -183,9 +184,11 @@ def run(args) -> int:
             d, c = result["geomdet_ms"][s], result["host_cpu_ms"][s]
             if d or s == "total":
                 print(f"{s:10s} {d:11.2f} {c:12.2f} {c / d if d else float('nan'):7.2f}x")
-        graph = "replayed from a graph" if result["voxel_graph"] else f"launched one by one ({result['voxel_graph_error']})"
-        print(f"voxel stage on {pipe.device}: {result['device_voxels_ms']:.3f} ms device time (CUDA events), "
-              f"{graph}")
+        graph = ("replayed from a graph" if result["voxel_graph"]
+                 else f"launched one by one ({result['voxel_graph_error']})")
+        dv = result["device_voxels_ms"]
+        print(f"voxel stage on {pipe.device}: {dv if dv is None else round(dv, 3)} ms device time (CUDA events), "
+              f"{graph}; classifier: {result['classifier']}")
     print(f"geomdet {result['geomdet_fps']:.0f} frames/s, {result['objects_per_frame']:.0f} objects/frame median"
           + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
     if args.batch:
@@ -209,7 +212,7 @@ def host_baseline(pipe, cfg, frames: list[Frame]):
 
     if not wp.get_device(pipe.device).is_cuda:
         return None
-    host = Pipeline(cfg, device="cpu", classifier=pipe.classifier)
+    host = Pipeline(cfg, device="cpu", classifier=getattr(pipe.classifier, "base", pipe.classifier))  # the host one
     host.warmup()
     for f in frames:
         host.detect(f)
