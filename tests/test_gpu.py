@@ -277,7 +277,7 @@ def test_device_classifier_scores_like_onnxruntime(frame):
     on the host path's crops and the same decisions (JAX's default device: the GPU where there is one)."""
     from geomdet.device_recognition import DeviceClassifier
     from geomdet.recognition import Classifier
-    from geomdet.recognition.preprocess import batch
+    from geomdet.recognition.preprocess import batch, clamp_box
 
     host = Classifier.load("default")
     dev = DeviceClassifier(host)
@@ -287,6 +287,11 @@ def test_device_classifier_scores_like_onnxruntime(frame):
     ref = host.scores(images[valid])
     ours, ours_valid = dev.scores(frame.color, crops)
     np.testing.assert_array_equal(ours_valid, valid)
-    np.testing.assert_allclose(ours["probs"], ref["probs"], atol=1e-3)
-    np.testing.assert_allclose(ours["cosine"], ref["cosine"], atol=5e-3)  # bilinear crops 1 level apart
+    h, w = frame.color.shape[:2]
+    sizes = np.array([np.diff(np.reshape(clamp_box(b, w, h), (2, 2)), axis=0)[0] for b in crops])[valid]
+    area = np.all(sizes >= host.input_size, axis=1)  # the rest bilinear: OpenCV's 11-bit weights, 1 level apart
+    assert area.sum() >= len(det.objects) and (~area).any()
+    np.testing.assert_allclose(ours["probs"][area], ref["probs"][area], atol=1e-3)
+    np.testing.assert_allclose(ours["probs"][~area], ref["probs"][~area], atol=1e-2)
+    np.testing.assert_allclose(ours["cosine"], ref["cosine"], atol=5e-3)
     assert [x[0] for x in dev.classify(frame.color, crops, ext)] == [x[0] for x in host.classify(frame.color, crops, ext)]
