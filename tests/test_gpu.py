@@ -145,6 +145,10 @@ def test_frame_voxels_replay_takes_each_frame(samples, device):
     half = Intrinsics(i.width // 2, i.height // 2, i.fx / 2, i.fy / 2, i.cx / 2, i.cy / 2)
     assert_same_voxels(fv(small, half, 0.01), host(small, half, 0.01))
     assert_same_voxels(fv(frames[1].depth, cam.depth, 0.01), host(frames[1].depth, cam.depth, 0.01))
+    on_device = wp.array(frames[0].depth, dtype=float, device=device)  # a frame already on the device: no upload
+    assert_same_voxels(fv(on_device, cam.depth, 0.01), host(frames[0].depth, cam.depth, 0.01))
+    with pytest.raises(ValueError, match="float32"):
+        fv(wp.array(frames[0].depth.astype(np.float64), dtype=wp.float64, device=device), cam.depth, 0.01)
 
 
 def test_frame_voxels_reject_bad_depth():
