@@ -298,4 +298,5 @@ def test_device_classifier_scores_like_onnxruntime(frame):
     np.testing.assert_allclose(ours["probs"][area], ref["probs"][area], atol=1e-3)
     np.testing.assert_allclose(ours["probs"][~area], ref["probs"][~area], atol=1e-2)
     np.testing.assert_allclose(ours["cosine"], ref["cosine"], atol=5e-3)
-    assert [x[0] for x in dev.classify(frame.color, crops, ext)] == [x[0] for x in host.classify(frame.color, crops, ext)]
+    labels = lambda c: [x[0] for x in c.classify(frame.color, crops, ext)]
+    assert labels(dev) == labels(host)

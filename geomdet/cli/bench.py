@@ -179,7 +179,8 @@ def run(args) -> int:
         print(f"{'matched':10s} {result['geomdet_matched_ms']:11.2f} {result['open3d_ms']['total']:10.2f} "
               f"{result['speedup']['matched']:6.1f}x   (voxels+plane+cluster: the stages both run)")
     if host is not None:
-        print(f"{'stage':10s} {pipe.device + ' ms':>11s} {'host cpu ms':>12s} {'cpu/dev':>8s}   (same frames, same run)")
+        print(f"{'stage':10s} {pipe.device + ' ms':>11s} {'host cpu ms':>12s} {'cpu/dev':>8s}"
+              "   (same frames, same run)")
         for s in STAGES:
             d, c = result["geomdet_ms"][s], result["host_cpu_ms"][s]
             if d or s == "total":
