@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 
-from .recognition.classifier import UNKNOWN
+from .recognition.classifier import UNKNOWN, checked_inputs
 from .recognition.preprocess import clamp_box
 
 MIN_SLOTS = 4  # crops per batch are padded to a power of two (at least this), so few shapes get compiled
@@ -156,12 +156,7 @@ class DeviceClassifier:
 
     def classify(self, color: np.ndarray, crops, extents=None) -> list[tuple[str, float, bool]]:
         """As geomdet.recognition.Classifier.classify, the crops scored on the device in one batch."""
-        color = np.asarray(color)
-        if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
-            raise ValueError(f"colour image must be HxWx3 uint8 RGB, got {color.dtype} {color.shape}")
-        crops = list(crops)
-        if extents is not None and len(extents) != len(crops):
-            raise ValueError(f"got {len(extents)} extents for {len(crops)} crops")
+        color, crops = checked_inputs(color, crops, extents)
         if not crops:
             return []
         res, valid = self.scores(color, crops)

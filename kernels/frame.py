@@ -3,7 +3,7 @@ fixed-size buffer, whose live length (the voxel count) is read on the device, so
 frame has the same shape every frame and can be captured once as a graph."""
 import warp as wp
 
-from .voxel import unpack_key, voxel_centroid
+from .voxel import finish_voxel
 
 PAD_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))  # sorts after every packed key (keys are < 2**63 - 1)
 
@@ -17,13 +17,8 @@ def finish_voxels_bounded(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(
     """geomdet.kernels.voxel.finish_voxels for the first n_keys[0] of a fixed-size, key-sorted list: voxel i
     gets its centroid (metres), pixel count and grid cell, and its slot maps back to i."""
     i = wp.tid()
-    if i >= n_keys[0]:
-        return
-    s = voxel_slot[order[i]]
-    centroids[i] = voxel_centroid(sums, counts, s)
-    voxel_count[i] = counts[s]
-    voxel_grid[i] = unpack_key(keys[s])
-    slot_voxel[s] = i
+    if i < n_keys[0]:
+        finish_voxel(i, order, voxel_slot, keys, sums, counts, slot_voxel, centroids, voxel_count, voxel_grid)
 
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})

@@ -48,6 +48,20 @@ def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
         crease[i] = 1
 
 
+@wp.func
+def any_neighbour_set(mask: wp.array(dtype=wp.int32), g: wp.vec3i, dense: wp.array3d(dtype=wp.int32)):
+    """Whether a voxel in one of the 26 cells around dense-grid cell g is set in mask."""
+    lo = window_lo(g, 1)
+    hi = window_hi(dense, g, 1)
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                j = dense[x, y, z]
+                if j >= 0 and mask[j] != 0:
+                    return True
+    return False
+
+
 @wp.kernel
 def dilate(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask_in: wp.array(dtype=wp.int32),
            origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), mask_out: wp.array(dtype=wp.int32)):
@@ -57,16 +71,8 @@ def dilate(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask
     mask_out[i] = mask_in[i]
     if mask_in[i] != 0:
         return
-    g = grid[i] - origin
-    lo = window_lo(g, 1)
-    hi = window_hi(dense, g, 1)
-    for x in range(lo[0], hi[0] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for z in range(lo[2], hi[2] + 1):
-                j = dense[x, y, z]
-                if j >= 0 and mask_in[j] != 0:
-                    mask_out[i] = 1
-                    return
+    if any_neighbour_set(mask_in, grid[i] - origin, dense):
+        mask_out[i] = 1
 
 
 @wp.kernel
@@ -101,13 +107,5 @@ def dilate_within(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
     mask_out[i] = mask_in[i]
     if mask_in[i] != 0 or within[i] == 0:
         return
-    g = grid[i] - origin
-    lo = window_lo(g, 1)
-    hi = window_hi(dense, g, 1)
-    for x in range(lo[0], hi[0] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for z in range(lo[2], hi[2] + 1):
-                j = dense[x, y, z]
-                if j >= 0 and mask_in[j] != 0:
-                    mask_out[i] = 1
-                    return
+    if any_neighbour_set(mask_in, grid[i] - origin, dense):
+        mask_out[i] = 1

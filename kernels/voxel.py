@@ -200,17 +200,25 @@ def voxel_centroid(sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.i
                    float(wp.float64(sums[slot, 2]) * inv))
 
 
+@wp.func
+def finish_voxel(i: int, order: wp.array(dtype=wp.int32), voxel_slot: wp.array(dtype=wp.int32),
+                 keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
+                 slot_voxel: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
+                 voxel_count: wp.array(dtype=wp.int32), voxel_grid: wp.array(dtype=wp.vec3i)):
+    """Voxel i of the key-sorted list gets its centroid (metres), pixel count and grid cell; its slot maps back to i."""
+    s = voxel_slot[order[i]]
+    centroids[i] = voxel_centroid(sums, counts, s)
+    voxel_count[i] = counts[s]
+    voxel_grid[i] = unpack_key(keys[s])
+    slot_voxel[s] = i
+
+
 @wp.kernel
 def finish_voxels(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(dtype=wp.int32),
                   keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
                   slot_voxel: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
                   voxel_count: wp.array(dtype=wp.int32), voxel_grid: wp.array(dtype=wp.vec3i)):
     """Voxel i (sorted by key) gets its centroid (metres), pixel count and grid coordinate; its slot maps back to i."""
-    i = wp.tid()
-    s = voxel_slot[order[i]]
-    centroids[i] = voxel_centroid(sums, counts, s)
-    voxel_count[i] = counts[s]
-    voxel_grid[i] = unpack_key(keys[s])
-    slot_voxel[s] = i
+    finish_voxel(wp.tid(), order, voxel_slot, keys, sums, counts, slot_voxel, centroids, voxel_count, voxel_grid)
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})

@@ -124,6 +124,17 @@ def decide(classes, rule: OpenSetRule, probs: np.ndarray, cosine: np.ndarray | N
     return out
 
 
+def checked_inputs(color, crops, extents=None) -> tuple[np.ndarray, list]:
+    """(colour image, crop list) for `Classifier.classify`; ValueError naming what is wrong with them."""
+    color = np.asarray(color)
+    if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
+        raise ValueError(f"colour image must be HxWx3 uint8 RGB, got {color.dtype} {color.shape}")
+    crops = list(crops)
+    if extents is not None and len(extents) != len(crops):
+        raise ValueError(f"got {len(extents)} extents for {len(crops)} crops")
+    return color, crops
+
+
 class Classifier:
     """A trained model directory, ready to classify crops.
 
@@ -201,12 +212,7 @@ class Classifier:
         pipeline's ``DetectedObject.extent``); enables the size check of the open-set rule.
         Returns (label, score, known) per crop; rejected or empty crops come back ("unknown", score, False).
         """
-        color = np.asarray(color)
-        if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
-            raise ValueError(f"colour image must be HxWx3 uint8 RGB, got {color.dtype} {color.shape}")
-        crops = list(crops)
-        if extents is not None and len(extents) != len(crops):
-            raise ValueError(f"got {len(extents)} extents for {len(crops)} crops")
+        color, crops = checked_inputs(color, crops, extents)
         if not crops:
             return []
         images, valid = batch(color, crops, self.input_size)
