@@ -218,7 +218,9 @@ def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objec
         with DetectClient("cam0", connect=[served.endpoint]) as client:
             client.wait_for_service(timeout=120)
             seen, deadline = set(), time.monotonic() + 120
-            for _ in range(20):
+            # polled at ~20 Hz until every frame was seen: a repeat of the latest frame is answered at once (one
+            # detect per published frame), so a fixed number of queries can all fall within one frame
+            while len(seen) < 3 and time.monotonic() < deadline:
                 while True:  # the replay's first frame can come after the service's token (the bag opens first)
                     try:
                         r = client.detect_latest(timeout=20, max_age=5.0)
@@ -231,8 +233,7 @@ def test_serve_replay_of_a_bag_answers_detect_latest(tmp_path, frames, png_objec
                 assert [o.label for o in r.objects] == ["object"] * len(png_objects[k])
                 assert [list(o.box) for o in r.objects] == [o["box"] for o in png_objects[k]]
                 seen.add(k)
-                if len(seen) == 3:
-                    break
+                time.sleep(0.05)
             assert seen == {0, 1, 2}
         served.proc.terminate()
         assert served.proc.wait(timeout=60) == 0
