@@ -82,15 +82,12 @@ async def _task(client, payloads, k: int, cfg: LoadConfig, t0: float, t_end: flo
             await _one(client, payloads[i % len(payloads)], t0, cfg.timeout, out)
             i += cfg.clients
         return
-    period = cfg.clients / cfg.rate
-    t_next = t0 + k / cfg.rate
-    while t_next < t_end:
-        await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
-        job = asyncio.create_task(_one(client, payloads[i % len(payloads)], t0, cfg.timeout, out))
+    sends = round((t_end - t0) * cfg.rate)  # query j of all goes at t0 + j / rate: exactly rate x seconds of them
+    for j in range(k, sends, cfg.clients):
+        await asyncio.sleep(max(0.0, t0 + j / cfg.rate - time.perf_counter()))
+        job = asyncio.create_task(_one(client, payloads[j % len(payloads)], t0, cfg.timeout, out))
         pending.add(job)
         job.add_done_callback(pending.discard)
-        i += cfg.clients
-        t_next += period
 
 
 async def _phase(client, payloads, cfg: LoadConfig, seconds: float, progress=None) -> tuple[list[Sample], float]:
