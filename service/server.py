@@ -212,11 +212,11 @@ class DetectService:
 
     # -- workers ---------------------------------------------------------------------------------------
 
-    def _work(self, pipeline) -> None:
+    def _work(self, worker) -> None:
         while (job := self._jobs.get()) is not None:
             query, key, t_arrival = job
             try:
-                self._answer(pipeline, query, key, t_arrival)
+                self._answer(worker, query, key, t_arrival)
             except Exception as e:  # a bug must cost one reply, never the worker
                 log.exception("unexpected failure answering a detect query")
                 # the exception's text stays in the log: it may name files and build paths of this host
@@ -522,6 +522,11 @@ class ViewedPipeline:
         return det
 
 
+def threads_per_worker(n: int) -> int:
+    """onnxruntime threads for each of n workers: the CPU cores split between them, at least one."""
+    return max(1, (os.cpu_count() or 1) // n)
+
+
 def build_pipelines(n: int, device: str, model: str | None, config=None, threads: int | None = None) -> list:
     """n warmed-up pipelines on ``device`` with ProposalConfig ``config`` (None: defaults) sharing one classifier
     (or none) with ``threads`` onnxruntime threads (None: the CPU cores split between the workers). Raises
@@ -529,7 +534,7 @@ def build_pipelines(n: int, device: str, model: str | None, config=None, threads
     from geomdet.pipeline import Pipeline, ProposalConfig
 
     config = config or ProposalConfig()
-    threads = threads if threads is not None else max(1, (os.cpu_count() or 1) // n)
+    threads = threads if threads is not None else threads_per_worker(n)
     classifier = load_classifier(model, threads=threads) if model else None
     try:
         pipelines = [Pipeline(config, device=device, classifier=classifier) for _ in range(n)]
@@ -541,10 +546,10 @@ def build_pipelines(n: int, device: str, model: str | None, config=None, threads
 
 def start_workers(n: int, device: str, model: str | None, config, calibration: CameraModel | None,
                   limits: WireLimits) -> list[ProcessWorker]:
-    """n worker processes, each with a warmed-up pipeline and a one-thread classifier (n processes share the
-    cores), started side by side. Raises ValueError with the first one's reason when any fails to start."""
-    spec = PipelineSpec(device, model, config.to_dict() if config is not None else None,
-                        max(1, (os.cpu_count() or 1) // n))
+    """n worker processes, each with a warmed-up pipeline whose classifier gets its share of the CPU cores
+    (`threads_per_worker`), started side by side. Raises ValueError with the first one's reason when any fails to
+    start."""
+    spec = PipelineSpec(device, model, config.to_dict() if config is not None else None, threads_per_worker(n))
     workers = [ProcessWorker(spec, calibration, limits) for _ in range(n)]
     errors: list[Exception] = []
 

@@ -38,7 +38,8 @@ def run(args) -> int:
 
     from ..evaluation.real import LabelError, load_labels
     from ..recognition import modelfile
-    from ..recognition.calibrate import class_meshes, fit_tolerance, leave_one_out, real_views, score_rule, ycb_number
+    from ..recognition.calibrate import (class_meshes, fit_tolerance, fitting_views, leave_one_out, real_views,
+                                         score_rule, ycb_number)
     from ..recognition.classifier import Classifier, resolve_model_dir
     from ..recognition.sizes import mesh_dims
 
@@ -62,8 +63,8 @@ def run(args) -> int:
         return 2
     shrink_arg = None if min(args.shrink) < 0 else (tuple(args.shrink) if len(args.shrink) == 3 else args.shrink[0])
     try:
-        shrink, grow = fit_tolerance([v for v in views if v["class"] in info.classes], number_dims, by_number,
-                                     args.accept, shrink_arg, args.min_iou)
+        known = [v for v in views if v["class"] in info.classes]
+        shrink, grow = fit_tolerance(known, number_dims, by_number, args.accept, shrink_arg, args.min_iou)
     except ValueError as e:
         print(f"geomdet calibrate: error: {e}", file=sys.stderr)
         return 2
@@ -75,8 +76,7 @@ def run(args) -> int:
         level = float(np.quantile(own, 1.0 - args.cosine_accept))
         rule = modelfile.OpenSetRule(rule.min_prob, min(rule.min_cosine, level), rule.extent_margin, rule.extents,
                                      rule.class_cosine, dims, (shrink, grow))
-    fit_views = sum(by_number.get(ycb_number(v["ycb"])) == v["class"] and v["iou"] >= args.min_iou for v in views
-                    if v["class"] in info.classes)
+    fit_views = len(fitting_views(known, by_number, args.min_iou))
     scored = score_rule(views, info.classes, rule, dims)
     report = {"fit_views": fit_views, "min_iou": args.min_iou, "shrink": shrink, "grow": round(grow, 4),
               "size_false_reject": scored["size_false_reject"], "rule_false_reject": scored["rule_false_reject"],

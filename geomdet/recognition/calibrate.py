@@ -86,12 +86,18 @@ def real_views(frames, labels, set_names, model: str, config=None) -> list[dict]
     return views
 
 
+def fitting_views(views, class_of_number: dict, min_iou: float) -> list[dict]:
+    """The real views the size gate is fitted on: objects whose mesh is their class's and whose proposal is the
+    object alone (box IoU >= min_iou)."""
+    return [v for v in views if class_of_number.get(ycb_number(v["ycb"])) == v["class"] and v["iou"] >= min_iou]
+
+
 def fit_tolerance(views, dims_by_number: dict, class_of_number: dict, accept: float, shrink, min_iou: float):
-    """(shrink, grow) of the size gate from the real views of known-class objects with a mesh whose proposal is
-    the object alone (box IoU >= min_iou); shrink None: fitted too. Raises ValueError without such views."""
+    """(shrink, grow) of the size gate from the `fitting_views` of known-class views; shrink None: fitted too.
+    Raises ValueError without such views."""
     from .sizes import calibrate
 
-    fit = [v for v in views if class_of_number.get(ycb_number(v["ycb"])) == v["class"] and v["iou"] >= min_iou]
+    fit = fitting_views(views, class_of_number, min_iou)
     if not fit:
         raise ValueError("no matched known-class object with a mesh in these frames")
     return calibrate([v["extent"] for v in fit], [dims_by_number[ycb_number(v["ycb"])] for v in fit], accept,

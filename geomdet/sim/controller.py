@@ -61,8 +61,8 @@ def plan_grasp(obj: Detection, plane: Plane, others=(), clearance: float = 0.12,
 
 def approaches(normal, tilts=(np.radians(25.0), np.radians(40.0)), azimuths: int = 8) -> list[np.ndarray]:
     """Approach directions for the cup (unit vectors, base frame): straight down the table's unit ``normal``
-    first, then
-    tilted from it by each of ``tilts`` (radians) toward ``azimuths`` evenly spaced directions along the table.
+    first, then tilted from it by each of ``tilts`` (radians) toward ``azimuths`` evenly spaced directions along
+    the table.
     A tilted approach keeps the hand, which trails behind the cup, off the neighbours on the other side; the
     cup still meets an upward face within the seal's 45 degrees."""
     n = np.asarray(normal, dtype=np.float64)
@@ -155,11 +155,8 @@ def choose(result: DetectResult, failed: list[np.ndarray], radius: float = 0.03)
     failed picks within ``radius`` metres of their position (``failed``: where picks failed), so that an object
     the hand could not reach past a neighbour waits until the neighbour is gone, and among those the ones no
     taller neighbour crowds (`crowded`) first; never one that failed twice."""
-    def fails(o: Detection) -> int:
-        return failures_at(o, failed, radius)
-
     objs = result.objects
-    ranked = [(fails(o), result.plane is not None and crowded(o, objs, result.plane), o.distance, i)
+    ranked = [(failures_at(o, failed, radius), result.plane is not None and crowded(o, objs, result.plane), o.distance, i)
               for i, o in enumerate(objs)]
     best = min((r for r in ranked if r[0] < 2), default=None)
     return None if best is None else objs[best[3]]
