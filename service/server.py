@@ -20,6 +20,7 @@ import signal
 import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import zenoh
@@ -40,6 +41,9 @@ STALL_CLOSE_MS = 500
 """A peer that stops reading its socket holds a blocking message (a reply, a declaration) at most this long (ms)
 before zenoh closes its link, instead of zenoh's 5 s, so it cannot hold up a worker and every other client."""
 JSON = zenoh.Encoding.APPLICATION_JSON
+REPLY_THREADS = 8
+"""Threads that send the workers' replies: a reply blocked by a peer that stops reading holds one of them (until
+zenoh closes that link), never a worker, so other clients' queries go on being computed and answered."""
 LATEST_REPLIES = 16
 """Distinct parameter sets (classes, min_score, frame) whose detect_latest reply is kept for the latest frame."""
 
@@ -83,6 +87,7 @@ class DetectService:
         self._closing = False
         self._declared: list = []
         self._workers: list[threading.Thread] = []
+        self._replier = ThreadPoolExecutor(REPLY_THREADS, thread_name_prefix="geomdet-reply")
         self._started = time.time()
         self._compute_s: deque = deque(maxlen=64)  # recent seconds a worker took per answered query
         self._latest_replies: tuple = (None, {})  # (latest frame, {params: reply body}) of detect_latest
@@ -118,6 +123,7 @@ class DetectService:
             t.join(max(0.0, deadline - time.monotonic()))
         if any(t.is_alive() for t in self._workers):
             log.warning("a worker is still busy after %g s; closing anyway", timeout)
+        self._replier.shutdown(wait=True)  # every computed reply sent (a stalled link holds one STALL_CLOSE_MS)
         self._undeclare(reversed(self._declared[:-1]))
         for worker in self._pipelines:
             worker.close()
@@ -220,7 +226,8 @@ class DetectService:
             except Exception as e:  # a bug must cost one reply, never the worker
                 log.exception("unexpected failure answering a detect query")
                 # the exception's text stays in the log: it may name files and build paths of this host
-                self._reply_err(query, "internal", f"unexpected failure ({type(e).__name__}); see the service log")
+                self._send(self._reply_err, query, "internal",
+                           f"unexpected failure ({type(e).__name__}); see the service log")
             finally:
                 del query, job  # dropping the query finalizes it (zenoh ends the client's wait)
 
@@ -230,9 +237,9 @@ class DetectService:
         typical = self.typical_compute_s()
         if wait is not None and waited + typical > wait:  # under overload, work only for replies that can arrive
             self.stats.count("expired")
-            return self._reply_err(query, "expired", f"the query waited {waited:.3f} s for a worker; with the "
-                                                     f"{typical:.3f} s a detect typically takes here, its reply would "
-                                                     f"come after the {wait:g} s its client waits")
+            return self._send(self._reply_err, query, "expired",
+                              f"the query waited {waited:.3f} s for a worker; with the {typical:.3f} s a detect "
+                              f"typically takes here, its reply would come after the {wait:g} s its client waits")
         try:
             params = parse_params(query.parameters)
             payload = query.payload
@@ -249,13 +256,31 @@ class DetectService:
                     if not isinstance(job.frame, bytes):
                         self._keep_latest(job, body)
         except (WireError, RequestError) as e:
-            return self._reply_err(query, e.code, e.message)
+            return self._send(self._reply_err, query, e.code, e.message)
         except ValueError as e:  # FrameError and the pipeline's own checks
-            return self._reply_err(query, "bad_frame", str(e))
+            return self._send(self._reply_err, query, "bad_frame", str(e))
         ms = (time.perf_counter() - t_arrival) * 1e3
         body["instance"] = self.instance
         body["timing_ms"].update(service=round(ms, 3), queue=round(waited * 1e3, 3), decode=round(decode_ms, 3))
-        if self._reply(query, key, json.dumps(body).encode()):
+        self._send(self._reply_detect, query, key, json.dumps(body).encode(), ms)
+
+    def _send(self, reply, query: zenoh.Query, *args) -> None:
+        """Have a reply thread call ``reply(query, *args)``; the query is finalized (its client's wait ended) when
+        that thread drops it. A worker never waits for a client's socket."""
+        try:
+            self._replier.submit(self._reply_logged, reply, query, *args)
+        except RuntimeError:  # closed: a worker still busy past close's timeout replies itself
+            self._reply_logged(reply, query, *args)
+
+    @staticmethod
+    def _reply_logged(reply, query: zenoh.Query, *args) -> None:
+        try:
+            reply(query, *args)
+        except Exception:  # a bug must cost one reply, never a reply thread
+            log.exception("unexpected failure sending a reply")
+
+    def _reply_detect(self, query: zenoh.Query, key: str, payload: bytes, ms: float) -> None:
+        if self._reply(query, key, payload):
             self.stats.replied(ms)
 
     def _reply(self, query: zenoh.Query, key: str, payload: bytes) -> bool:

@@ -31,9 +31,9 @@ ROOT = Path(__file__).resolve().parents[1]
 class Serving:
     """A DetectService on its own session, listening on a fresh loopback port."""
 
-    def __init__(self, pipes, **config):
+    def __init__(self, pipes, stall_close_ms: int | None = STALL_CLOSE_MS, **config):
         self.endpoint = free_endpoint()
-        self.session = zenoh.open(zenoh_config(listen=[self.endpoint], stall_close_ms=STALL_CLOSE_MS))
+        self.session = zenoh.open(zenoh_config(listen=[self.endpoint], stall_close_ms=stall_close_ms))
         calibration = config.pop("calibration", None)
         self.service = DetectService(self.session, pipes, ServiceConfig(**config), calibration).start()
 
@@ -185,6 +185,85 @@ def test_client_sessions_leave_no_shared_memory_in_the_service():
                 assert err is None
         # the service runs in this process: the client sessions' segments would be mapped here
         assert shm_bytes() - before < 16 << 20
+
+
+# -- 4. a client that stops reading ------------------------------------------------------------------------------
+
+
+class BigReplies:
+    """A pipeline stand-in: a frame wider than 64 pixels takes 0.3 s and gets a reply of about ``mb`` megabytes (a
+    warning string: cheap to encode, so the time is the stall's, not JSON's); a 64-pixel frame gets a small one at
+    once. ``big`` counts the big replies computed."""
+
+    device = "cpu"
+
+    def __init__(self, mb: float):
+        self.text = "x" * int(mb * 1e6)
+        self.big = 0
+        self.lock = threading.Lock()
+
+    def detect(self, frame):
+        from geomdet.result import Detection
+
+        if frame.depth.shape[1] <= 64:
+            return Detection([], None, {"total": 0.0})
+        time.sleep(0.3)
+        with self.lock:
+            self.big += 1
+        return Detection([], None, {"total": 0.0}, warnings=[self.text])
+
+
+STOPPED_CLIENT = """
+    import os, signal, sys, time, zenoh
+    from geomdet.clients import zenoh_config
+    endpoint, frame = sys.argv[1], open(sys.argv[2], "rb").read()
+    s = zenoh.open(zenoh_config(connect=[endpoint]))
+    deadline = time.monotonic() + 20
+    while not list(s.liveliness().get("geomdet/cam0/alive/*", timeout=1)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for _ in range(4):  # replies follow the query's congestion control: BLOCK, as a hostile client would ask
+        s.get("geomdet/cam0/detect", lambda reply: None, payload=frame, timeout=60,
+              congestion_control=zenoh.CongestionControl.BLOCK)
+    time.sleep(0.1)  # the queries are on the wire; their replies (0.3 s away) are not
+    print("stopping", flush=True)
+    os.kill(os.getpid(), signal.SIGSTOP)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stall_close_ms", [5000, STALL_CLOSE_MS], ids=["zenoh-default-5s", "shipped"])
+def test_a_stopped_client_does_not_hold_up_the_others(stall_close_ms, tmp_path):
+    """Issue 16 defect 4: a client process stopped (SIGSTOP) while 4 replies of 10 MB each are on their way to it
+    (more than loopback's socket buffers and zenoh's queue hold) held both workers in ``query.reply`` until zenoh
+    closed its link (5 s by default, the 3rd and 4th reply 7.5 s), and every other client waited that long. Replies
+    go out from reply threads now: another client's 40 detects are all answered at once, whatever the bound."""
+    pipes = [BigReplies(10), BigReplies(10)]
+    big = encode_frame(None, np.full((96, 128), 800, np.uint16),
+                       {**SMALL_CAM, "width": 128, "height": 96, "cx": 63.5, "cy": 47.5})
+    (tmp_path / "frame.bin").write_bytes(big)
+    small = encode_frame(None, SMALL_DEPTH, SMALL_CAM)
+    with Serving(pipes, stall_close_ms=stall_close_ms) as srv, \
+            DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        stopped = subprocess.Popen([sys.executable, "-c", textwrap.dedent(STOPPED_CLIENT), srv.endpoint,
+                                    str(tmp_path / "frame.bin")], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+        try:
+            assert stopped.stdout.readline().strip() == "stopping"
+            deadline = time.monotonic() + WAIT
+            while sum(p.big for p in pipes) < 4 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert sum(p.big for p in pipes) == 4  # every big reply computed: now they wait on its socket
+            time.sleep(0.2)
+            latencies = []
+            for _ in range(40):
+                t = time.perf_counter()
+                client.detect_payload(small, timeout=WAIT)
+                latencies.append(time.perf_counter() - t)
+                time.sleep(0.05)
+        finally:
+            stopped.kill()
+            stopped.wait(WAIT)
+    assert max(latencies) < 0.75, f"another client's detects took up to {max(latencies):.2f} s"
 
 
 # -- 5. a client that is never closed --------------------------------------------------------------------------
