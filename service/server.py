@@ -347,6 +347,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "turns on Python's interpreter lock; always so with --rerun*)")
     parser.add_argument("--queue", type=int, default=8, help="queries that may wait for a worker (default 8)")
     parser.add_argument("--max-payload-mb", type=float, default=32.0, help="largest accepted frame message (MiB)")
+    parser.add_argument("--stall-close-ms", type=int, default=STALL_CLOSE_MS,
+                        help=f"close the link of a peer that has not read a blocking message for this long (ms; "
+                             f"default {STALL_CLOSE_MS}, zenoh's own 5000)")
     parser.add_argument("--replay", metavar="PATH", help="also act as a camera driver: publish the NAME-color.png / "
                                                          "NAME-depth.png frames of folder PATH, or the colour/depth "
                                                          "pairs of ROS bag PATH, on geomdet/<id>/frames")
@@ -367,6 +370,8 @@ def run(args: argparse.Namespace) -> int:
         config = ServiceConfig(camera_id=args.camera_id, queue=args.queue, limits=limits, model=args.model)
         if args.workers < 1 or args.queue < 1:
             raise ValueError("--workers and --queue must be at least 1")
+        if getattr(args, "stall_close_ms", STALL_CLOSE_MS) < 1:
+            raise ValueError("--stall-close-ms must be at least 1")
         calibration = CameraModel.load(args.camera) if args.camera else None
         if args.replay and not args.replay_fps > 0:
             raise ValueError("--replay-fps must be positive")
@@ -434,7 +439,8 @@ def session_config(args: argparse.Namespace) -> tuple[zenoh.Config, list[str], l
     if listen is None and not args.config:
         listen = [DEFAULT_ENDPOINT]
     zconfig = zenoh_config(listen=listen or (), connect=args.connect, multicast=args.multicast,
-                           config_file=args.config, stall_close_ms=STALL_CLOSE_MS)
+                           config_file=args.config,
+                           stall_close_ms=getattr(args, "stall_close_ms", STALL_CLOSE_MS))
     listen, connect = file_endpoints(zconfig, "listen"), file_endpoints(zconfig, "connect")
     wild = [e for e in listen if is_wildcard(e)]
     if wild and not args.any_interface:
