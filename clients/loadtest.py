@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import sys
@@ -251,6 +252,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--clients must be >= 1, --duration and --timeout positive")
         cfg = LoadConfig(args.clients, rate, args.duration, max(0.0, args.warmup), args.timeout, args.encoding)
         payloads, size = load_payloads(args.frames, args.camera, args.encoding)
+        gc.collect()
+        gc.freeze()  # a full collection of the imports mid-run would show up as the service's latency
     except (ValueError, OSError) as e:
         print(f"geomdet loadtest: error: {e}", file=sys.stderr)
         return 2

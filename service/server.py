@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import gc
 import json
 import logging
 import os
@@ -401,6 +402,8 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    gc.collect()
+    gc.freeze()  # what start-up built lives as long as the service: collections no longer walk it
     service.start()
     log.info("serving %s/{detect,frames,info} as instance %s; listening on %s, connecting to %s (%s, multicast "
              "%s); %d worker %s, queue %d, device %s, model %s", f"geomdet/{config.camera_id}", service.instance,

@@ -8,12 +8,14 @@ its own interpreter, so two detects run on two cores at once and the service's c
 """
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing
 import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from multiprocessing import shared_memory
 
 from geomdet.camera import CameraModel
 from geomdet.clients.wire import WireError, WireFrame, WireLimits, decode_frame
@@ -23,6 +25,9 @@ from .handling import DetectParams, RequestError, detect_reply, to_frame
 log = logging.getLogger("geomdet.service")
 START_TIMEOUT_S = 300.0
 """Longest wait (seconds) for a worker process to build and warm up its pipeline (Warp may compile kernels)."""
+SHARED_FRAME_BYTES = 4 << 20
+"""Smallest shared-memory segment (bytes) a worker process gets for the frames handed to it (a raw 640x480 frame is
+1.5 MB; a larger frame gets a larger segment)."""
 JOB_TIMEOUT_S = 60.0
 """Longest wait (seconds) for one query's answer; past it the worker process is killed and started again. The
 per-query bound keeps a detect within about a second of CPU, so only a hung process waits this long."""
@@ -38,6 +43,15 @@ class Job:
     age_s: float | None
 
 
+@dataclass(frozen=True)
+class SharedFrame:
+    """A frame message the service wrote into the shared-memory segment ``name`` of a worker process: its first
+    ``nbytes`` bytes (what the pipe carries instead of the message)."""
+
+    name: str
+    nbytes: int
+
+
 class WorkerDied(RuntimeError):
     """A worker process ended while computing a query (it is restarted for the next one)."""
 
@@ -46,7 +60,7 @@ def compute(pipeline, job: Job, calibration: CameraModel | None, limits: WireLim
     """(reply body, decode milliseconds) for one job; the service adds its instance and times. Raises WireError
     and RequestError for bad requests, ValueError for frames the pipeline refuses."""
     t0 = time.perf_counter()
-    wf = decode_frame(job.frame, limits) if isinstance(job.frame, bytes) else job.frame
+    wf = decode_frame(job.frame, limits) if isinstance(job.frame, (bytes, memoryview)) else job.frame
     frame = to_frame(wf, calibration)
     decode_ms = (time.perf_counter() - t0) * 1e3
     det = pipeline.detect(frame)
@@ -99,18 +113,22 @@ class PipelineSpec:
 class ProcessWorker:
     """A pipeline in a worker process of its own (started with ``spawn``: zenoh's threads do not survive a fork).
 
-    `answer` sends the job through a pipe and waits for the body; the process exits when the pipe closes (the
-    service stopped or died). A process that dies mid-query, or gives no answer within ``job_timeout`` seconds
+    `answer` writes a query's frame message into a shared-memory segment of this worker and sends the job through a
+    pipe (a 1.5 MB frame pickled through a pipe costs copies and a dozen wake-ups of both processes), then waits for
+    the body (``shared=False``: the message goes through the pipe, as tools/worker_modes.py compares); the process
+    exits when the pipe closes (the service stopped or died). A process that dies mid-query, or gives no answer within ``job_timeout`` seconds
     (then it is killed), costs that query (`WorkerDied`) and is started again.
     """
 
     def __init__(self, spec: PipelineSpec, calibration: CameraModel | None, limits: WireLimits,
-                 start_timeout: float = START_TIMEOUT_S, job_timeout: float = JOB_TIMEOUT_S):
+                 start_timeout: float = START_TIMEOUT_S, job_timeout: float = JOB_TIMEOUT_S, shared: bool = True):
         self.spec, self.calibration, self.limits = spec, calibration, limits
+        self.shared = shared
         self.start_timeout, self.job_timeout = start_timeout, job_timeout
         self.description: dict = {}
         self._proc = None
         self._conn = None
+        self._shm: shared_memory.SharedMemory | None = None
         self._lock = threading.Lock()
 
     @property
@@ -145,6 +163,8 @@ class ProcessWorker:
         with self._lock:
             if not self._proc.is_alive():  # it died between queries (killed, out of memory): this one need not fail
                 self._restart()
+            if self.shared and isinstance(job.frame, bytes):
+                job = replace(job, frame=self._share(job.frame))
             try:
                 self._conn.send(job)
                 if not self._conn.poll(self.job_timeout):
@@ -166,6 +186,21 @@ class ProcessWorker:
         if kind == "value":
             raise ValueError(value[0])
         raise RuntimeError(value[0])
+
+    def _share(self, message: bytes) -> SharedFrame:
+        """Write a frame message into this worker's segment (a larger one replaces it when it does not fit); the
+        caller holds the lock, and the process reads the segment only while computing that job."""
+        if self._shm is None or self._shm.size < len(message):
+            self._free_shared()
+            self._shm = shared_memory.SharedMemory(create=True, size=max(SHARED_FRAME_BYTES, len(message)))
+        self._shm.buf[:len(message)] = message
+        return SharedFrame(self._shm.name, len(message))
+
+    def _free_shared(self) -> None:
+        if self._shm is not None:
+            self._shm.close()
+            self._shm.unlink()
+            self._shm = None
 
     def _restart(self) -> None:
         self._conn.close()
@@ -197,6 +232,7 @@ class ProcessWorker:
             self._proc.kill()
             self._proc.join(5)
         self._conn.close()
+        self._free_shared()
 
 
 def _child(conn, spec: PipelineSpec, calibration: CameraModel | None, limits: WireLimits) -> None:
@@ -215,7 +251,10 @@ def _child(conn, spec: PipelineSpec, calibration: CameraModel | None, limits: Wi
     except Exception as e:  # the parent reports it and stops with status 2
         conn.send(("failed", str(e)))
         return
+    gc.collect()
+    gc.freeze()  # the ~150,000 objects of the imports and the warm-up: no collection walks them again mid-detect
     conn.send(("ready", describe(pipeline)))
+    shared = _Attached()
     while True:
         try:
             job = conn.recv()
@@ -224,6 +263,8 @@ def _child(conn, spec: PipelineSpec, calibration: CameraModel | None, limits: Wi
         if job is None:
             return
         try:
+            if isinstance(job.frame, SharedFrame):
+                job = replace(job, frame=shared.view(job.frame))
             reply = ("ok", *compute(pipeline, job, calibration, limits))
         except RequestError as e:
             reply = ("request", e.code, e.message)
@@ -238,3 +279,23 @@ def _child(conn, spec: PipelineSpec, calibration: CameraModel | None, limits: Wi
             conn.send(reply)
         except OSError:
             return
+
+
+class _Attached:
+    """The worker process's side of its shared-memory segment: attached once, again when the service replaces it."""
+
+    def __init__(self):
+        self._shm: shared_memory.SharedMemory | None = None
+
+    def view(self, frame: SharedFrame) -> memoryview:
+        """The frame message's bytes in the segment (decoding copies the arrays out of it)."""
+        if self._shm is None or self._shm.name != frame.name:
+            if self._shm is not None:
+                try:
+                    self._shm.close()
+                except BufferError:  # a view of it still referenced somewhere: unmapped at exit instead
+                    pass
+            # attaching registers the name again with the resource tracker this process shares with the service
+            # (a set: no change); the service unlinks it, or the tracker does if the service is killed
+            self._shm = shared_memory.SharedMemory(frame.name)
+        return self._shm.buf[:frame.nbytes]

@@ -347,3 +347,38 @@ def test_a_worker_process_that_gives_no_answer_in_time_is_killed_and_replaced(fr
     finally:
         worker.close()
     assert _gone([worker.pid])
+
+
+@pytest.mark.slow
+def test_a_worker_process_reads_frames_from_shared_memory_and_leaves_none_behind(frame, pipelines):
+    from geomdet.service.handling import parse_params
+    from geomdet.service.workers import SHARED_FRAME_BYTES, Job, PipelineSpec, ProcessWorker
+
+    color, depth = frame
+    color_2x = {**CAMERA, **{k: CAMERA[k] * 2 for k in ("width", "height", "fx", "fy")},
+                "cx": CAMERA["cx"] * 2 + 0.5, "cy": CAMERA["cy"] * 2 + 0.5}
+    big_cam = {**CAMERA, "color": color_2x, "depth_to_color": np.eye(4).tolist()}  # a 1280x960 colour camera
+    big_color, big_depth = np.repeat(np.repeat(color, 2, axis=0), 2, axis=1), depth
+    small, big = encode_frame(color, depth, CAMERA), encode_frame(big_color, big_depth, big_cam)
+    assert len(small) < SHARED_FRAME_BYTES < len(big)
+    want = {m: [o.to_dict() for o in pipelines[0].detect(Frame.from_arrays(d, c, CameraModel.from_dict(cam))).objects]
+            for m, (c, d, cam) in {"small": (color, depth, CAMERA), "big": (big_color, big_depth, big_cam)}.items()}
+    assert want["small"] and want["big"]
+    shared = ProcessWorker(PipelineSpec(), None, WireLimits()).start()
+    piped = ProcessWorker(PipelineSpec(), None, WireLimits(), shared=False).start()
+    try:
+        params = parse_params([])
+        for worker in (shared, piped):
+            assert worker.answer(Job(params, small, None))[0]["objects"] == want["small"]
+        first = shared._shm.name
+        assert os.path.exists(f"/dev/shm/{first}")
+        for worker in (shared, piped):  # a frame larger than the segment: a larger one replaces it
+            assert worker.answer(Job(params, big, None))[0]["objects"] == want["big"]
+        second = shared._shm.name
+        assert second != first and not os.path.exists(f"/dev/shm/{first}")
+        assert shared.answer(Job(params, small, None))[0]["objects"] == want["small"]  # read from the larger one
+        assert piped._shm is None  # shared=False: the pipe carried the frames
+    finally:
+        shared.close()
+        piped.close()
+    assert not os.path.exists(f"/dev/shm/{second}")

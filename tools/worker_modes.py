@@ -7,8 +7,12 @@ Prints, on the bundled 640x480 mOSD frames:
    detect releases and re-takes the lock at every Warp launch, onnxruntime and OpenCV call, and waits up to the
    switch interval each time), with their ratio;
 2. detects per second of two workers as threads of this process (`InlineWorker`) and as two worker processes
-   (`ProcessWorker`), each fed the same encoded frames from two threads as the service does, with their ratio.
-Both comparisons run in the same process one after the other, so run it more than once on a shared machine.
+   (`ProcessWorker`), each fed the same encoded frames from two threads as the service does, with their ratio;
+3. the frame handoff to a worker process: the time `ProcessWorker.answer` adds to the worker's own decode and
+   detect (milliseconds, median / p90 / p99), with the message written into the worker's shared memory and, for
+   comparison, pickled through the pipe; queries alternate between the two, so both see the same load.
+The comparisons run in the same process one after the other, so run it more than once on a shared machine
+(``--parts handoff`` runs the third alone).
 """
 from __future__ import annotations
 
@@ -79,16 +83,46 @@ def rate(workers, payloads, count: int) -> float:
     return count * len(workers) / (time.perf_counter() - t)
 
 
+def handoff(shared, piped, payloads, count: int) -> dict[str, np.ndarray]:
+    """Milliseconds each answer took beyond the worker's decode and detect, by handoff, queries alternating."""
+    params = parse_params([])
+    extra = {"shared memory": [], "pipe": []}
+    for i in tqdm(range(count), desc="handoffs", leave=False, file=sys.stderr):
+        for name, worker in (("shared memory", shared), ("pipe", piped))[::1 if i % 2 else -1]:
+            t = time.perf_counter()
+            body, decode_ms = worker.answer(Job(params, payloads[i % len(payloads)], None))
+            extra[name].append((time.perf_counter() - t) * 1e3 - decode_ms - body["timing_ms"]["total"])
+    return {k: np.asarray(v) for k, v in extra.items()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", default=str(MOSD), help="folder of NAME-color.png / NAME-depth.png + camera.json")
     ap.add_argument("--model", default="default", help="model directory or shipped name; 'none' for no classifier")
     ap.add_argument("--count", type=int, default=40, help="detects per measurement and worker (default 40)")
+    ap.add_argument("--parts", choices=("all", "handoff"), default="all", help="what to measure (default all)")
     args = ap.parse_args()
     model = None if args.model == "none" else args.model
     cam, recorded = load_frames(args.frames)
     payloads = [encode_frame(c, d, cam, frame_id=n) for n, c, d in recorded]
     limits = WireLimits()
+    spec = PipelineSpec("cpu", model, None, 1)
+    load = os.getloadavg()[0]
+    print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f}; model {model or 'none'}; {len(payloads)} frames")
+    pair = [ProcessWorker(spec, None, limits, shared=True).start(), ProcessWorker(spec, None, limits, shared=False).start()]
+    try:
+        for w in pair:
+            w.answer(Job(parse_params([]), payloads[0], None))
+        extra = handoff(*pair, payloads, 3 * args.count)
+    finally:
+        for w in pair:
+            w.close()
+    for name, ms in extra.items():
+        p50, p90, p99 = np.percentile(ms, [50, 90, 99])
+        print(f"handoff, {name:<14}          {p50:8.2f} / {p90:.2f} / {p99:.2f} ms (median / p90 / p99 of {ms.size})")
+    print(f"handoff median ratio pipe / shared memory: {np.median(extra['pipe']) / np.median(extra['shared memory']):.2f}x")
+    if args.parts == "handoff":
+        return 0
 
     one = build_pipelines(1, "cpu", model, threads=1)[0]
     frames = [to_frame(decode_frame(p, limits), None) for p in payloads]
@@ -97,7 +131,6 @@ def main() -> int:
     alone, beside = convoy(one, frames, args.count)
 
     threads = [InlineWorker(p, None, limits) for p in build_pipelines(2, "cpu", model, threads=1)]
-    spec = PipelineSpec("cpu", model, None, 1)
     procs = [ProcessWorker(spec, None, limits).start() for _ in range(2)]
     try:
         for w in threads + procs:  # warm
@@ -107,8 +140,7 @@ def main() -> int:
     finally:
         for w in procs:
             w.close()
-    load = os.getloadavg()[0]
-    print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f}; model {model or 'none'}; {len(payloads)} frames")
+    print(f"load average now {os.getloadavg()[0]:.1f}")
     print(f"detect alone                      {alone:8.1f} ms (median of {args.count})")
     print(f"detect beside a Python thread     {beside:8.1f} ms   ratio {beside / alone:.2f}x (a fair share: <= 2x)")
     print(f"2 worker threads                  {thread_rate:8.1f} detects/s")
