@@ -382,3 +382,51 @@ def test_a_worker_process_reads_frames_from_shared_memory_and_leaves_none_behind
         shared.close()
         piped.close()
     assert not os.path.exists(f"/dev/shm/{second}")
+
+
+def test_job_queue_hands_a_job_to_the_worker_idle_last_and_keeps_its_bound():
+    import queue as stdqueue
+
+    from geomdet.service.jobs import JobQueue, Slot
+
+    jobs = JobQueue(2)
+    got: dict[str, list] = {"first": [], "second": []}
+    entered = {name: threading.Event() for name in got}
+
+    def work(name):
+        slot = Slot()
+        while True:
+            entered[name].set()
+            job = jobs.get(slot)
+            if job is None:
+                return
+            got[name].append(job)
+            entered[name].clear()
+
+    threads = [threading.Thread(target=work, args=(name,), daemon=True) for name in got]
+    threads[0].start()
+    assert entered["first"].wait(WAIT)
+    time.sleep(0.1)  # "first" waits in get()
+    threads[1].start()
+    assert entered["second"].wait(WAIT)
+    time.sleep(0.1)  # "second" has waited less
+    for k in range(3):  # each worker is idle again before the next job: the one idle last takes it every time
+        jobs.put_nowait(k)
+        deadline = time.monotonic() + WAIT
+        while sum(map(len, got.values())) <= k and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.05)
+    assert got == {"first": [], "second": [0, 1, 2]}
+    assert jobs.qsize() == 0
+    for _ in threads:
+        jobs.put(None)
+    for t in threads:
+        t.join(WAIT)
+    assert not any(t.is_alive() for t in threads)
+    # nobody waiting: at most maxsize jobs queue, in order; sentinels are never refused
+    jobs.put_nowait("a")
+    jobs.put_nowait("b")
+    with pytest.raises(stdqueue.Full):
+        jobs.put_nowait("c")
+    jobs.put(None)
+    assert jobs.qsize() == 3 and [jobs.get(Slot()) for _ in range(3)] == ["a", "b", None]
