@@ -35,7 +35,6 @@ from geomdet.clients.wire import Keys, WireError, WireLimits, decode_frame, enco
 from geomdet.io.rerun_view import ViewerError, open_viewer
 
 from .handling import LatestFrame, RequestError, Stats, client_wait, parse_params, to_frame
-from .jobs import JobQueue, Slot
 from .workers import InlineWorker, Job, PipelineSpec, ProcessWorker
 
 log = logging.getLogger("geomdet.service")
@@ -84,7 +83,7 @@ class DetectService:
         self.latest = LatestFrame()
         self._pipelines = [p if isinstance(p, ProcessWorker) else InlineWorker(p, calibration, config.limits)
                            for p in pipelines]
-        self._jobs = JobQueue(config.queue)
+        self._jobs: queue.Queue = queue.Queue(maxsize=max(1, config.queue))
         self._lock = threading.Lock()
         self._closing = False
         self._declared: list = []
@@ -221,8 +220,7 @@ class DetectService:
     # -- workers ---------------------------------------------------------------------------------------
 
     def _work(self, worker) -> None:
-        slot = Slot()
-        while (job := self._jobs.get(slot)) is not None:
+        while (job := self._jobs.get()) is not None:
             query, key, t_arrival = job
             try:
                 self._answer(worker, query, key, t_arrival)
