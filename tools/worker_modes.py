@@ -11,8 +11,11 @@ Prints, on the bundled 640x480 mOSD frames:
 3. the frame handoff to a worker process: the time `ProcessWorker.answer` adds to the worker's own decode and
    detect (milliseconds, median / p90 / p99), with the message written into the worker's shared memory and, for
    comparison, pickled through the pipe; queries alternate between the two, so both see the same load.
+4. two worker processes at 30 queries a second taking turns (what a FIFO queue of idle workers does) against
+   the same one taking every query (a warm process, as handing each query to the worker idle last would give):
+   detect and answer times, blocks of 21 queries alternating between the two orders.
 The comparisons run in the same process one after the other, so run it more than once on a shared machine
-(``--parts handoff`` runs the third alone).
+(``--parts handoff`` or ``--parts turns`` runs one alone).
 """
 from __future__ import annotations
 
@@ -95,12 +98,30 @@ def handoff(shared, piped, payloads, count: int) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in extra.items()}
 
 
+def turns(workers, payloads, blocks: int, hz: float = 30.0) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(detect ms, answer ms) per order: workers taking turns, or the same (warm) one whenever it is free."""
+    params = parse_params([])
+    out = {"taking turns": ([], []), "idle last": ([], [])}
+    i = 0
+    for block in tqdm(range(blocks), desc="blocks", leave=False, file=sys.stderr):
+        name = ("taking turns", "idle last")[block % 2]
+        for j in range(21):
+            worker = workers[j % 2] if name == "taking turns" else workers[0]
+            t = time.perf_counter()
+            body, _ = worker.answer(Job(params, payloads[i % len(payloads)], None))
+            i += 1
+            out[name][0].append(body["timing_ms"]["total"])
+            out[name][1].append((time.perf_counter() - t) * 1e3)
+            time.sleep(max(0.0, 1 / hz - (time.perf_counter() - t)))
+    return {k: (np.asarray(a), np.asarray(b)) for k, (a, b) in out.items()}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", default=str(MOSD), help="folder of NAME-color.png / NAME-depth.png + camera.json")
     ap.add_argument("--model", default="default", help="model directory or shipped name; 'none' for no classifier")
     ap.add_argument("--count", type=int, default=40, help="detects per measurement and worker (default 40)")
-    ap.add_argument("--parts", choices=("all", "handoff"), default="all", help="what to measure (default all)")
+    ap.add_argument("--parts", choices=("all", "handoff", "turns"), default="all", help="what to measure (default all)")
     args = ap.parse_args()
     model = None if args.model == "none" else args.model
     cam, recorded = load_frames(args.frames)
@@ -109,6 +130,20 @@ def main() -> int:
     spec = PipelineSpec("cpu", model, None, 1)
     load = os.getloadavg()[0]
     print(f"machine: {os.cpu_count()} CPUs, load average {load:.1f}; model {model or 'none'}; {len(payloads)} frames")
+    if args.parts == "turns":
+        pair = [ProcessWorker(spec, None, limits).start() for _ in range(2)]
+        try:
+            for w in pair:
+                w.answer(Job(parse_params([]), payloads[0], None))
+            timed = turns(pair, payloads, max(2, args.count // 5 * 2))
+        finally:
+            for w in pair:
+                w.close()
+        for name, (detect, answer) in timed.items():
+            print(f"30 Hz, {name:<13} detect {' / '.join(f'{v:.1f}' for v in np.percentile(detect, [50, 90, 99]))} ms, "
+                  f"answer {' / '.join(f'{v:.1f}' for v in np.percentile(answer, [50, 90, 99]))} ms "
+                  f"(median / p90 / p99 of {detect.size}); load average now {os.getloadavg()[0]:.1f}")
+        return 0
     pair = [ProcessWorker(spec, None, limits, shared=True).start(), ProcessWorker(spec, None, limits, shared=False).start()]
     try:
         for w in pair:
