@@ -22,7 +22,7 @@ import zenoh
 
 from .results import DetectError, DetectResult, DetectTimeout, ServiceBusy, ServiceInfo, error_for
 from .session import DEFAULT_ENDPOINT, file_endpoints, zenoh_config
-from .wire import Keys, decode_error, encode_frame
+from .wire import Keys, decode_error, decode_retry_after, encode_frame
 
 DEFAULT_TIMEOUT = 2.0
 """Seconds a query waits for its reply."""
@@ -111,11 +111,16 @@ class _Base:
         """Stop watching the service's instances; close the zenoh session if this client opened it."""
         self._finalizer()
 
-    def _pause(self, attempt: int, t0: float, timeout: float) -> float | None:
-        """Seconds to wait before asking again after ``busy`` (see BACKOFF_S), or None when the query's time would
-        run out first."""
+    def _pause(self, attempt: int, t0: float, timeout: float, retry_after: float | None = None) -> float | None:
+        """Seconds to wait before asking again after ``busy``, or None when the query's time would run out first:
+        drawn from [retry_after, 2 retry_after] where the service said when to come back (the clients it refused
+        at once spread over that window instead of returning together), else a jittered pause growing with each
+        attempt (see BACKOFF_S)."""
         first, largest = BACKOFF_S
-        pause = self._random.uniform(0.0, min(largest, first * 2 ** min(attempt, 16)))
+        if retry_after is not None:
+            pause = self._random.uniform(retry_after, 2.0 * retry_after)
+        else:
+            pause = self._random.uniform(0.0, min(largest, first * 2 ** min(attempt, 16)))
         left = timeout - (time.perf_counter() - t0)
         return pause if pause + first < left else None
 
@@ -147,7 +152,7 @@ class _Base:
         if not isinstance(outcome, ServiceBusy):
             return None
         tried.clear()
-        return self._pause(attempt, t0, timeout)
+        return self._pause(attempt, t0, timeout, outcome.retry_after)
 
 
 class DetectClient(_Base):
@@ -415,7 +420,8 @@ def _result(reply: zenoh.Reply, t_reply: float, t_sent: float, instance: str | N
     if instance is not None and replier != instance:
         raise DetectError("foreign_reply", f"a reply for instance {instance} came from {replier}; refused")
     if reply.ok is None:
-        raise error_for(*decode_error(reply.err.payload.to_bytes()))
+        err = reply.err.payload.to_bytes()
+        raise error_for(*decode_error(err), retry_after=decode_retry_after(err))
     try:
         body = json.loads(reply.ok.payload.to_bytes())
         if instance is not None and body.get("instance") != instance:

@@ -18,16 +18,23 @@ class DetectError(Exception):
 
 
 class ServiceBusy(DetectError):
-    """Every worker of the service was busy; retry later or start another instance."""
+    """Every worker of the service was busy; retry later or start another instance. ``retry_after``: seconds the
+    service said to wait before asking again (None where it said nothing)."""
+
+    def __init__(self, code: str, message: str, retry_after: float | None = None):
+        super().__init__(code, message)
+        self.retry_after = retry_after
 
 
 class DetectTimeout(DetectError, TimeoutError):
     """No reply arrived: no service is reachable, it went away while answering, or the timeout passed."""
 
 
-def error_for(code: str, message: str) -> DetectError:
-    """The exception class for an error code."""
-    return (ServiceBusy if code == "busy" else DetectTimeout if code == "timeout" else DetectError)(code, message)
+def error_for(code: str, message: str, retry_after: float | None = None) -> DetectError:
+    """The exception for an error code (``retry_after``, seconds: kept by `ServiceBusy`)."""
+    if code == "busy":
+        return ServiceBusy(code, message, retry_after)
+    return (DetectTimeout if code == "timeout" else DetectError)(code, message)
 
 
 @dataclass(frozen=True)

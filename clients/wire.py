@@ -410,9 +410,27 @@ def _check_against_camera(cam: CameraModel, depth_shape, color_shape) -> None:
 # ---------------------------------------------------------------------------------------------- errors
 
 
-def encode_error(code: str, message: str) -> bytes:
-    """The payload of an error reply: ``{"code": ..., "message": ...}`` as UTF-8 JSON."""
-    return json.dumps({"code": code, "message": message}).encode()
+def encode_error(code: str, message: str, retry_after_ms: int | None = None) -> bytes:
+    """The payload of an error reply: ``{"code": ..., "message": ...}`` as UTF-8 JSON, with ``retry_after_ms``
+    (when to ask again, milliseconds) where given."""
+    d = {"code": code, "message": message}
+    if retry_after_ms is not None:
+        d["retry_after_ms"] = int(retry_after_ms)
+    return json.dumps(d).encode()
+
+
+MAX_RETRY_AFTER_S = 10.0
+"""Longest ``retry_after_ms`` a client honours (seconds); a larger one is taken as this."""
+
+
+def decode_retry_after(payload: bytes) -> float | None:
+    """Seconds an error reply's ``retry_after_ms`` asks the client to wait (at most MAX_RETRY_AFTER_S), or None
+    when it has none or not a positive finite number."""
+    try:
+        v = float(json.loads(bytes(payload).decode("utf-8"))["retry_after_ms"]) / 1e3
+    except (ValueError, KeyError, TypeError, OverflowError):
+        return None
+    return min(v, MAX_RETRY_AFTER_S) if v > 0 and math.isfinite(v) else None
 
 
 def decode_error(payload: bytes) -> tuple[str, str]:

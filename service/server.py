@@ -166,6 +166,12 @@ class DetectService:
             recent = sorted(self._compute_s)
         return recent[len(recent) // 2] if recent else 0.0
 
+    def retry_after_ms(self) -> int | None:
+        """When a refused query should come back (ms): the time the workers, at the typical pace of recent
+        detects, take to start one more waiting query and so free a place in the queue; None before the first."""
+        typical = self.typical_compute_s()
+        return max(1, round(typical * 1e3 / len(self._workers))) if typical > 0 else None
+
     @property
     def waiting(self) -> int:
         """Accepted detect queries waiting for a worker."""
@@ -193,8 +199,11 @@ class DetectService:
             self._reply_err(query, "shutting_down", "the service is stopping")
         else:
             self.stats.count("busy")
+            after = self.retry_after_ms()
             self._reply_err(query, "busy", f"all {len(self._workers)} workers busy and {self._jobs.maxsize} "
-                                           f"queries waiting; retry later")
+                                           f"queries waiting; retry "
+                                           + (f"in {after} ms" if after is not None else "later"),
+                            retry_after_ms=after)
 
     def _on_info(self, query: zenoh.Query) -> None:
         self._reply(query, self.keys.info, json.dumps(self.info()).encode())
@@ -292,10 +301,10 @@ class DetectService:
             log.warning("could not reply on %s: %s", key, e)
             return False
 
-    def _reply_err(self, query: zenoh.Query, code: str, message: str) -> None:
+    def _reply_err(self, query: zenoh.Query, code: str, message: str, retry_after_ms: int | None = None) -> None:
         self.stats.error(code)
         try:
-            query.reply_err(encode_error(code, message), encoding=JSON)
+            query.reply_err(encode_error(code, message, retry_after_ms), encoding=JSON)
         except zenoh.ZError as e:
             log.warning("could not send error reply %s: %s", code, e)
 

@@ -408,6 +408,66 @@ def test_a_query_whose_reply_would_come_too_late_is_not_computed():
     assert slow.calls == 4  # and never computed
 
 
+class Held(Quick):
+    """Quick, and while ``hold`` is set each detect then waits for ``release``."""
+
+    def __init__(self, delay: float):
+        super().__init__(delay)
+        self.hold, self.release = threading.Event(), threading.Event()
+
+    def detect(self, frame):
+        out = super().detect(frame)
+        if self.hold.is_set():
+            self.release.wait(WAIT)
+        return out
+
+
+def test_busy_says_when_to_come_back_and_the_client_waits_that_long():
+    slow = Held(0.3)
+    with Serving([slow], queue=1) as srv, DetectClient(connect=[srv.endpoint], timeout=WAIT) as client, \
+            open_session(connect=[srv.endpoint]) as raw:
+        client.wait_for_service(WAIT)
+        payload = encode_frame(None, SMALL_DEPTH, SMALL_CAM)
+        assert srv.service.retry_after_ms() is None  # nothing timed yet: a busy reply could not say when
+        for _ in range(2):
+            client.detect_payload(payload)
+        assert 0.3 <= srv.service.typical_compute_s() < 0.3 + WAIT
+        slow.hold.set()
+        holders = [threading.Thread(target=client.detect_payload, args=(payload,)) for _ in range(2)]
+        for h in holders:
+            h.start()
+        deadline = time.monotonic() + WAIT
+        while srv.service.waiting < 1 and time.monotonic() < deadline:  # one held in the worker, one waiting: full
+            time.sleep(0.005)
+        _, err = get(raw, "geomdet/cam0/detect", payload=payload)
+        assert err["code"] == "busy" and 300 <= err["retry_after_ms"] < 1000 * (0.3 + WAIT)  # one worker: typical
+        assert f"retry in {err['retry_after_ms']} ms" in err["message"]
+        busy0 = srv.service.stats.snapshot()["counters"]["busy"]
+        threading.Timer(0.6, slow.release.set).start()  # full for 0.6 s more
+        t0 = time.perf_counter()
+        client.detect_payload(payload, timeout=WAIT)
+        elapsed = time.perf_counter() - t0
+        tries = srv.service.stats.snapshot()["counters"]["busy"] - busy0
+        for h in holders:
+            h.join(WAIT)
+    assert elapsed >= 0.6
+    assert 1 <= tries <= 3, f"{tries} busy replies: the client came back sooner than it was told"  # 5 ms backoff: ~8
+
+
+def test_a_busy_pause_honours_retry_after_with_jitter_and_the_deadline():
+    with DetectClient(connect=[free_endpoint()], timeout=WAIT) as client:
+        t0 = time.perf_counter()
+        pauses = np.array([client._pause(0, t0, 1e6, retry_after=0.3) for _ in range(400)])
+        assert pauses.min() >= 0.3 and pauses.max() <= 0.6 and len(np.unique(pauses)) == len(pauses)
+        assert client._pause(0, time.perf_counter(), 0.25, retry_after=0.3) is None  # past the deadline: give up
+    from geomdet.clients.wire import decode_retry_after, encode_error
+    assert decode_retry_after(encode_error("busy", "x", 250)) == 0.25
+    assert decode_retry_after(encode_error("busy", "x")) is None
+    assert decode_retry_after(b'{"code": "busy", "message": "x", "retry_after_ms": 1e400}') is None
+    assert decode_retry_after(b'{"code": "busy", "message": "x", "retry_after_ms": -5}') is None
+    assert decode_retry_after(b'{"code": "busy", "message": "x", "retry_after_ms": 86400000}') == 10.0
+
+
 def test_backoff_pauses_are_jittered_and_grow():
     with DetectClient(connect=[free_endpoint()], timeout=WAIT) as client:
         t0 = time.perf_counter()
