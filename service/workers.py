@@ -116,8 +116,8 @@ class ProcessWorker:
     `answer` writes a query's frame message into a shared-memory segment of this worker and sends the job through a
     pipe (a 1.5 MB frame pickled through a pipe costs copies and a dozen wake-ups of both processes), then waits for
     the body (``shared=False``: the message goes through the pipe, as tools/worker_modes.py compares); the process
-    exits when the pipe closes (the service stopped or died). A process that dies mid-query, or gives no answer within ``job_timeout`` seconds
-    (then it is killed), costs that query (`WorkerDied`) and is started again.
+    exits when the pipe closes (the service stopped or died). A process that dies mid-query, or gives no answer
+    within ``job_timeout`` seconds (then it is killed), costs that query (`WorkerDied`) and is started again.
     """
 
     def __init__(self, spec: PipelineSpec, calibration: CameraModel | None, limits: WireLimits,

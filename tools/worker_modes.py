@@ -144,7 +144,7 @@ def main() -> int:
                   f"answer {' / '.join(f'{v:.1f}' for v in np.percentile(answer, [50, 90, 99]))} ms "
                   f"(median / p90 / p99 of {detect.size}); load average now {os.getloadavg()[0]:.1f}")
         return 0
-    pair = [ProcessWorker(spec, None, limits, shared=True).start(), ProcessWorker(spec, None, limits, shared=False).start()]
+    pair = [ProcessWorker(spec, None, limits, shared=shared).start() for shared in (True, False)]
     try:
         for w in pair:
             w.answer(Job(parse_params([]), payloads[0], None))
@@ -155,7 +155,8 @@ def main() -> int:
     for name, ms in extra.items():
         p50, p90, p99 = np.percentile(ms, [50, 90, 99])
         print(f"handoff, {name:<14}          {p50:8.2f} / {p90:.2f} / {p99:.2f} ms (median / p90 / p99 of {ms.size})")
-    print(f"handoff median ratio pipe / shared memory: {np.median(extra['pipe']) / np.median(extra['shared memory']):.2f}x")
+    ratio = np.median(extra["pipe"]) / np.median(extra["shared memory"])
+    print(f"handoff median ratio pipe / shared memory: {ratio:.2f}x")
     if args.parts == "handoff":
         return 0
 
