@@ -12,7 +12,7 @@ from .device_path import FrameVoxels
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
-from .proposals.filters import filter_objects, table_region, within_reach
+from .proposals.filters import drop_overhung, filter_objects, table_region, within_reach
 from .proposals.height_band import drop_cut_objects, height_band
 from .proposals.masks import fill_object_holes
 from .proposals.merge import merge_objects
@@ -129,6 +129,9 @@ class Pipeline:
             objects, extents = merge_objects(voxels, objects, extents, fit, frame.depth, frame.camera.depth,
                                              cfg.voxels.pixel_stride, cfg.cluster.tolerance, floor, cfg.merge)
             timer.lap("merge")
+        if region is not None and cfg.filters.max_overhang > 0 and objects:
+            objects, extents = drop_overhung(points, heights, in_ws & ~fit.inliers & (heights > floor), objects,
+                                             extents, fit, leaf, cfg.filters)
         if not objects:
             timer.lap("objects")
             return timer.empty(frame, plane)

@@ -10,7 +10,7 @@ from ..config import ClusterConfig, FilterConfig
 from ..rows import take
 from .cluster import components_to_clusters
 from .objects import table_extent
-from .plane import Footprint, PlaneFit
+from .plane import Footprint, PlaneFit, plane_basis
 
 
 @dataclass(frozen=True)
@@ -70,3 +70,39 @@ def filter_objects(centroids: np.ndarray, root: np.ndarray, fit: PlaneFit, regio
             objects.append(c)
             extents.append(extent)
     return objects, extents
+
+
+def unclaimed_above(points: np.ndarray, heights: np.ndarray, candidates: np.ndarray, objects: list[np.ndarray],
+                    fit: PlaneFit, leaf: float, gap: float) -> np.ndarray:
+    """Per object (voxel index arrays into `points`, metres), how many `candidates` voxels (a mask: above the
+    table, in the workspace) that belong to no object lie over its footprint (its voxels' feet on the plane,
+    on a grid of `leaf` metres grown by one cell) and higher than its top + `gap` (metres): the unseen-into
+    mass of something standing over it, as a robot arm stands over its base or a gripper over what it holds."""
+    if not objects:
+        return np.zeros(0, np.int64)
+    claimed = np.zeros(len(points), bool)
+    for c in objects:
+        claimed[c] = True
+    free = np.flatnonzero(candidates & ~claimed)
+    basis = plane_basis(fit.normal).astype(np.float64)
+    cells = np.floor(points.astype(np.float64) @ basis.T / leaf).astype(np.int64)
+    counts = np.zeros(len(objects), np.int64)
+    if len(free) == 0:
+        return counts
+    grow = np.array([(du, dv) for du in (-1, 0, 1) for dv in (-1, 0, 1)], np.int64)
+    free_key = cells[free, 0] * 1_000_003 + cells[free, 1]
+    for k, c in enumerate(objects):
+        foot = np.unique((cells[c][:, None, :] + grow[None]).reshape(-1, 2), axis=0)
+        over = np.isin(free_key, foot[:, 0] * 1_000_003 + foot[:, 1])
+        counts[k] = int(np.count_nonzero(over & (heights[free] > heights[c].max() + gap)))
+    return counts
+
+
+def drop_overhung(points: np.ndarray, heights: np.ndarray, candidates: np.ndarray, objects: list[np.ndarray],
+                  extents: list[np.ndarray], fit: PlaneFit, leaf: float,
+                  cfg: FilterConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The objects and extents without those something else stands over (FilterConfig.max_overhang): on real
+    frames the robot's base and its gripper, whose arm above them is cut off from them by self-occlusion."""
+    over = unclaimed_above(points, heights, candidates, objects, fit, leaf, cfg.overhang_gap)
+    whole = [k for k in range(len(objects)) if over[k] < cfg.max_overhang]
+    return [objects[k] for k in whole], [extents[k] for k in whole]
