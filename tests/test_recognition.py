@@ -602,3 +602,57 @@ def test_shipped_effnet_names_rendered_objects(tmp_path):
     named = {o["id"]: objects[pairs[o["id"]]]["label"] for o in gt if o["id"] in pairs}
     assert all(named[i] in (cls, "unknown") for i, cls in ((o["id"], o["class"]) for o in gt) if i in named)
     assert sum(named[o["id"]] == o["class"] for o in gt if o["id"] in named) >= len(named) - 1
+
+
+def test_spherical_kmeans_finds_separated_directions():
+    """Rows drawn tightly around 3 random unit directions: the 3 centres come back as those directions (the unit
+    mean of each group, computed here directly), whatever the order."""
+    from geomdet.recognition.prototypes import spherical_kmeans, unit
+
+    rng = np.random.default_rng(3)
+    dirs = unit(rng.normal(size=(3, 16)))
+    group = rng.integers(0, 3, 300)
+    x = unit(dirs[group] + 0.05 * rng.normal(size=(300, 16)))
+    centres = spherical_kmeans(x, 3, seed=1)
+    means = unit(np.stack([x[group == g].mean(0) for g in range(3)]))
+    best = (centres @ means.T).max(axis=0)
+    assert best == pytest.approx(np.ones(3), abs=1e-9)
+
+
+def test_class_cosine_is_the_nearest_prototype_of_each_class():
+    from geomdet.recognition.prototypes import class_cosine, unit
+
+    rng = np.random.default_rng(0)
+    f, vec = rng.normal(size=(5, 8)), unit(rng.normal(size=(7, 8)))
+    index = np.array([0, 0, 1, 2, 2, 2, 1])
+    got = class_cosine(f, index, vec, 3)
+    for i in range(5):
+        for c in range(3):
+            cos = [f[i] @ vec[j] / np.linalg.norm(f[i]) for j in range(7) if index[j] == c]
+            assert got[i, c] == pytest.approx(max(cos), abs=1e-12)
+
+
+def test_shipped_effnet_cosine_uses_its_prototypes(tmp_path):
+    """The shipped effnet carries prototypes.npz: its cosine is the nearest-prototype cosine of the graph's own
+    features; a prototypes file of other classes or with a class missing is refused, naming the file."""
+    import shutil
+
+    from geomdet.recognition.prototypes import PROTOTYPES_FILE, write_prototypes
+
+    clf = Classifier.load("effnet")
+    assert clf.prototypes is not None
+    index, vectors = clf.prototypes
+    assert np.all(np.bincount(index, minlength=len(clf.classes)) >= 1)
+    images = np.random.default_rng(1).uniform(0, 255, (3, clf.input_size, clf.input_size, 3)).astype(np.float32)
+    res = clf.scores(images)
+    f = res["features"] / np.linalg.norm(res["features"], axis=1, keepdims=True)
+    for c in range(len(clf.classes)):
+        assert res["cosine"][:, c] == pytest.approx((f @ vectors[index == c].T).max(axis=1), abs=1e-5)
+    bad = tmp_path / "m"
+    shutil.copytree(default_model_dir().parent / "effnet", bad)
+    write_prototypes(bad, index[index != 0], vectors[index != 0], clf.classes)
+    with pytest.raises(ModelDirError, match=f"{PROTOTYPES_FILE}: no prototype for {clf.classes[0]}"):
+        Classifier.load(bad)
+    write_prototypes(bad, index, vectors, list(reversed(clf.classes)))
+    with pytest.raises(ModelDirError, match="are not the model's"):
+        Classifier.load(bad)

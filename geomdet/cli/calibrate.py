@@ -41,6 +41,8 @@ def run(args) -> int:
     from ..recognition.calibrate import (class_meshes, fit_tolerance, fitting_views, leave_one_out, real_views,
                                          score_rule, ycb_number)
     from ..recognition.classifier import Classifier, resolve_model_dir
+    from ..recognition.enroll import ENROLLED_FILE
+    from ..recognition.prototypes import PROTOTYPES_FILE
     from ..recognition.sizes import mesh_dims
 
     try:
@@ -93,6 +95,9 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if out.resolve() != src.resolve():
         shutil.copy(onnx_path, out / info.model_file)
+        for extra in (PROTOTYPES_FILE, ENROLLED_FILE):  # what the model directory's rule also reads
+            if (src / extra).is_file():
+                shutil.copy(src / extra, out / extra)
     (out / modelfile.LABELS_FILE).write_text(json.dumps(new.to_dict(), indent=1) + "\n")
     Classifier.load(out)  # the written directory must load
     print(json.dumps(report, indent=1))

@@ -140,12 +140,16 @@ class Classifier:
 
     Attributes: ``classes`` (list of names), ``border`` (crop border ratio the model was trained with),
     ``input_size`` (pixels), ``info`` (the parsed labels.json), ``threads`` (onnxruntime intra-op threads),
-    ``enrolled`` (classes added by ``geomdet enroll``: name -> prototype, threshold, sizes; see enroll.py).
+    ``enrolled`` (classes added by ``geomdet enroll``: name -> prototype, threshold, sizes; see enroll.py),
+    ``prototypes`` (None, or several prototypes per class from MODEL_DIR/prototypes.npz: (class index, unit
+    vectors); the cosine test then uses the nearest of a class's prototypes, see prototypes.py).
     """
 
-    def __init__(self, info: ModelInfo, session, threads: int, enrolled: dict | None = None):
+    def __init__(self, info: ModelInfo, session, threads: int, enrolled: dict | None = None,
+                 prototypes: tuple[np.ndarray, np.ndarray] | None = None):
         self.info = info
         self.enrolled = enrolled or {}
+        self.prototypes = prototypes
         self.session = session
         self.threads = threads
         self.classes = list(info.classes)
@@ -183,22 +187,33 @@ class Classifier:
         if isinstance(n_out, int) and n_out != len(info.classes):
             raise ModelDirError(f"{onnx_path} has {n_out} outputs but labels.json lists {len(info.classes)} classes")
         from .enroll import read_enrolled
+        from .prototypes import PROTOTYPES_FILE, read_prototypes
 
         try:
             enrolled = read_enrolled(resolve_model_dir(model_dir))
+            prototypes = read_prototypes(resolve_model_dir(model_dir), info.classes)
         except ValueError as e:
             raise ModelDirError(str(e)) from None
-        if enrolled and "features" not in outs:
-            raise ModelDirError(f"{onnx_path} has no 'features' output, which enrolled.json needs")
-        return cls(info, session, int(threads), enrolled)
+        for needs, name in ((enrolled, "enrolled.json"), (prototypes, PROTOTYPES_FILE)):
+            if needs and "features" not in outs:
+                raise ModelDirError(f"{onnx_path} has no 'features' output, which {name} needs")
+        if prototypes is not None and outs["features"].shape[-1] != prototypes[1].shape[1]:
+            raise ModelDirError(f"{PROTOTYPES_FILE}: {prototypes[1].shape[1]}-d prototypes for "
+                                f"{outs['features'].shape[-1]}-d features")
+        return cls(info, session, int(threads), enrolled, prototypes)
 
     def scores(self, images: np.ndarray) -> dict[str, np.ndarray]:
         """Run the graph on float32 (N, S, S, 3) raw RGB crops: {"probs", "features"[, "cosine"]}."""
         if len(images) == 0:
             n = len(self.classes)
             return {"probs": np.zeros((0, n), np.float32), "cosine": np.zeros((0, n), np.float32)}
-        res = self.session.run(self._outputs, {"image": np.ascontiguousarray(images, dtype=np.float32)})
-        return dict(zip(self._outputs, res))
+        res = dict(zip(self._outputs, self.session.run(self._outputs,
+                                                       {"image": np.ascontiguousarray(images, dtype=np.float32)})))
+        if self.prototypes is not None:
+            from .prototypes import class_cosine
+
+            res["cosine"] = class_cosine(res["features"], *self.prototypes, len(self.classes)).astype(np.float32)
+        return res
 
     def decide(self, probs: np.ndarray, cosine: np.ndarray | None = None,
                extents=None) -> list[tuple[str, float, bool]]:
