@@ -203,7 +203,9 @@ class Classifier:
         return cls(info, session, int(threads), enrolled, prototypes)
 
     def scores(self, images: np.ndarray) -> dict[str, np.ndarray]:
-        """Run the graph on float32 (N, S, S, 3) raw RGB crops: {"probs", "features"[, "cosine"]}."""
+        """Run the graph on float32 (N, S, S, 3) raw RGB crops: {"probs", "features"[, "cosine"]}; with
+        prototypes, "cosine" is the nearest-prototype cosine and the graph's own (to the class mean) is
+        "cosine_mean"."""
         if len(images) == 0:
             n = len(self.classes)
             return {"probs": np.zeros((0, n), np.float32), "cosine": np.zeros((0, n), np.float32)}
@@ -212,6 +214,8 @@ class Classifier:
         if self.prototypes is not None:
             from .prototypes import class_cosine
 
+            if "cosine" in res:
+                res["cosine_mean"] = res["cosine"]
             res["cosine"] = class_cosine(res["features"], *self.prototypes, len(self.classes)).astype(np.float32)
         return res
 
@@ -261,7 +265,8 @@ class Classifier:
                         fits(extents[i], d, shrink, grow) for d in e["dims"]):
                     continue
                 best, best_cos = n, float(cos[i, j])
-            own = float(res["cosine"][i, self.classes.index(label)]) if known and "cosine" in res else -1.0
+            own_cos = res.get("cosine_mean", res.get("cosine"))  # an enrolled prototype is one mean, as is this
+            own = float(own_cos[i, self.classes.index(label)]) if known and own_cos is not None else -1.0
             out.append((best, best_cos, True) if best is not None and best_cos > own else (label, score, known))
         return out
 
