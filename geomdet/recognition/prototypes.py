@@ -61,12 +61,13 @@ def fit_prototypes(features: np.ndarray, labels: np.ndarray, n_classes: int, k: 
 
 def class_cosine(features: np.ndarray, index: np.ndarray, vectors: np.ndarray, n_classes: int) -> np.ndarray:
     """(N, C): each embedding's cosine to the nearest prototype of each class."""
-    cos = unit(features) @ vectors.T
-    out = np.full((len(cos), n_classes), -1.0)
-    for c in range(n_classes):
-        cols = index == c
-        if cols.any():
-            out[:, c] = cos[:, cols].max(axis=1)
+    order = np.argsort(index, kind="stable")
+    cls = np.asarray(index)[order]
+    present, starts = np.unique(cls, return_index=True)
+    out = np.full((len(features), n_classes), -1.0)
+    if len(features) and len(present):
+        cos = unit(features) @ np.asarray(vectors, np.float64)[order].T
+        out[:, present] = np.maximum.reduceat(cos, starts, axis=1)
     return out
 
 
