@@ -203,11 +203,14 @@ class FilterConfig:
     wall_flatness: float = 0.05
     """... flat: thickness under this fraction of its width."""
     max_overhang: int = 5
-    """an object with at least this many voxels of no object over its footprint, higher than its top by
-    overhang_gap, is the lower part of something standing over it (a robot arm over its base, a gripper over
-    what it holds), not an object on the table (geomdet.proposals.filters.unclaimed_above); 0: off."""
+    """an object with at least this many voxels of no object over its footprint, between overhang_gap and
+    overhang_reach above its top, is the lower part of something standing right over it (a robot arm over its
+    base, a gripper over what it holds), not an object on the table (geomdet.proposals.filters.unclaimed_above);
+    0: off."""
     overhang_gap: float = 0.03
-    """... higher than the object's top by this much (metres)."""
+    """... higher than the object's top by more than this (metres) ..."""
+    overhang_reach: float = 0.1
+    """... and by at most this (metres): a gripper hovering higher over an object does not hide it."""
 
 
 @dataclass(frozen=True)

@@ -76,24 +76,26 @@ OVER_EYE = (0.0, -0.6, 0.9)
 BOX = ((-0.04, -0.04, 0.0), (0.04, 0.04, 0.1))  # 8 x 8 x 10 cm standing at the table's centre
 
 
-def _column_frame(x: float) -> Frame:
-    """The box and, over the table at (x, 0.01), a column hanging from 0.22 m to 0.8 m above it (beyond the
-    height band's top, as a robot arm is), seen by an exact Kinect-sized camera."""
-    scene = Scene(boxes=[BOX, ((x - 0.05, -0.03, 0.22), (x + 0.05, 0.07, 0.8))])
+def _column_frame(x: float, bottom: float = 0.16) -> Frame:
+    """The box and, over the table at (x, 0.05), a column hanging from `bottom` metres to 0.8 m above it (beyond
+    the height band's top, as a robot arm is), seen by an exact Kinect-sized camera."""
+    scene = Scene(boxes=[BOX, ((x - 0.05, 0.0, bottom), (x + 0.05, 0.1, 0.8))])
     depth = render(scene, OVER_EYE, TARGET, KINECT)
     return Frame.from_arrays(depth, np.zeros((KINECT.height, KINECT.width, 3), np.uint8), CameraModel(KINECT))
 
 
-def test_what_stands_under_a_column_is_not_an_object():
-    """A box with a column over it (unseen-into mass: the band cuts the column, so no object claims it) is the
-    foot of something taller and dropped; the same box beside the column, or with the rule off, is found, 10
-    cm high where it stands."""
+def test_what_stands_right_over_a_box_makes_it_no_object():
+    """A box with a column standing right over it (6 cm above its top; unseen-into mass: the band cuts the
+    column, so no object claims it) is the foot of something taller and dropped; the same box beside the
+    column, under a column hovering 20 cm higher (beyond overhang_reach: a gripper on its way), or with the
+    rule off, is found, 10 cm high where it stands."""
     R, c = look_at(OVER_EYE, TARGET)
     under = _column_frame(0.0)
     assert Pipeline().detect(under).objects == []
     off = Pipeline(ProposalConfig.from_dict({"filters": {"max_overhang": 0}})).detect(under).objects
     beside = Pipeline().detect(_column_frame(0.3)).objects
-    for objects in (off, beside):
+    hovering = Pipeline().detect(_column_frame(0.0, bottom=0.3)).objects
+    for objects in (off, beside, hovering):
         assert len(objects) == 1
         assert np.linalg.norm((np.asarray(objects[0].position) @ R.T + c)[:2]) < 0.02
         assert objects[0].extent[2] == pytest.approx(0.1, abs=0.012)

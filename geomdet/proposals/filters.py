@@ -73,11 +73,12 @@ def filter_objects(centroids: np.ndarray, root: np.ndarray, fit: PlaneFit, regio
 
 
 def unclaimed_above(points: np.ndarray, heights: np.ndarray, candidates: np.ndarray, objects: list[np.ndarray],
-                    fit: PlaneFit, leaf: float, gap: float) -> np.ndarray:
+                    fit: PlaneFit, leaf: float, gap: float, reach: float) -> np.ndarray:
     """Per object (voxel index arrays into `points`, metres), how many `candidates` voxels (a mask: above the
     table, in the workspace) that belong to no object lie over its footprint (its voxels' feet on the plane,
-    on a grid of `leaf` metres grown by one cell) and higher than its top + `gap` (metres): the unseen-into
-    mass of something standing over it, as a robot arm stands over its base or a gripper over what it holds."""
+    on a grid of `leaf` metres grown by one cell), higher than its top + `gap` and at most its top + `reach`
+    (metres): the mass of something that stands right over it, as a robot arm rises from its base (the joint
+    unseen) or a gripper closes on what it holds."""
     if not objects:
         return np.zeros(0, np.int64)
     claimed = np.zeros(len(points), bool)
@@ -94,7 +95,8 @@ def unclaimed_above(points: np.ndarray, heights: np.ndarray, candidates: np.ndar
     for k, c in enumerate(objects):
         foot = np.unique((cells[c][:, None, :] + grow[None]).reshape(-1, 2), axis=0)
         over = np.isin(free_key, foot[:, 0] * 1_000_003 + foot[:, 1])
-        counts[k] = int(np.count_nonzero(over & (heights[free] > heights[c].max() + gap)))
+        top = heights[c].max()
+        counts[k] = int(np.count_nonzero(over & (heights[free] > top + gap) & (heights[free] <= top + reach)))
     return counts
 
 
@@ -103,6 +105,6 @@ def drop_overhung(points: np.ndarray, heights: np.ndarray, candidates: np.ndarra
                   cfg: FilterConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The objects and extents without those something else stands over (FilterConfig.max_overhang): on real
     frames the robot's base and its gripper, whose arm above them is cut off from them by self-occlusion."""
-    over = unclaimed_above(points, heights, candidates, objects, fit, leaf, cfg.overhang_gap)
+    over = unclaimed_above(points, heights, candidates, objects, fit, leaf, cfg.overhang_gap, cfg.overhang_reach)
     whole = [k for k in range(len(objects)) if over[k] < cfg.max_overhang]
     return [objects[k] for k in whole], [extents[k] for k in whole]

@@ -141,3 +141,23 @@ def augment(images: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig = A
             x = _camera(rng, x, cfg)
         out[i] = x
     return out
+
+
+def real_background(crops: np.ndarray, boxes: np.ndarray, backgrounds: list[np.ndarray], rng: np.random.Generator,
+                    p: float = 0.5) -> np.ndarray:
+    """uint8 (N, S, S, 3) crops whose border (outside each tight box [u0, v0, u1, v1], pixels of the S x S crop)
+    is, with probability p, replaced by a random patch of a real photograph (`backgrounds`: HxWx3 uint8 RGB,
+    e.g. mOSD's table scenes, read at run time, never stored): rendered crops carry rendered tables around the
+    object, real ones real tables and their clutter."""
+    out = crops.copy()
+    size = crops.shape[1]
+    for i in np.flatnonzero(rng.random(len(crops)) < p):
+        bg = backgrounds[int(rng.integers(len(backgrounds)))]
+        h, w = bg.shape[:2]
+        side = int(rng.uniform(0.25, 0.9) * min(h, w))
+        y, x = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+        patch = cv2.resize(bg[y:y + side, x:x + side], (size, size), interpolation=cv2.INTER_AREA)
+        u0, v0, u1, v1 = (int(round(float(c))) for c in np.clip(boxes[i], 0, size))
+        patch[v0:v1, u0:u1] = crops[i, v0:v1, u0:u1]
+        out[i] = patch
+    return out

@@ -100,12 +100,14 @@ def read_prototypes(model_dir: str | Path, classes) -> tuple[np.ndarray, np.ndar
     return index, vectors.astype(np.float64)
 
 
-def embed(clf, crops: np.ndarray, augmented: int, seed: int = 0, batch: int = 64) -> np.ndarray:
+def embed(clf, crops: np.ndarray, augmented: int, seed: int = 0, batch: int = 64, prepare=None) -> np.ndarray:
     """Unit embeddings ((1 + augmented) * N, D) of uint8 crops (N, S, S, 3) at the model's input size: the clean
-    crops, then `augmented` CAMERA-augmented copies of all of them (geomdet.recognition.augment)."""
+    crops, then `augmented` CAMERA-augmented copies of all of them (geomdet.recognition.augment), each copy first
+    passed through `prepare(crops, rng) -> crops` where given (e.g. augment.real_background)."""
     from .augment import CAMERA, augment
 
     rng = np.random.default_rng(seed)
-    views = [crops.astype(np.float32)] + [augment(crops, rng, CAMERA) for _ in range(augmented)]
+    prepare = prepare or (lambda x, _: x)
+    views = [crops.astype(np.float32)] + [augment(prepare(crops, rng), rng, CAMERA) for _ in range(augmented)]
     out = [clf.scores(v[i:i + batch])["features"] for v in views for i in range(0, len(v), batch)]
     return unit(np.concatenate(out))
