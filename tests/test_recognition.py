@@ -656,3 +656,22 @@ def test_shipped_effnet_cosine_uses_its_prototypes(tmp_path):
     write_prototypes(bad, index, vectors, list(reversed(clf.classes)))
     with pytest.raises(ModelDirError, match="are not the model's"):
         Classifier.load(bad)
+
+
+def test_real_background_keeps_the_box_and_replaces_the_border():
+    """Pasted backgrounds: inside each tight box the crop's own pixels, outside them a resized patch of the
+    photograph (a constant-colour photograph here, so every border pixel must be that colour); p = 0 changes
+    nothing."""
+    from geomdet.recognition.augment import real_background
+
+    rng = np.random.default_rng(0)
+    crops = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
+    boxes = np.array([[8, 8, 24, 24], [0, 0, 32, 32], [4, 10, 20, 30], [10, 0, 32, 12]], float)
+    photo = np.full((120, 160, 3), (10, 200, 30), np.uint8)
+    out = real_background(crops, boxes, [photo], rng, p=1.0)
+    for img, src, (u0, v0, u1, v1) in zip(out, crops, boxes.astype(int)):
+        inside = np.zeros((32, 32), bool)
+        inside[v0:v1, u0:u1] = True
+        assert np.array_equal(img[inside], src[inside])
+        assert np.all(img[~inside] == (10, 200, 30))
+    assert np.array_equal(real_background(crops, boxes, [photo], rng, p=0.0), crops)
