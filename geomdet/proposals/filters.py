@@ -79,25 +79,33 @@ def unclaimed_above(points: np.ndarray, heights: np.ndarray, candidates: np.ndar
     on a grid of `leaf` metres grown by one cell), higher than its top + `gap` and at most its top + `reach`
     (metres): the mass of something that stands right over it, as a robot arm rises from its base (the joint
     unseen) or a gripper closes on what it holds."""
+    counts = np.zeros(len(objects), np.int64)
     if not objects:
-        return np.zeros(0, np.int64)
+        return counts
     claimed = np.zeros(len(points), bool)
     for c in objects:
         claimed[c] = True
-    free = np.flatnonzero(candidates & ~claimed)
-    basis = plane_basis(fit.normal).astype(np.float64)
-    cells = np.floor(points.astype(np.float64) @ basis.T / leaf).astype(np.int64)
-    counts = np.zeros(len(objects), np.int64)
+    tops = np.array([heights[c].max() for c in objects])
+    free = np.flatnonzero(candidates & ~claimed & (heights > tops.min() + gap) & (heights <= tops.max() + reach))
     if len(free) == 0:
         return counts
+    basis = plane_basis(fit.normal).astype(np.float64).T / leaf
+    key = lambda idx: _cell_keys(np.floor(points[idx].astype(np.float64) @ basis).astype(np.int64))  # noqa: E731
+    free_key, free_h = key(free), heights[free]
     grow = np.array([(du, dv) for du in (-1, 0, 1) for dv in (-1, 0, 1)], np.int64)
-    free_key = cells[free, 0] * 1_000_003 + cells[free, 1]
     for k, c in enumerate(objects):
-        foot = np.unique((cells[c][:, None, :] + grow[None]).reshape(-1, 2), axis=0)
-        over = np.isin(free_key, foot[:, 0] * 1_000_003 + foot[:, 1])
-        top = heights[c].max()
-        counts[k] = int(np.count_nonzero(over & (heights[free] > top + gap) & (heights[free] <= top + reach)))
+        near = (free_h > tops[k] + gap) & (free_h <= tops[k] + reach)
+        if not near.any():
+            continue
+        cells = np.floor(points[c].astype(np.float64) @ basis).astype(np.int64)
+        foot = np.unique(_cell_keys((cells[:, None, :] + grow[None]).reshape(-1, 2)))
+        counts[k] = int(np.count_nonzero(np.isin(free_key[near], foot)))
     return counts
+
+
+def _cell_keys(cells: np.ndarray) -> np.ndarray:
+    """One int64 per (u, v) grid cell (|u|, |v| < 2**31)."""
+    return cells[:, 0] * (1 << 32) + cells[:, 1]
 
 
 def drop_overhung(points: np.ndarray, heights: np.ndarray, candidates: np.ndarray, objects: list[np.ndarray],
