@@ -152,7 +152,8 @@ class DeviceClassifier:
             rows[k], cols[k] = r, c
         put = lambda a: self._jax.device_put(a, self.device)
         out = self._scores(put(np.ascontiguousarray(color)), put(rows), put(cols), self._params, self._protos)
-        return {k: np.asarray(v)[:n] for k, v in out.items()}, valid
+        res = {k: np.asarray(v)[:n] for k, v in out.items()}
+        return (self.base.with_prototypes(res) if hasattr(self.base, "with_prototypes") else res), valid
 
     def classify(self, color: np.ndarray, crops, extents=None) -> list[tuple[str, float, bool]]:
         """As geomdet.recognition.Classifier.classify, the crops scored on the device in one batch."""

@@ -300,3 +300,20 @@ def test_device_classifier_scores_like_onnxruntime(frame):
     np.testing.assert_allclose(ours["cosine"], ref["cosine"], atol=5e-3)
     labels = lambda c: [x[0] for x in c.classify(frame.color, crops, ext)]
     assert labels(dev) == labels(host)
+
+
+def test_device_classifier_uses_the_models_prototypes(frame):
+    """For a model with several prototypes per class (the shipped effnet), the device path's cosine is the
+    nearest-prototype cosine of its own features, as on the host path, and the graph's own is kept beside it."""
+    from geomdet.device_recognition import DeviceClassifier
+    from geomdet.recognition import Classifier
+    from geomdet.recognition.prototypes import class_cosine
+
+    host = Classifier.load("effnet")
+    assert host.prototypes is not None
+    dev = DeviceClassifier(host)
+    ours, valid = dev.scores(frame.color, BOXES)
+    assert valid.all() and set(ours) >= {"probs", "features", "cosine", "cosine_mean"}
+    want = class_cosine(ours["features"], *host.prototypes, len(host.classes))
+    np.testing.assert_allclose(ours["cosine"], want, atol=1e-5)
+    assert not np.allclose(ours["cosine"], ours["cosine_mean"], atol=1e-3)

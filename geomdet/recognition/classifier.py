@@ -211,12 +211,19 @@ class Classifier:
             return {"probs": np.zeros((0, n), np.float32), "cosine": np.zeros((0, n), np.float32)}
         res = dict(zip(self._outputs, self.session.run(self._outputs,
                                                        {"image": np.ascontiguousarray(images, dtype=np.float32)})))
-        if self.prototypes is not None:
-            from .prototypes import class_cosine
+        return self.with_prototypes(res)
 
-            if "cosine" in res:
-                res["cosine_mean"] = res["cosine"]
-            res["cosine"] = class_cosine(res["features"], *self.prototypes, len(self.classes)).astype(np.float32)
+    def with_prototypes(self, res: dict) -> dict:
+        """The graph's outputs with "cosine" to the nearest of each class's prototypes where the model has
+        several (the graph's own cosine kept as "cosine_mean"); unchanged otherwise. Also used by the GPU path."""
+        if self.prototypes is None:
+            return res
+        from .prototypes import class_cosine
+
+        res = dict(res)
+        if "cosine" in res:
+            res["cosine_mean"] = res["cosine"]
+        res["cosine"] = class_cosine(res["features"], *self.prototypes, len(self.classes)).astype(np.float32)
         return res
 
     def decide(self, probs: np.ndarray, cosine: np.ndarray | None = None,
