@@ -675,3 +675,43 @@ def test_real_background_keeps_the_box_and_replaces_the_border():
         assert np.array_equal(img[inside], src[inside])
         assert np.all(img[~inside] == (10, 200, 30))
     assert np.array_equal(real_background(crops, boxes, [photo], rng, p=0.0), crops)
+
+
+@pytest.mark.slow
+def test_fit_prototypes_tool_writes_prototypes_and_the_threshold(tmp_path):
+    """tools/fit_prototypes.py on a copy of the shipped default model: prototypes.npz loads with the model, and the
+    written min_cosine is the 10 % quantile of the held-out crops' own-class cosine as the loaded model scores
+    them (no augmentation, so the held-out views are exactly those crops)."""
+    import shutil
+    import subprocess
+    import sys
+
+    import cv2
+
+    from geomdet.recognition.preprocess import resize
+
+    model = tmp_path / "model"
+    shutil.copytree(default_model_dir(), model)
+    clf = Classifier.load(model)
+    rng = np.random.default_rng(0)
+    held = []
+    for root, n in ((tmp_path / "fit", 3), (tmp_path / "held", 2)):
+        for c, name in enumerate(clf.classes):
+            (root / name).mkdir(parents=True)
+            for i in range(n):
+                img = np.full((40, 50, 3), rng.integers(0, 255, 3), np.uint8)
+                img[10:30, 10:40] = rng.integers(0, 255, (20, 30, 3))
+                cv2.imwrite(str(root / name / f"{i:04d}.png"), img[..., ::-1])
+                if root.name == "held":
+                    held.append((resize(img, clf.input_size), c))
+    tool = Path(__file__).resolve().parent.parent / "tools" / "fit_prototypes.py"
+    p = subprocess.run([sys.executable, str(tool), str(model), "--crops", str(tmp_path / "fit"), "--held-out",
+                        str(tmp_path / "held"), "--k", "2", "--augmented", "0", "--quantile", "0.1"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    fitted = Classifier.load(model)
+    index, _ = fitted.prototypes
+    assert np.array_equal(np.bincount(index), np.full(len(clf.classes), 2))
+    cos = fitted.scores(np.stack([x for x, _ in held]).astype(np.float32))["cosine"]
+    own = cos[np.arange(len(held)), [c for _, c in held]]
+    assert fitted.info.open_set.min_cosine == pytest.approx(np.quantile(own, 0.1), abs=1e-4)
