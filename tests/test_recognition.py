@@ -602,3 +602,116 @@ def test_shipped_effnet_names_rendered_objects(tmp_path):
     named = {o["id"]: objects[pairs[o["id"]]]["label"] for o in gt if o["id"] in pairs}
     assert all(named[i] in (cls, "unknown") for i, cls in ((o["id"], o["class"]) for o in gt) if i in named)
     assert sum(named[o["id"]] == o["class"] for o in gt if o["id"] in named) >= len(named) - 1
+
+
+def test_spherical_kmeans_finds_separated_directions():
+    """Rows drawn tightly around 3 random unit directions: the 3 centres come back as those directions (the unit
+    mean of each group, computed here directly), whatever the order."""
+    from geomdet.recognition.prototypes import spherical_kmeans, unit
+
+    rng = np.random.default_rng(3)
+    dirs = unit(rng.normal(size=(3, 16)))
+    group = rng.integers(0, 3, 300)
+    x = unit(dirs[group] + 0.05 * rng.normal(size=(300, 16)))
+    centres = spherical_kmeans(x, 3, seed=1)
+    means = unit(np.stack([x[group == g].mean(0) for g in range(3)]))
+    best = (centres @ means.T).max(axis=0)
+    assert best == pytest.approx(np.ones(3), abs=1e-9)
+
+
+def test_class_cosine_is_the_nearest_prototype_of_each_class():
+    from geomdet.recognition.prototypes import class_cosine, unit
+
+    rng = np.random.default_rng(0)
+    f, vec = rng.normal(size=(5, 8)), unit(rng.normal(size=(7, 8)))
+    index = np.array([0, 0, 1, 2, 2, 2, 1])
+    got = class_cosine(f, index, vec, 3)
+    for i in range(5):
+        for c in range(3):
+            cos = [f[i] @ vec[j] / np.linalg.norm(f[i]) for j in range(7) if index[j] == c]
+            assert got[i, c] == pytest.approx(max(cos), abs=1e-12)
+
+
+def test_shipped_effnet_cosine_uses_its_prototypes(tmp_path):
+    """The shipped effnet carries prototypes.npz: its cosine is the nearest-prototype cosine of the graph's own
+    features; a prototypes file of other classes or with a class missing is refused, naming the file."""
+    import shutil
+
+    from geomdet.recognition.prototypes import PROTOTYPES_FILE, write_prototypes
+
+    clf = Classifier.load("effnet")
+    assert clf.prototypes is not None
+    index, vectors = clf.prototypes
+    assert np.all(np.bincount(index, minlength=len(clf.classes)) >= 1)
+    images = np.random.default_rng(1).uniform(0, 255, (3, clf.input_size, clf.input_size, 3)).astype(np.float32)
+    res = clf.scores(images)
+    f = res["features"] / np.linalg.norm(res["features"], axis=1, keepdims=True)
+    for c in range(len(clf.classes)):
+        assert res["cosine"][:, c] == pytest.approx((f @ vectors[index == c].T).max(axis=1), abs=1e-5)
+    bad = tmp_path / "m"
+    shutil.copytree(default_model_dir().parent / "effnet", bad)
+    write_prototypes(bad, index[index != 0], vectors[index != 0], clf.classes)
+    with pytest.raises(ModelDirError, match=f"{PROTOTYPES_FILE}: no prototype for {clf.classes[0]}"):
+        Classifier.load(bad)
+    write_prototypes(bad, index, vectors, list(reversed(clf.classes)))
+    with pytest.raises(ModelDirError, match="are not the model's"):
+        Classifier.load(bad)
+
+
+def test_real_background_keeps_the_box_and_replaces_the_border():
+    """Pasted backgrounds: inside each tight box the crop's own pixels, outside them a resized patch of the
+    photograph (a constant-colour photograph here, so every border pixel must be that colour); p = 0 changes
+    nothing."""
+    from geomdet.recognition.augment import real_background
+
+    rng = np.random.default_rng(0)
+    crops = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
+    boxes = np.array([[8, 8, 24, 24], [0, 0, 32, 32], [4, 10, 20, 30], [10, 0, 32, 12]], float)
+    photo = np.full((120, 160, 3), (10, 200, 30), np.uint8)
+    out = real_background(crops, boxes, [photo], rng, p=1.0)
+    for img, src, (u0, v0, u1, v1) in zip(out, crops, boxes.astype(int)):
+        inside = np.zeros((32, 32), bool)
+        inside[v0:v1, u0:u1] = True
+        assert np.array_equal(img[inside], src[inside])
+        assert np.all(img[~inside] == (10, 200, 30))
+    assert np.array_equal(real_background(crops, boxes, [photo], rng, p=0.0), crops)
+
+
+@pytest.mark.slow
+def test_fit_prototypes_tool_writes_prototypes_and_the_threshold(tmp_path):
+    """tools/fit_prototypes.py on a copy of the shipped default model: prototypes.npz loads with the model, and the
+    written min_cosine is the 10 % quantile of the held-out crops' own-class cosine as the loaded model scores
+    them (no augmentation, so the held-out views are exactly those crops)."""
+    import shutil
+    import subprocess
+    import sys
+
+    import cv2
+
+    from geomdet.recognition.preprocess import resize
+
+    model = tmp_path / "model"
+    shutil.copytree(default_model_dir(), model)
+    clf = Classifier.load(model)
+    rng = np.random.default_rng(0)
+    held = []
+    for root, n in ((tmp_path / "fit", 3), (tmp_path / "held", 2)):
+        for c, name in enumerate(clf.classes):
+            (root / name).mkdir(parents=True)
+            for i in range(n):
+                img = np.full((40, 50, 3), rng.integers(0, 255, 3), np.uint8)
+                img[10:30, 10:40] = rng.integers(0, 255, (20, 30, 3))
+                cv2.imwrite(str(root / name / f"{i:04d}.png"), img[..., ::-1])
+                if root.name == "held":
+                    held.append((resize(img, clf.input_size), c))
+    tool = Path(__file__).resolve().parent.parent / "tools" / "fit_prototypes.py"
+    p = subprocess.run([sys.executable, str(tool), str(model), "--crops", str(tmp_path / "fit"), "--held-out",
+                        str(tmp_path / "held"), "--k", "2", "--augmented", "0", "--quantile", "0.1"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    fitted = Classifier.load(model)
+    index, _ = fitted.prototypes
+    assert np.array_equal(np.bincount(index), np.full(len(clf.classes), 2))
+    cos = fitted.scores(np.stack([x for x, _ in held]).astype(np.float32))["cosine"]
+    own = cos[np.arange(len(held)), [c for _, c in held]]
+    assert fitted.info.open_set.min_cosine == pytest.approx(np.quantile(own, 0.1), abs=1e-4)

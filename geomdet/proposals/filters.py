@@ -10,7 +10,7 @@ from ..config import ClusterConfig, FilterConfig
 from ..rows import take
 from .cluster import components_to_clusters
 from .objects import table_extent
-from .plane import Footprint, PlaneFit
+from .plane import Footprint, PlaneFit, plane_basis
 
 
 @dataclass(frozen=True)
@@ -70,3 +70,49 @@ def filter_objects(centroids: np.ndarray, root: np.ndarray, fit: PlaneFit, regio
             objects.append(c)
             extents.append(extent)
     return objects, extents
+
+
+def unclaimed_above(points: np.ndarray, heights: np.ndarray, candidates: np.ndarray, objects: list[np.ndarray],
+                    fit: PlaneFit, leaf: float, gap: float, reach: float) -> np.ndarray:
+    """Per object (voxel index arrays into `points`, metres), how many `candidates` voxels (a mask: above the
+    table, in the workspace) that belong to no object lie over its footprint (its voxels' feet on the plane,
+    on a grid of `leaf` metres grown by one cell), higher than its top + `gap` and at most its top + `reach`
+    (metres): the mass of something that stands right over it, as a robot arm rises from its base (the joint
+    unseen) or a gripper closes on what it holds."""
+    counts = np.zeros(len(objects), np.int64)
+    if not objects:
+        return counts
+    claimed = np.zeros(len(points), bool)
+    for c in objects:
+        claimed[c] = True
+    tops = np.array([heights[c].max() for c in objects])
+    free = np.flatnonzero(candidates & ~claimed & (heights > tops.min() + gap) & (heights <= tops.max() + reach))
+    if len(free) == 0:
+        return counts
+    basis = plane_basis(fit.normal).astype(np.float64).T / leaf
+    key = lambda idx: _cell_keys(np.floor(points[idx].astype(np.float64) @ basis).astype(np.int64))  # noqa: E731
+    free_key, free_h = key(free), heights[free]
+    grow = np.array([(du, dv) for du in (-1, 0, 1) for dv in (-1, 0, 1)], np.int64)
+    for k, c in enumerate(objects):
+        near = (free_h > tops[k] + gap) & (free_h <= tops[k] + reach)
+        if not near.any():
+            continue
+        cells = np.floor(points[c].astype(np.float64) @ basis).astype(np.int64)
+        foot = np.unique(_cell_keys((cells[:, None, :] + grow[None]).reshape(-1, 2)))
+        counts[k] = int(np.count_nonzero(np.isin(free_key[near], foot)))
+    return counts
+
+
+def _cell_keys(cells: np.ndarray) -> np.ndarray:
+    """One int64 per (u, v) grid cell (|u|, |v| < 2**31)."""
+    return cells[:, 0] * (1 << 32) + cells[:, 1]
+
+
+def drop_overhung(points: np.ndarray, heights: np.ndarray, candidates: np.ndarray, objects: list[np.ndarray],
+                  extents: list[np.ndarray], fit: PlaneFit, leaf: float,
+                  cfg: FilterConfig) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The objects and extents without those something else stands over (FilterConfig.max_overhang): on real
+    frames the robot's base and its gripper, whose arm above them is cut off from them by self-occlusion."""
+    over = unclaimed_above(points, heights, candidates, objects, fit, leaf, cfg.overhang_gap, cfg.overhang_reach)
+    whole = [k for k in range(len(objects)) if over[k] < cfg.max_overhang]
+    return [objects[k] for k in whole], [extents[k] for k in whole]
