@@ -301,18 +301,23 @@ class GlueConfig:
     """With a classifier: rejoin the pieces of one recognised object (beyond the paper;
     geomdet.recognition.glue: the pieces the split cuts from an object with concave parts, like a toy
     airplane). Two proposals within max_gap, one named a class and the other unknown or the same class (or a
-    fragment, whatever its name), join when the crop of both is named that class and their joint size fits it."""
+    fragment named another class with a doubtful score), join when the crop of both is named that class and their joint size fits it."""
 
     enabled: bool = True
     """rejoin recognised pieces (only with a classifier and a colour image)."""
     max_gap: float = 0.02
     """the pieces' 3D boxes lie at most this far apart (metres)."""
     max_fragment: float = 0.25
-    """a piece with fewer than this fraction of its neighbour's pixels is a fragment: its own name does not
-    count."""
+    """a piece with fewer than this fraction of its neighbour's pixels is a fragment: its own name counts only
+    when confident."""
+    confident: float = 0.9
+    """a fragment named another class than its neighbour with at least this score is an object of its own and
+    is not joined (below it, the name of a small crop is doubtful and the joint crop's name decides)."""
 
     def __post_init__(self):
         _positive(self, "max_fragment")
+        if not 0.0 <= float(self.confident) <= 1.0:
+            raise ValueError(f"GlueConfig.confident must be a score in [0, 1], got {self.confident!r}")
 
 
 @dataclass(frozen=True)

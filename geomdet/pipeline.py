@@ -148,7 +148,8 @@ class Pipeline:
         labels = stats.labels
         if cfg.glue.enabled and self.classifier is not None and frame.color is not None:
             glued = glue_recognised(Detection(found, plane, timer.timing, labels, timer.warnings), frame,
-                                    self.classifier, border, cfg.glue.max_gap, cfg.glue.max_fragment)
+                                    self.classifier, border, cfg.glue.max_gap, cfg.glue.max_fragment,
+                                    cfg.glue.confident)
             found, labels = glued.objects, glued.labels
             timer.lap("glue")
         return timer.result(found, plane, labels)

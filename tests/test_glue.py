@@ -61,9 +61,10 @@ def test_separate_objects_stay_apart(synthesizer, pipelines, index):
     assert after["n_pred"] >= before["n_pred"] - before["split"]
 
 
-def test_a_fragment_joins_whatever_it_was_named(synthesizer, pipelines):
-    """A piece of the airplane under a quarter of its pixels, named another class: the union is named toy, so the
-    fragment joins (the rule for fragments); a piece of 45 % named another class stays apart."""
+def test_a_doubtfully_named_fragment_joins(synthesizer, pipelines):
+    """A piece of the airplane under a quarter of its pixels, named another class with a doubtful score: the union
+    is named toy, so the fragment joins (the rule for fragments); the same piece confidently named another class,
+    and a piece of 45 % named another class, stay apart."""
     from geomdet.recognition.glue import glue_recognised
     from geomdet.proposals.objects import grow_boxes
     from geomdet.result import DetectedObject, Detection
@@ -75,7 +76,7 @@ def test_a_fragment_joins_whatever_it_was_named(synthesizer, pipelines):
     v, u = np.nonzero(det.labels == 1)
     cam = synthesizer.camera
 
-    def piece(sel, label):
+    def piece(sel, label, score=1.0):
         p = cam.depth.deproject(np.stack([u[sel], v[sel]], 1), f.depth[v[sel], u[sel]].astype(np.float64))
         uv = cam.project_to_color(p)
         box = [int(np.floor(uv[:, 0].min() + 0.5)), int(np.floor(uv[:, 1].min() + 0.5)),
@@ -83,15 +84,36 @@ def test_a_fragment_joins_whatever_it_was_named(synthesizer, pipelines):
         crop = grow_boxes(np.array([box]), 0.4, cam.color.width, cam.color.height)[0].tolist()
         return DetectedObject(box=box, crop=crop, position=p.mean(0).tolist(), box_min=p.min(0).tolist(),
                               box_max=p.max(0).tolist(), extent=list(det.objects[0].extent), n_points=int(sel.sum()),
-                              n_voxels=1, label=label, score=1.0, known=True)
+                              n_voxels=1, label=label, score=score, known=True)
 
-    for share, expect in ((0.15, 1), (0.45, 2)):
+    for share, score, expect in ((0.15, 0.5, 1), (0.15, 1.0, 2), (0.45, 0.5, 2)):
         cut = u >= np.quantile(u, 1 - share)  # the right-hand share of the airplane's pixels
         labels = det.labels.copy()
         labels[v[cut], u[cut]] = 2
-        split = Detection([piece(~cut, "toy"), piece(cut, "marbles")], det.plane, {}, labels, [])
+        split = Detection([piece(~cut, "toy"), piece(cut, "marbles", score)], det.plane, {}, labels, [])
         out = glue_recognised(split, f, recognition.classifier, 0.4)
-        assert len(out.objects) == expect, f"share {share}: {[o.label for o in out.objects]}"
+        assert len(out.objects) == expect, f"share {share}, score {score}: {[o.label for o in out.objects]}"
         if expect == 1:
             assert out.objects[0].label == "toy" and out.objects[0].n_points == len(v)
             assert (out.labels == (det.labels > 0)).all()
+
+
+def test_an_apple_touching_the_airplane_stays_an_apple(pipelines):
+    """A fragment confidently named another class than its neighbour is an object: an apple resting against the toy
+    airplane (touching placement, seed 2, view 5), named apple, is not glued into it although the airplane dominates
+    their joint crop (the earlier rule joined every fragment and merged the two)."""
+    from conftest import ROOT
+    from geomdet.synth import MeshLibrary, Synthesizer
+    from geomdet.synth.placement import SceneConfig
+
+    meshes = ROOT.parent / "shared" / "data" / "ycb"
+    if not meshes.is_dir():
+        pytest.skip(f"YCB meshes not found at {meshes}")
+    touching = Synthesizer(MeshLibrary(meshes, texture_size=256), scene=SceneConfig(touching=True), light_shadows=False)
+    geometry, recognition = pipelines
+    synth, f = frame(touching, 2, 5, ["072-a_toy_airplane", "013_apple"])
+    det = recognition.detect(f)
+    apple = [o for o in det.objects if o.label == "apple"]
+    assert len(apple) == 1 and apple[0].score >= 0.9, [(o.label, o.score) for o in det.objects]
+    m = segmentation_metrics(det.labels, synth.mask)
+    assert m["merging"] == 0 and m["once"] == 2, m

@@ -5,9 +5,11 @@ two touching objects, and an occluder can hide the middle of such an object; geo
 pieces from separate objects. Recognition can: two proposals whose 3D boxes lie within `max_gap` metres of each
 other, one named a known class and the other named unknown or the same class, are one object when the crop of
 both together is named that class, the size check of the open-set rule passing for their joint table-frame
-extent. A fragment (fewer than `max_fragment` of its neighbour's pixels) is too small a crop for its own name
-to count: it joins its neighbour by the same test whatever it was named. The joined object is measured from
-both proposals' pixels, as the objects stage measures one.
+extent. A fragment (fewer than `max_fragment` of its neighbour's pixels) is too small a crop for a doubtful name
+to count: named another class with a score under `confident`, it joins its neighbour by the same test. A
+fragment confidently named another class than its neighbour is an object of its own (an apple beside the toy
+airplane, whose joint crop the airplane dominates) and stays apart. The joined object is measured from both
+proposals' pixels, as the objects stage measures one.
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ def joined(det: Detection, group: list[int], depth: np.ndarray, camera: CameraMo
 
 
 def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: float = GlueConfig.max_gap,
-                    max_fragment: float = GlueConfig.max_fragment) -> Detection:
+                    max_fragment: float = GlueConfig.max_fragment, confident: float = GlueConfig.confident) -> Detection:
     """`det` with the pieces of one recognised object rejoined by the rule of this module's docstring (the
     objects renumbered in their first piece's order, the label image with them). `frame`: the Frame `det`
     came from; `classifier`: geomdet.recognition.Classifier (or anything with its ``classify``). Every candidate
@@ -61,8 +63,8 @@ def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: f
     for i in range(len(objs)):
         for j in range(i + 1, len(objs)):
             a, b = (objs[i], objs[j]) if objs[i].n_points >= objs[j].n_points else (objs[j], objs[i])
-            fragment = b.n_points < max_fragment * a.n_points
-            if not (a.known or b.known) or (a.known and b.known and a.label != b.label and not fragment):
+            doubtful = b.n_points < max_fragment * a.n_points and b.score < confident
+            if not (a.known or b.known) or (a.known and b.known and a.label != b.label and not doubtful):
                 continue
             if box_gap(a, b) <= max_gap:
                 candidates.append((i, j, a.label if a.known else b.label))
