@@ -213,6 +213,9 @@ class SplitConfig:
     """split clusters (on mOSD it lifts the overlap F-measure from 0.86 to 0.91)."""
     crease_depth: float = 0.002
     """a voxel whose neighbours sit this far (metres) in front of its tangent plane lies in a crease."""
+    crease_range: float = 0.8
+    """beyond this depth (metres) crease_depth grows with the squared depth, as the sensor's depth steps and noise
+    do (0: the same everywhere)."""
     min_voxels: int = 100
     """clusters of at least this many voxels are split (room for two objects)."""
     min_piece: int = 50
@@ -240,9 +243,14 @@ class SplitConfig:
     """voxels the inside of a concave patch needs (fewer: a pocket where several objects meet, which cuts)."""
     grow_steps: int = 4
     """cells crease and dissolved voxels grow into the nearest piece of their cluster."""
+    edge_jump: float = 0.02
+    """a voxel whose pixel lies this fraction of its depth behind a neighbouring pixel of another voxel is behind
+    a depth edge (an object in front of another) and cuts (0: off)."""
 
     def __post_init__(self):
         _at_least_one(self, "min_voxels", "min_piece", "min_patch")
+        if float(self.edge_jump) < 0:
+            raise ValueError(f"SplitConfig.edge_jump must be >= 0 (a fraction of the depth), got {self.edge_jump!r}")
         for name in ("patch_reach", "patch_grow"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"SplitConfig.{name} must be >= 0 cells, got {getattr(self, name)!r}")
@@ -311,13 +319,19 @@ class GlueConfig:
     """a piece with fewer than this fraction of its neighbour's pixels is a fragment: its own name counts only
     when confident."""
     confident: float = 0.9
-    """a fragment named another class than its neighbour with at least this score is an object of its own and
-    is not joined (below it, the name of a small crop is doubtful and the joint crop's name decides)."""
+    """a fragment named another class than its neighbour with at least this score, and not inside it, is an object
+    of its own and is not joined (below it, the name of a small crop is doubtful and the joint crop's name
+    decides; above 1 every fragment's name is doubtful, the rule before issue 15's session 3)."""
+    inside: float = 0.5
+    """a fragment with more than this share of its 3D box within its neighbour's is a part of it (a wing in front
+    of the airplane's body) whatever its name."""
 
     def __post_init__(self):
         _positive(self, "max_fragment")
-        if not 0.0 <= float(self.confident) <= 1.0:
-            raise ValueError(f"GlueConfig.confident must be a score in [0, 1], got {self.confident!r}")
+        if float(self.confident) < 0.0:
+            raise ValueError(f"GlueConfig.confident must be a score >= 0, got {self.confident!r}")
+        if not 0.0 <= float(self.inside) <= 1.0:
+            raise ValueError(f"GlueConfig.inside must be a share in [0, 1], got {self.inside!r}")
 
 
 @dataclass(frozen=True)

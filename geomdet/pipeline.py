@@ -119,7 +119,8 @@ class Pipeline:
             timer.warnings.append("objects span too large a box for the dense grid: not split, bases not regrown")
         if cfg.split.enabled and objects:
             objects, extents, pieces = split_objects(voxels, objects, extents, root, grid, cfg.cluster.tolerance,
-                                                     cfg.split, cfg.cluster.max_dense_cells, device)
+                                                     cfg.split, cfg.cluster.max_dense_cells, device,
+                                                     frame.depth, cfg.voxels.pixel_stride)
             more, more_extents = filter_objects(points, pieces, fit, region, cfg.cluster, cfg.filters, top, leaf)
             objects, extents = objects + more, extents + more_extents
             timer.lap("split")
@@ -149,7 +150,7 @@ class Pipeline:
         if cfg.glue.enabled and self.classifier is not None and frame.color is not None:
             glued = glue_recognised(Detection(found, plane, timer.timing, labels, timer.warnings), frame,
                                     self.classifier, border, cfg.glue.max_gap, cfg.glue.max_fragment,
-                                    cfg.glue.confident)
+                                    cfg.glue.confident, cfg.glue.inside)
             found, labels = glued.objects, glued.labels
             timer.lap("glue")
         return timer.result(found, plane, labels)

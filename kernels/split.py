@@ -2,7 +2,9 @@
 
 Objects that touch or stand on each other meet in a concave crease (a valley seen from the camera), while
 each object alone is mostly convex. A voxel lies in a crease when its neighbours' centroid is nearer the
-camera than its own tangent plane: ((mean of neighbours) - centroid) . normal > threshold.
+camera than its own tangent plane: ((mean of neighbours) - centroid) . normal > threshold. Beyond a reference
+depth the threshold grows with the square of the depth, as a structured-light sensor's depth steps and noise do
+(a far flat face is a staircase of disparity steps, each a faint crease).
 """
 import warp as wp
 
@@ -15,12 +17,18 @@ wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 @wp.kernel
 def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
                   keep: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int,
-                  min_neighbours: int, threshold: float, crease: wp.array(dtype=wp.int32)):
+                  min_neighbours: int, threshold_at_reference: float, reference_depth: float,
+                  crease: wp.array(dtype=wp.int32)):
     """Crease flag of each kept voxel listed in index (crease starts at 0), judged against its normal (toward
-    the camera, from the covariance of kept neighbours within `reach` cells)."""
+    the camera, from the covariance of kept neighbours within `reach` cells). The threshold (metres) is
+    threshold_at_reference up to reference_depth (metres; 0: everywhere), times (depth / reference_depth)^2
+    beyond."""
     i = index[wp.tid()]
     g = grid[i] - origin
     c = centroids[i]
+    threshold = threshold_at_reference
+    if reference_depth > 0.0 and c[2] > reference_depth:
+        threshold = threshold_at_reference * (c[2] / reference_depth) * (c[2] / reference_depth)
     n = int(0)
     s = wp.vec3(0.0, 0.0, 0.0)
     cov = wp.mat33(0.0)

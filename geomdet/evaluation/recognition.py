@@ -167,7 +167,8 @@ def glued(det, names: list, frame, classifier, config, gt_mask: np.ndarray, gt_i
     named = Detection([replace(o, label=n[0], score=n[1], known=n[2]) for o, n in zip(det.objects, names)],
                       det.plane, det.timing_ms, det.labels, det.warnings)
     out = glue_recognised(named, frame, classifier, getattr(classifier, "border", config.crops.border),
-                          config.glue.max_gap, config.glue.max_fragment, config.glue.confident)
+                          config.glue.max_gap, config.glue.max_fragment, config.glue.confident,
+                          config.glue.inside)
     if out is named:
         return names, *matching
     pairs = match(out.labels, len(out.objects), gt_mask, gt_ids, min_iou)

@@ -5,7 +5,9 @@ a concave crease. Crease voxels are set aside, the rest of each cluster falls in
 components, small pieces are dissolved, and crease and dissolved voxels join the nearest piece of their
 cluster. A cluster with no crease stays whole. A concave surface of one object (a bowl's inside) is a crease
 patch, not a line: patches (the crease mask's morphological opening) and creases wider than a junction do not
-cut. The parameters are geomdet.config.SplitConfig's fields.
+cut. Where one object stands in front of another, the depth image jumps at the front one's outline (a depth
+edge): the voxels behind such a jump cut as creases do, wherever the surfaces' creases are too faint or too
+wide to cut. The parameters are geomdet.config.SplitConfig's fields.
 """
 from __future__ import annotations
 
@@ -33,6 +35,25 @@ def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: fl
     wide = np.zeros(len(voxels), dtype=bool)
     wide[members] = ((n >= 8) & (width > max_width))[label]
     return wide
+
+
+def depth_edges(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, stride: int, jump: float) -> np.ndarray:
+    """Kept voxels behind a depth edge: pixels of the `stride` grid (the hashed ones) whose depth (metres) lies
+    more than `jump` times the nearer depth behind a 4-neighbour's on that grid, both pixels in kept voxels of
+    which they are different ones. At 2 % such jumps are 72 % of the pixel pairs across two objects' shared
+    outline and under 0.5 % of those inside one object (synthetic touching set, mOSD learn)."""
+    pv = voxels.pixel_voxel[::stride, ::stride]
+    z = np.asarray(depth, dtype=np.float32)[::stride, ::stride]
+    kept = np.append(keep, False)  # index -1 (no voxel) maps to not kept
+    on = kept[pv] & (z > 0)
+    edge = np.zeros(len(voxels) + 1, dtype=bool)
+    for a, b, za, zb, oa, ob in ((pv[:, :-1], pv[:, 1:], z[:, :-1], z[:, 1:], on[:, :-1], on[:, 1:]),
+                                 (pv[:-1], pv[1:], z[:-1], z[1:], on[:-1], on[1:])):
+        pair = oa & ob & (a != b)
+        step = jump * np.minimum(za, zb)
+        edge[a[pair & (za > zb + step)]] = True
+        edge[b[pair & (zb > za + step)]] = True
+    return edge[:-1]
 
 
 def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, index: wp.array, grid: tuple,
@@ -64,11 +85,20 @@ def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, ind
     return core.numpy() != 0
 
 
+def _dilate(mask: wp.array, index: wp.array, voxels: VoxelCloud, origin, dense, device: str) -> wp.array:
+    """`mask` (int32 per voxel) grown by one cell over the voxels listed in `index`."""
+    grown = wp.zeros(len(voxels), dtype=wp.int32, device=device)
+    wp.launch(ks.dilate, dim=index.shape[0], inputs=[index, voxels.wp_grid, mask, origin, dense], outputs=[grown],
+              device=device)
+    return grown
+
+
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
-                   max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None) -> np.ndarray:
+                   max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None,
+                   depth: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
-    metres in front of their tangent plane, grown by cfg.crease_dilation cells to close gaps. Concave patches
+    metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane, grown by cfg.crease_dilation cells to close gaps. Concave patches
     (`_crease_patches`) and creases wider than cfg.max_crease_width metres are concave surfaces and do not cut.
     Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
@@ -87,19 +117,26 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     crease = wp.zeros(n, dtype=wp.int32, device=device)
     wp.launch(ks.crease_voxels, dim=index.shape[0],
               inputs=[index, voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(cfg.normal_reach),
-                      int(cfg.min_neighbours), float(cfg.crease_depth)], outputs=[crease], device=device)
+                      int(cfg.min_neighbours), float(cfg.crease_depth), float(cfg.crease_range)],
+              outputs=[crease], device=device)
+    edge = None
+    if depth is not None and cfg.edge_jump > 0:
+        edge = depth_edges(voxels, keep, depth, stride, cfg.edge_jump)
+        edge = mask_to_warp(edge, device) if edge.any() else None
     for _ in range(cfg.crease_dilation):
-        grown = wp.zeros(n, dtype=wp.int32, device=device)
-        wp.launch(ks.dilate, dim=index.shape[0], inputs=[index, voxels.wp_grid, crease, origin, dense],
-                  outputs=[grown], device=device)
-        crease = grown
+        crease = _dilate(crease, index, voxels, origin, dense, device)
+        if edge is not None:
+            edge = _dilate(edge, index, voxels, origin, dense, device)
     cut = keep & (crease.numpy() != 0)
-    if not cut.any():
+    if not cut.any() and edge is None:
         return root
-    if cfg.patch_reach > 0:
-        cut &= ~_crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
-    crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
-    cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
+    if cut.any():
+        if cfg.patch_reach > 0:
+            cut &= ~_crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
+        crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
+        cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
+    if edge is not None:
+        cut |= keep & (edge.numpy() != 0)
     label = link_components(voxels, keep & ~cut, tolerance, grid, device)
     small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
     label[(label >= 0) & small[np.maximum(label, 0)]] = -1
@@ -120,16 +157,18 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
 
 def split_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[np.ndarray], root: np.ndarray,
                   grid: tuple | None, tolerance: float, cfg: SplitConfig,
-                  max_dense_cells: int = ClusterConfig.max_dense_cells,
-                  device: str = "cpu") -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+                  max_dense_cells: int = ClusterConfig.max_dense_cells, device: str = "cpu",
+                  depth: np.ndarray | None = None,
+                  stride: int = 1) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """The stage: split the objects (voxel index arrays; `root`: their cluster label per voxel) of at least
-    cfg.min_voxels voxels at creases. Returns the objects that stay whole with their extents, and the piece
-    label per voxel (-1 elsewhere) of those that fell apart, whose pieces go through the filters again."""
+    cfg.min_voxels voxels at creases (and, given the frame's `depth` image hashed every `stride` pixels, at depth
+    edges). Returns the objects that stay whole with their extents, and the piece label per voxel (-1
+    elsewhere) of those that fell apart, whose pieces go through the filters again."""
     candidates = np.full(len(voxels), -1, dtype=np.int32)
     for c in objects:
         if len(c) >= cfg.min_voxels:
             candidates[c] = root[c]
-    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid)
+    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride)
     kept, kept_extents, cut = [], [], np.full(len(voxels), -1, dtype=np.int32)
     for c, e in zip(objects, extents):
         if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:

@@ -6,9 +6,11 @@ pieces from separate objects. Recognition can: two proposals whose 3D boxes lie 
 other, one named a known class and the other named unknown or the same class, are one object when the crop of
 both together is named that class, the size check of the open-set rule passing for their joint table-frame
 extent. A fragment (fewer than `max_fragment` of its neighbour's pixels) is too small a crop for a doubtful name
-to count: named another class with a score under `confident`, it joins its neighbour by the same test. A
-fragment confidently named another class than its neighbour is an object of its own (an apple beside the toy
-airplane, whose joint crop the airplane dominates) and stays apart. The joined object is measured from both
+to count: named another class with a score under `confident`, or lying mostly (more than `inside` of its 3D
+box's volume) within its neighbour's 3D box (a wing or a propeller in front of the airplane's body), it joins its
+neighbour by the same test. A fragment confidently named another class than its neighbour and beside it is an
+object of its own (an apple resting against the toy airplane, whose joint crop the airplane dominates) and stays
+apart. The joined object is measured from both
 proposals' pixels, as the objects stage measures one.
 """
 from __future__ import annotations
@@ -50,8 +52,16 @@ def joined(det: Detection, group: list[int], depth: np.ndarray, camera: CameraMo
     return obj, mask
 
 
+def box_inside(a: DetectedObject, b: DetectedObject) -> float:
+    """Share of b's axis-aligned 3D box volume that lies within a's box (0 for a flat box)."""
+    lo, hi = np.maximum(a.box_min, b.box_min), np.minimum(a.box_max, b.box_max)
+    volume = float(np.prod(np.subtract(b.box_max, b.box_min)))
+    return float(np.prod(np.maximum(hi - lo, 0.0))) / volume if volume > 0 else 0.0
+
+
 def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: float = GlueConfig.max_gap,
-                    max_fragment: float = GlueConfig.max_fragment, confident: float = GlueConfig.confident) -> Detection:
+                    max_fragment: float = GlueConfig.max_fragment, confident: float = GlueConfig.confident,
+                    inside: float = GlueConfig.inside) -> Detection:
     """`det` with the pieces of one recognised object rejoined by the rule of this module's docstring (the
     objects renumbered in their first piece's order, the label image with them). `frame`: the Frame `det`
     came from; `classifier`: geomdet.recognition.Classifier (or anything with its ``classify``). Every candidate
@@ -63,7 +73,7 @@ def glue_recognised(det: Detection, frame, classifier, border: float, max_gap: f
     for i in range(len(objs)):
         for j in range(i + 1, len(objs)):
             a, b = (objs[i], objs[j]) if objs[i].n_points >= objs[j].n_points else (objs[j], objs[i])
-            doubtful = b.n_points < max_fragment * a.n_points and b.score < confident
+            doubtful = b.n_points < max_fragment * a.n_points and (b.score < confident or box_inside(a, b) > inside)
             if not (a.known or b.known) or (a.known and b.known and a.label != b.label and not doubtful):
                 continue
             if box_gap(a, b) <= max_gap:
