@@ -64,7 +64,8 @@ def test_separate_objects_stay_apart(synthesizer, pipelines, index):
 def test_a_doubtfully_named_fragment_joins(synthesizer, pipelines):
     """A piece of the airplane under a quarter of its pixels, named another class with a doubtful score: the union
     is named toy, so the fragment joins (the rule for fragments); the same piece confidently named another class,
-    and a piece of 45 % named another class, stay apart."""
+    and a piece of 45 % named another class, stay apart; a confidently misnamed patch from the airplane's middle,
+    inside the rest's 3D box, joins."""
     from geomdet.recognition.glue import glue_recognised
     from geomdet.proposals.objects import grow_boxes
     from geomdet.result import DetectedObject, Detection
@@ -86,13 +87,21 @@ def test_a_doubtfully_named_fragment_joins(synthesizer, pipelines):
                               box_max=p.max(0).tolist(), extent=list(det.objects[0].extent), n_points=int(sel.sum()),
                               n_voxels=1, label=label, score=score, known=True)
 
-    for share, score, expect in ((0.15, 0.5, 1), (0.15, 1.0, 2), (0.45, 0.5, 2)):
-        cut = u >= np.quantile(u, 1 - share)  # the right-hand share of the airplane's pixels
+    from geomdet.recognition.glue import box_inside
+
+    centre = np.hypot(u - np.median(u), v - np.median(v))
+    for where, share, score, expect in (("right", 0.15, 0.5, 1), ("right", 0.15, 1.0, 2), ("right", 0.45, 0.5, 2),
+                                        ("centre", 0.1, 1.0, 1)):
+        if where == "right":
+            cut = u >= np.quantile(u, 1 - share)  # the right-hand share of the airplane's pixels
+        else:
+            cut = centre <= np.quantile(centre, share)  # a patch in the middle, inside the rest's 3D box
+        assert (box_inside(piece(~cut, "toy"), piece(cut, "marbles")) > 0.5) == (where == "centre")
         labels = det.labels.copy()
         labels[v[cut], u[cut]] = 2
         split = Detection([piece(~cut, "toy"), piece(cut, "marbles", score)], det.plane, {}, labels, [])
         out = glue_recognised(split, f, recognition.classifier, 0.4)
-        assert len(out.objects) == expect, f"share {share}, score {score}: {[o.label for o in out.objects]}"
+        assert len(out.objects) == expect, f"{where} {share}, score {score}: {[o.label for o in out.objects]}"
         if expect == 1:
             assert out.objects[0].label == "toy" and out.objects[0].n_points == len(v)
             assert (out.labels == (det.labels > 0)).all()
