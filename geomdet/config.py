@@ -213,7 +213,7 @@ class SplitConfig:
     """split clusters (on mOSD it lifts the overlap F-measure from 0.86 to 0.91)."""
     crease_depth: float = 0.002
     """a voxel whose neighbours sit this far (metres) in front of its tangent plane lies in a crease."""
-    crease_range: float = 0.0
+    crease_range: float = 1.0
     """beyond this depth (metres) crease_depth grows with the squared depth, as the sensor's depth steps and noise
     do (0: the same everywhere)."""
     min_voxels: int = 100
@@ -243,7 +243,7 @@ class SplitConfig:
     """voxels the inside of a concave patch needs (fewer: a pocket where several objects meet, which cuts)."""
     grow_steps: int = 4
     """cells crease and dissolved voxels grow into the nearest piece of their cluster."""
-    edge_jump: float = 0.0
+    edge_jump: float = 0.04
     """a voxel whose pixel lies this fraction of its depth behind a neighbouring pixel of another voxel is behind
     a depth edge (an object in front of another) and cuts (0: off)."""
 

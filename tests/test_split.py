@@ -118,3 +118,91 @@ def test_bowl_touching_a_can_stays_whole_and_apart(synthesizer):
 def test_patch_parameters_are_checked(field, value):
     with pytest.raises(ValueError, match=f"SplitConfig.{field}"):
         ProposalConfig.from_dict({"split": {field: value}})
+
+
+def edge_voxels_world(scene, jump=0.02):
+    """World positions of all voxels and of those behind a depth edge (geomdet.proposals.split.depth_edges), every
+    voxel above the table kept."""
+    from geomdet.config import VoxelConfig
+    from geomdet.proposals.split import depth_edges
+    from geomdet.proposals.voxels import VoxelHasher, voxelize
+
+    depth = render(scene, EYE, TARGET, KINECT)
+    cfg = VoxelConfig()
+    voxels = voxelize(VoxelHasher(), depth, KINECT, cfg)
+    R, c = look_at(EYE, TARGET)
+    p = voxels.centroids.astype(np.float64) @ R.T + c
+    keep = p[:, 2] > 0.005  # off the table top
+    edge = depth_edges(voxels, keep, depth, cfg.pixel_stride, jump)
+    return p, keep, edge
+
+
+def test_depth_edges_lie_behind_the_nearer_objects_outline():
+    """A low box in front of a tall one (touching it), seen from the front and above: the voxels behind a depth edge
+    are the tall box's front face just beside the low box's side edges (where the low box hides the face 10 cm
+    behind them; along its top edge the two meet without a jump); none lies on the low box, and one box alone
+    has none (its own outline has only the table, not kept, behind it)."""
+    low, tall = ((-0.1, -0.16, 0.0), (0.1, -0.06, 0.06)), ((-0.15, -0.06, 0.0), (0.15, 0.06, 0.2))
+    p, keep, edge = edge_voxels_world(Scene(boxes=[low, tall]))
+    assert edge.sum() >= 10, "the low box's side edges hide strips of the tall box's face"
+    assert not (edge & ~keep).any()
+    e = p[edge]
+    assert np.all(np.abs(e[:, 1] + 0.06) < 0.005), "all on the tall box's front face (y = -6 cm), none on the low box"
+    assert np.all((np.abs(e[:, 0]) > 0.095) & (np.abs(e[:, 0]) < 0.13)), "beside the low box's sides (x = +-10 cm)"
+    assert np.all(e[:, 2] < 0.065), "no higher than the low box (6 cm)"
+    assert (e[:, 0] > 0).any() and (e[:, 0] < 0).any(), "on both sides"
+    _, keep_one, edge_one = edge_voxels_world(Scene(boxes=[tall]))
+    assert keep_one.sum() > 100 and not edge_one.any()
+
+
+def test_pieces_no_edge_puts_in_front_of_each_other_are_rejoined():
+    """Hand-worked: crease piece 0 fell into pieces 0, 3 and 5 at depth edges; an edge has 3 in front of 0 and of 5,
+    so 3 stays apart while 0 and 5 (the two visible sides of an object behind 3) are one again; crease piece 7 fell
+    into 7 and 9 with no edge between them (rejoined); piece 10 came alone from crease piece 10 (kept)."""
+    from geomdet.proposals.split import rejoin_unrelated
+
+    label = np.array([0, 0, 3, 3, 5, 5, 7, 9, -1, 10])
+    before = np.array([0, 0, 0, 0, 0, 0, 7, 7, -1, 10])
+    across = np.array([[2, 0], [3, 5], [9, 9]])  # (near, far) voxels
+    np.testing.assert_array_equal(rejoin_unrelated(label, before, across), [0, 0, 3, 3, 0, 0, 7, 7, -1, 10])
+
+
+def labelled_frame(folder, name):
+    from geomdet.evaluation.segmentation import read_ground_truth
+    from geomdet.frame import load_png_pair
+
+    camera = CameraModel.load(folder / "camera.json" if (folder / "camera.json").exists() else folder.parent / "camera.json")
+    frame = load_png_pair(folder / f"{name}-color.png", folder / f"{name}-depth.png", camera)
+    ids, _ = read_ground_truth(folder, name)
+    return frame, np.where(ids >= 2, ids, 0)
+
+
+def test_depth_edges_separate_real_stacked_boxes(mosd):
+    """mOSD learn19 and learn21 (real Kinect frames of boxes standing on and before each other): with the depth-edge
+    cue the proposals merge no two objects and find more objects once than the crease cut alone (learn21: all 3
+    once, one split before; learn19: two boxes merged before)."""
+    from geomdet.evaluation.segmentation import segmentation_metrics
+
+    without = Pipeline(ProposalConfig.from_dict({"split": {"edge_jump": 0}}))
+    for name in ("learn19", "learn21"):
+        frame, gt = labelled_frame(mosd / "learn", name)
+        before = segmentation_metrics(without.detect(frame).labels, gt)
+        after = segmentation_metrics(Pipeline().detect(frame).labels, gt)
+        assert after["merging"] == 0 and after["once"] > before["once"], (name, before, after)
+    assert segmentation_metrics(Pipeline().detect(labelled_frame(mosd / "learn", "learn21")[0]).labels,
+                                labelled_frame(mosd / "learn", "learn21")[1])["once"] == 3
+
+
+def test_an_object_seen_on_both_sides_of_a_nearer_one_stays_whole(samples):
+    """Bundled mOSD learn0: a box before a wider one, whose two visible sides join only along a thin strip above the
+    nearer box's top edge. The depth edge cuts that strip, and no edge puts one side in front of the other, so
+    the two sides are one object again: both boxes found once, as by the crease cut alone."""
+    from geomdet.evaluation.segmentation import segmentation_metrics
+    from geomdet.proposals.split import depth_edges
+    from geomdet.proposals.voxels import VoxelHasher, voxelize
+
+    frame, gt = labelled_frame(samples, "learn0")
+    voxels = voxelize(VoxelHasher(), frame.depth, frame.camera.depth, ProposalConfig().voxels)
+    assert depth_edges(voxels, np.ones(len(voxels), bool), frame.depth, 2, 0.04).sum() >= 20, "edges to cut along"
+    m = segmentation_metrics(Pipeline().detect(frame).labels, gt)
+    assert m["once"] == 2 and m["split"] == 0 and m["merging"] == 0

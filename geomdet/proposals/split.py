@@ -37,23 +37,67 @@ def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: fl
     return wide
 
 
-def depth_edges(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, stride: int, jump: float) -> np.ndarray:
-    """Kept voxels behind a depth edge: pixels of the `stride` grid (the hashed ones) whose depth (metres) lies
-    more than `jump` times the nearer depth behind a 4-neighbour's on that grid, both pixels in kept voxels of
-    which they are different ones. At 2 % such jumps are 72 % of the pixel pairs across two objects' shared
-    outline and under 0.5 % of those inside one object (synthetic touching set, mOSD learn)."""
+def depth_edge_pairs(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, stride: int,
+                     jump: float) -> np.ndarray:
+    """(K, 2) voxel indices (near, far) across depth edges: 4-neighbouring pixels of the `stride` grid (the hashed
+    ones) in different kept voxels, the far one's depth (metres) more than `jump` times the nearer depth behind
+    the near one's. At 2 % such jumps are 72 % of the pixel pairs across two objects' shared outline and under
+    0.5 % of those inside one object (synthetic touching set, mOSD learn); 4 % keeps the objects' own steps out."""
     pv = voxels.pixel_voxel[::stride, ::stride]
     z = np.asarray(depth, dtype=np.float32)[::stride, ::stride]
     kept = np.append(keep, False)  # index -1 (no voxel) maps to not kept
     on = kept[pv] & (z > 0)
-    edge = np.zeros(len(voxels) + 1, dtype=bool)
+    pairs = []
     for a, b, za, zb, oa, ob in ((pv[:, :-1], pv[:, 1:], z[:, :-1], z[:, 1:], on[:, :-1], on[:, 1:]),
                                  (pv[:-1], pv[1:], z[:-1], z[1:], on[:-1], on[1:])):
         pair = oa & ob & (a != b)
         step = jump * np.minimum(za, zb)
-        edge[a[pair & (za > zb + step)]] = True
-        edge[b[pair & (zb > za + step)]] = True
-    return edge[:-1]
+        behind_a, behind_b = pair & (za > zb + step), pair & (zb > za + step)
+        pairs += [np.stack([b[behind_a], a[behind_a]], 1), np.stack([a[behind_b], b[behind_b]], 1)]
+    return np.unique(np.concatenate(pairs).astype(np.int64), axis=0)
+
+
+def depth_edges(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, stride: int, jump: float) -> np.ndarray:
+    """Kept voxels behind a depth edge (the far side of `depth_edge_pairs`), as a mask over the voxels."""
+    edge = np.zeros(len(voxels), dtype=bool)
+    edge[depth_edge_pairs(voxels, keep, depth, stride, jump)[:, 1]] = True
+    return edge
+
+
+def rejoin_unrelated(label: np.ndarray, before: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """`label` (pieces after the depth-edge cut) with the pieces of one piece of `before` (the crease cut alone)
+    rejoined where no depth edge has one in front of the other: a depth edge separates a nearer object from the
+    one behind it, not the two visible parts of an object seen on both sides of a nearer one. `pairs`: (near, far)
+    voxels across the edges."""
+    placed = (label >= 0) & (before >= 0)
+    sub, parent = np.unique(np.stack([label[placed], before[placed]], 1), axis=0, return_counts=True)
+    if len(sub) == 0:
+        return label
+    owner = {}
+    for (piece, old), count in zip(sub.tolist(), parent.tolist()):
+        if count > owner.get(piece, (0, -1))[0]:
+            owner[piece] = (count, old)  # the crease piece most of this piece came from
+    front = {(int(a), int(b)) for a, b in np.unique(label[pairs], axis=0).tolist() if a >= 0 and b >= 0 and a != b}
+    groups: dict[int, list[list[int]]] = {}
+    for piece, (_, old) in sorted(owner.items()):
+        groups.setdefault(old, []).append([piece])
+    join = {}
+    for parts in groups.values():
+        merged: list[list[int]] = []
+        for part in parts:
+            for m in merged:
+                if not any((x, y) in front or (y, x) in front for x in m for y in part):
+                    m += part
+                    break
+            else:
+                merged.append(part)
+        for m in merged:
+            for piece in m:
+                join[piece] = min(m)
+    out = label.copy()
+    on = out >= 0
+    out[on] = [join.get(k, k) for k in out[on].tolist()]
+    return out
 
 
 def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, index: wp.array, grid: tuple,
@@ -119,10 +163,13 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
               inputs=[index, voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(cfg.normal_reach),
                       int(cfg.min_neighbours), float(cfg.crease_depth), float(cfg.crease_range)],
               outputs=[crease], device=device)
-    edge = None
+    edge = across = None
     if depth is not None and cfg.edge_jump > 0:
-        edge = depth_edges(voxels, keep, depth, stride, cfg.edge_jump)
-        edge = mask_to_warp(edge, device) if edge.any() else None
+        across = depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump)
+        if len(across):
+            far = np.zeros(n, dtype=bool)
+            far[across[:, 1]] = True
+            edge = mask_to_warp(far, device)
     for _ in range(cfg.crease_dilation):
         crease = _dilate(crease, index, voxels, origin, dense, device)
         if edge is not None:
@@ -135,7 +182,9 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
             cut &= ~_crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
         crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
         cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
+    before = None
     if edge is not None:
+        before = link_components(voxels, keep & ~cut, tolerance, grid, device)
         cut |= keep & (edge.numpy() != 0)
     label = link_components(voxels, keep & ~cut, tolerance, grid, device)
     small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
@@ -152,6 +201,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
             if size > largest.get(cluster, (0, -1))[0]:
                 largest[cluster] = (size, piece)
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
+    if before is not None:
+        label = rejoin_unrelated(label, before, across)
     return np.where(keep, label, -1).astype(np.int32)
 
 
