@@ -117,3 +117,49 @@ def dilate_within(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
         return
     if any_neighbour_set(mask_in, grid[i] - origin, dense):
         mask_out[i] = 1
+
+
+@wp.func
+def _mark_edge(slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dtype=wp.int32), keep: wp.array(dtype=wp.int32),
+               depth: wp.array2d(dtype=wp.float32), v: int, u: int, i: int, z: float, jump: float,
+               far: wp.array(dtype=wp.int32)):
+    """Compare kept voxel i's pixel (depth z, metres) with pixel (v, u): whichever of the two (different kept
+    voxels) lies more than jump times the other's depth behind it is marked in far."""
+    if v >= slot.shape[0] or u >= slot.shape[1]:
+        return
+    s = slot[v, u]
+    if s < 0:
+        return
+    j = slot_voxel[s]
+    if j < 0 or j == i or keep[j] == 0:
+        return
+    zj = depth[v, u]
+    if zj <= 0.0:
+        return
+    if z > zj + jump * zj:
+        far[i] = 1
+    elif zj > z + jump * z:
+        far[j] = 1
+
+
+@wp.kernel
+def behind_depth_edges(slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dtype=wp.int32),
+                       keep: wp.array(dtype=wp.int32), depth: wp.array2d(dtype=wp.float32), stride: int, run: int,
+                       jump: float, far: wp.array(dtype=wp.int32)):
+    """far[i] = 1 for each kept voxel i holding a pixel of the stride grid that lies behind a 4-neighbour of that
+    grid (another kept voxel's) by more than `jump` times the neighbour's depth (far starts at 0). Each thread
+    scans `run` grid pixels along a grid row, comparing each with its right and lower neighbours (launched over
+    rows x ceil(columns / run)): on the CPU one thread per row costs far less than one per pixel."""
+    r, part = wp.tid()
+    v = r * stride
+    columns = (slot.shape[1] + stride - 1) // stride
+    for c in range(part * run, wp.min(part * run + run, columns)):
+        u = c * stride
+        s = slot[v, u]
+        if s >= 0:
+            i = slot_voxel[s]
+            if i >= 0 and keep[i] != 0:
+                z = depth[v, u]
+                if z > 0.0:
+                    _mark_edge(slot, slot_voxel, keep, depth, v, u + stride, i, z, jump, far)
+                    _mark_edge(slot, slot_voxel, keep, depth, v + stride, u, i, z, jump, far)

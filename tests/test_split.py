@@ -206,3 +206,21 @@ def test_an_object_seen_on_both_sides_of_a_nearer_one_stays_whole(samples):
     assert depth_edges(voxels, np.ones(len(voxels), bool), frame.depth, 2, 0.04).sum() >= 20, "edges to cut along"
     m = segmentation_metrics(Pipeline().detect(frame).labels, gt)
     assert m["once"] == 2 and m["split"] == 0 and m["merging"] == 0
+
+
+@pytest.mark.parametrize("name", ["learn0", "learn36", "learn42"])
+def test_the_edge_kernel_marks_what_the_numpy_definition_does(samples, name):
+    """The Warp kernel behind the split's depth-edge cut marks exactly the far voxels of `depth_edge_pairs` (numpy),
+    on bundled real frames with every voxel kept and with every other voxel kept."""
+    from geomdet.proposals.split import _behind_edges, depth_edge_pairs
+    from geomdet.proposals.voxels import VoxelHasher, voxelize
+    from geomdet.warp_arrays import mask_to_warp
+
+    frame, _ = labelled_frame(samples, name)
+    voxels = voxelize(VoxelHasher(), frame.depth, frame.camera.depth, ProposalConfig().voxels)
+    for keep in (np.ones(len(voxels), bool), np.arange(len(voxels)) % 2 == 0):
+        expected = np.zeros(len(voxels), bool)
+        expected[depth_edge_pairs(voxels, keep, frame.depth, 2, 0.04)[:, 1]] = True
+        got = _behind_edges(voxels, mask_to_warp(keep, "cpu"), frame.depth, 2, 0.04, "cpu")
+        assert expected.sum() > 0
+        np.testing.assert_array_equal(got.numpy() != 0, expected)

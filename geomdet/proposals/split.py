@@ -16,7 +16,7 @@ import warp as wp
 
 from ..config import ClusterConfig, SplitConfig
 from ..kernels import split as ks
-from ..warp_arrays import index_to_warp, mask_to_warp
+from ..warp_arrays import index_to_warp, mask_to_warp, to_warp
 from .cluster import dense_grid, grow_labels, link_components
 from .voxels import VoxelCloud
 
@@ -43,18 +43,27 @@ def depth_edge_pairs(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, st
     ones) in different kept voxels, the far one's depth (metres) more than `jump` times the nearer depth behind
     the near one's. At 2 % such jumps are 72 % of the pixel pairs across two objects' shared outline and under
     0.5 % of those inside one object (synthetic touching set, mOSD learn); 4 % keeps the objects' own steps out."""
-    pv = voxels.pixel_voxel[::stride, ::stride]
-    z = np.asarray(depth, dtype=np.float32)[::stride, ::stride]
+    slot = voxels.pixel_slot[::stride, ::stride]
     kept = np.append(keep, False)  # index -1 (no voxel) maps to not kept
-    on = kept[pv] & (z > 0)
-    pairs = []
+    pv = np.where(slot >= 0, np.append(voxels.slot_voxel, -1)[slot], -1)
+    on = kept[pv]
+    rows, cols = np.flatnonzero(on.any(axis=1)), np.flatnonzero(on.any(axis=0))
+    if len(rows) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    window = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))  # the kept voxels' pixels
+    pv, on = pv[window], on[window]
+    z = np.asarray(depth, dtype=np.float32)[::stride, ::stride][window]
+    on &= z > 0
+    n = len(voxels)
+    codes = []
     for a, b, za, zb, oa, ob in ((pv[:, :-1], pv[:, 1:], z[:, :-1], z[:, 1:], on[:, :-1], on[:, 1:]),
                                  (pv[:-1], pv[1:], z[:-1], z[1:], on[:-1], on[1:])):
         pair = oa & ob & (a != b)
         step = jump * np.minimum(za, zb)
         behind_a, behind_b = pair & (za > zb + step), pair & (zb > za + step)
-        pairs += [np.stack([b[behind_a], a[behind_a]], 1), np.stack([a[behind_b], b[behind_b]], 1)]
-    return np.unique(np.concatenate(pairs).astype(np.int64), axis=0)
+        codes += [b[behind_a].astype(np.int64) * n + a[behind_a], a[behind_b].astype(np.int64) * n + b[behind_b]]
+    code = np.unique(np.concatenate(codes))
+    return np.stack([code // n, code % n], axis=1)
 
 
 def depth_edges(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, stride: int, jump: float) -> np.ndarray:
@@ -64,20 +73,26 @@ def depth_edges(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, stride:
     return edge
 
 
-def rejoin_unrelated(label: np.ndarray, before: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+def rejoin_unrelated(label: np.ndarray, before: np.ndarray, pairs) -> np.ndarray:
     """`label` (pieces after the depth-edge cut) with the pieces of one piece of `before` (the crease cut alone)
     rejoined where no depth edge has one in front of the other: a depth edge separates a nearer object from the
     one behind it, not the two visible parts of an object seen on both sides of a nearer one. `pairs`: (near, far)
-    voxels across the edges."""
-    placed = (label >= 0) & (before >= 0)
-    sub, parent = np.unique(np.stack([label[placed], before[placed]], 1), axis=0, return_counts=True)
-    if len(sub) == 0:
+    voxels across the edges, or a function returning them (called only when a crease piece fell apart)."""
+    n = len(label)
+    placed = np.flatnonzero((label >= 0) & (before >= 0))
+    code, count = np.unique(label[placed].astype(np.int64) * n + before[placed], return_counts=True)
+    if len(code) == 0:
         return label
     owner = {}
-    for (piece, old), count in zip(sub.tolist(), parent.tolist()):
-        if count > owner.get(piece, (0, -1))[0]:
-            owner[piece] = (count, old)  # the crease piece most of this piece came from
-    front = {(int(a), int(b)) for a, b in np.unique(label[pairs], axis=0).tolist() if a >= 0 and b >= 0 and a != b}
+    for piece, old, size in zip((code // n).tolist(), (code % n).tolist(), count.tolist()):
+        if size > owner.get(piece, (0, -1))[0]:
+            owner[piece] = (size, old)  # the crease piece most of this piece came from
+    if len(owner) == len(set(old for _, old in owner.values())):
+        return label  # no crease piece fell apart at the depth edges
+    pairs = pairs() if callable(pairs) else pairs
+    near, far = label[pairs[:, 0]], label[pairs[:, 1]]
+    across = (near >= 0) & (far >= 0) & (near != far)
+    front = set(zip(near[across].tolist(), far[across].tolist()))
     groups: dict[int, list[list[int]]] = {}
     for piece, (_, old) in sorted(owner.items()):
         groups.setdefault(old, []).append([piece])
@@ -129,6 +144,21 @@ def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, ind
     return core.numpy() != 0
 
 
+def _behind_edges(voxels: VoxelCloud, wp_keep: wp.array, depth: np.ndarray, stride: int, jump: float,
+                  device: str) -> wp.array | None:
+    """The voxels behind a depth edge (`depth_edge_pairs`' far side) as an int32 mask on the Warp device, by one
+    kernel over the hashed pixels; None when there are none."""
+    far = wp.zeros(len(voxels), dtype=wp.int32, device=device)
+    h, w = voxels.pixel_slot.shape
+    columns = -(-w // stride)
+    run = columns if device == "cpu" else 16  # grid pixels per thread along a row
+    wp.launch(ks.behind_depth_edges, dim=(-(-h // stride), -(-columns // run)),
+              inputs=[voxels.wp_pixel_slot, voxels.wp_slot_voxel, wp_keep,
+                      to_warp(np.ascontiguousarray(depth, dtype=np.float32), wp.float32, device), int(stride),
+                      int(run), float(jump)], outputs=[far], device=device)
+    return far if far.numpy().any() else None
+
+
 def _dilate(mask: wp.array, index: wp.array, voxels: VoxelCloud, origin, dense, device: str) -> wp.array:
     """`mask` (int32 per voxel) grown by one cell over the voxels listed in `index`."""
     grown = wp.zeros(len(voxels), dtype=wp.int32, device=device)
@@ -163,13 +193,9 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
               inputs=[index, voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(cfg.normal_reach),
                       int(cfg.min_neighbours), float(cfg.crease_depth), float(cfg.crease_range)],
               outputs=[crease], device=device)
-    edge = across = None
+    edge = None
     if depth is not None and cfg.edge_jump > 0:
-        across = depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump)
-        if len(across):
-            far = np.zeros(n, dtype=bool)
-            far[across[:, 1]] = True
-            edge = mask_to_warp(far, device)
+        edge = _behind_edges(voxels, wp_keep, depth, stride, cfg.edge_jump, device)
     for _ in range(cfg.crease_dilation):
         crease = _dilate(crease, index, voxels, origin, dense, device)
         if edge is not None:
@@ -202,7 +228,7 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
                 largest[cluster] = (size, piece)
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
     if before is not None:
-        label = rejoin_unrelated(label, before, across)
+        label = rejoin_unrelated(label, before, lambda: depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump))
     return np.where(keep, label, -1).astype(np.int32)
 
 
