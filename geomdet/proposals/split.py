@@ -203,15 +203,18 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     cut = keep & (crease.numpy() != 0)
     if not cut.any() and edge is None:
         return root
+    patches = None
     if cut.any():
         if cfg.patch_reach > 0:
-            cut &= ~_crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
+            patches = _crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
+            cut &= ~patches
         crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
         cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
     before = None
     if edge is not None:
         before = link_components(voxels, keep & ~cut, tolerance, grid, device)
-        cut |= keep & (edge.numpy() != 0)
+        behind = keep & (edge.numpy() != 0)
+        cut |= behind if patches is None else behind & ~patches  # behind a bowl's rim: its own inside
     label = link_components(voxels, keep & ~cut, tolerance, grid, device)
     small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
     label[(label >= 0) & small[np.maximum(label, 0)]] = -1

@@ -5,7 +5,8 @@ usage: python tools/segmentation/failures.py FRAMES [CONFIG.json] [--model NAME]
 For every frame: the pipeline's proposals against the ground truth (geomdet.evaluation.segmentation's
 definitions of piece / holds / merging). Each failure gets one cause:
   merged side by side   a proposal holding most of two or more objects whose bases all stand on the table
-  merged stacked        ... where one object's base stands more than 2 cm above the table (resting on another)
+  merged, base raised   ... where one object's lowest visible point stands more than 2 cm above the table
+                        (it rests on another, or its foot is hidden behind a nearer object)
   pieces                an object cut into two or more pieces
   missed                an object no proposal holds more than half of and none is a piece of (support, size)
   extra                 a proposal that is mostly no object (robot, gripper, floor, table)
@@ -58,7 +59,7 @@ def frame_failures(name: str, det, gt: np.ndarray, depth: np.ndarray, camera: Ca
         held = np.flatnonzero(holds[a])
         if len(held) >= 2:
             bases = [base_height(depth, gt == gids[b], camera, normal, d) for b in held]
-            kind = "merged stacked" if np.nanmax(bases) > STACKED_BASE else "merged side by side"
+            kind = "merged, base raised" if np.nanmax(bases) > STACKED_BASE else "merged side by side"
             out.append((kind, name, tuple(gids[b] for b in held)))
         if not piece[a].any() and inter[a].sum() < 0.5 * psize[a]:
             out.append(("extra", name, pids[a]))
@@ -90,7 +91,7 @@ def main() -> None:
     by = collections.defaultdict(list)
     for kind, name, what in found:
         by[kind].append(f"{name}:{what}")
-    for kind in ("merged side by side", "merged stacked", "pieces", "missed", "extra"):
+    for kind in ("merged side by side", "merged, base raised", "pieces", "missed", "extra"):
         print(f"{kind:20s} {len(by[kind]):4d}  {' '.join(by[kind])}")
 
 
