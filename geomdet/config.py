@@ -309,7 +309,8 @@ class GlueConfig:
     """With a classifier: rejoin the pieces of one recognised object (beyond the paper;
     geomdet.recognition.glue: the pieces the split cuts from an object with concave parts, like a toy
     airplane). Two proposals within max_gap, one named a class and the other unknown or the same class (or a
-    fragment named another class with a doubtful score), join when the crop of both is named that class and their joint size fits it."""
+    fragment named another class with a doubtful score, or inside its neighbour's box), join when the crop of
+    both is named that class and their joint size fits it."""
 
     enabled: bool = True
     """rejoin recognised pieces (only with a classifier and a colour image)."""

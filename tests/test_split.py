@@ -171,7 +171,8 @@ def labelled_frame(folder, name):
     from geomdet.evaluation.segmentation import read_ground_truth
     from geomdet.frame import load_png_pair
 
-    camera = CameraModel.load(folder / "camera.json" if (folder / "camera.json").exists() else folder.parent / "camera.json")
+    camera_json = folder / "camera.json" if (folder / "camera.json").exists() else folder.parent / "camera.json"
+    camera = CameraModel.load(camera_json)
     frame = load_png_pair(folder / f"{name}-color.png", folder / f"{name}-depth.png", camera)
     ids, _ = read_ground_truth(folder, name)
     return frame, np.where(ids >= 2, ids, 0)
@@ -184,13 +185,13 @@ def test_depth_edges_separate_real_stacked_boxes(mosd):
     from geomdet.evaluation.segmentation import segmentation_metrics
 
     without = Pipeline(ProposalConfig.from_dict({"split": {"edge_jump": 0}}))
-    for name in ("learn19", "learn21"):
+    for name, objects in (("learn19", 2), ("learn21", 3)):
         frame, gt = labelled_frame(mosd / "learn", name)
+        assert len(np.unique(gt[gt > 0])) == objects
         before = segmentation_metrics(without.detect(frame).labels, gt)
         after = segmentation_metrics(Pipeline().detect(frame).labels, gt)
         assert after["merging"] == 0 and after["once"] > before["once"], (name, before, after)
-    assert segmentation_metrics(Pipeline().detect(labelled_frame(mosd / "learn", "learn21")[0]).labels,
-                                labelled_frame(mosd / "learn", "learn21")[1])["once"] == 3
+    assert after["once"] == 3, "learn21: every box found once"
 
 
 def test_an_object_seen_on_both_sides_of_a_nearer_one_stays_whole(samples):

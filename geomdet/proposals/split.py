@@ -151,7 +151,7 @@ def _behind_edges(voxels: VoxelCloud, wp_keep: wp.array, depth: np.ndarray, stri
     far = wp.zeros(len(voxels), dtype=wp.int32, device=device)
     h, w = voxels.pixel_slot.shape
     columns = -(-w // stride)
-    run = columns if device == "cpu" else 16  # grid pixels per thread along a row
+    run = 16 if wp.get_device(device).is_cuda else columns  # grid pixels per thread along a row
     wp.launch(ks.behind_depth_edges, dim=(-(-h // stride), -(-columns // run)),
               inputs=[voxels.wp_pixel_slot, voxels.wp_slot_voxel, wp_keep,
                       to_warp(np.ascontiguousarray(depth, dtype=np.float32), wp.float32, device), int(stride),
@@ -172,8 +172,12 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
                    depth: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
-    metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane, grown by cfg.crease_dilation cells to close gaps. Concave patches
-    (`_crease_patches`) and creases wider than cfg.max_crease_width metres are concave surfaces and do not cut.
+    metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane,
+    grown by cfg.crease_dilation cells to close gaps. Concave patches (`_crease_patches`) and creases wider than
+    cfg.max_crease_width metres are concave surfaces and do not cut. With the frame's `depth` image (metres; its
+    pixels hashed every `stride`), voxels behind a depth edge (`depth_edge_pairs`, cfg.edge_jump), grown likewise,
+    cut too (except in concave patches, where the edge is an object's own rim over its inside, as a bowl's), and
+    the pieces of one crease piece that no edge puts in front of each other are rejoined (`rejoin_unrelated`).
     Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
     `dense_grid` holding at least the clusters' voxels (else one is built)."""

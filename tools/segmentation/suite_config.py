@@ -26,7 +26,8 @@ def main() -> None:
     print(json.dumps(result["overall"]))
     for s in result["scenes"]:
         m = s["models"][clf.info.arch]
-        if s["false_proposals"] or m["false_proposals"] or m["object_frames"]["rejected"] or m["object_frames"]["missed"]:
+        frames = m["object_frames"]
+        if s["false_proposals"] or m["false_proposals"] or frames["rejected"] or frames["missed"]:
             print(s["scene"], s["classes"], "matching no object", s["false_proposals"], "after the glue",
                   m["false_proposals"], m["object_frames"])
 
