@@ -5,7 +5,9 @@ a concave crease. Crease voxels are set aside, the rest of each cluster falls in
 components, small pieces are dissolved, and crease and dissolved voxels join the nearest piece of their
 cluster. A cluster with no crease stays whole. A concave surface of one object (a bowl's inside) is a crease
 patch, not a line: patches (the crease mask's morphological opening) and creases wider than a junction do not
-cut. The parameters are geomdet.config.SplitConfig's fields.
+cut. Where one object stands in front of another, the depth image jumps at the front one's outline (a depth
+edge): the voxels behind such a jump cut as creases do, wherever the surfaces' creases are too faint or too
+wide to cut. The parameters are geomdet.config.SplitConfig's fields.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import warp as wp
 
 from ..config import ClusterConfig, SplitConfig
 from ..kernels import split as ks
-from ..warp_arrays import index_to_warp, mask_to_warp
+from ..warp_arrays import index_to_warp, mask_to_warp, to_warp
 from .cluster import dense_grid, grow_labels, link_components
 from .voxels import VoxelCloud
 
@@ -33,6 +35,84 @@ def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: fl
     wide = np.zeros(len(voxels), dtype=bool)
     wide[members] = ((n >= 8) & (width > max_width))[label]
     return wide
+
+
+def depth_edge_pairs(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, stride: int,
+                     jump: float) -> np.ndarray:
+    """(K, 2) voxel indices (near, far) across depth edges: 4-neighbouring pixels of the `stride` grid (the hashed
+    ones) in different kept voxels, the far one's depth (metres) more than `jump` times the nearer depth behind
+    the near one's. At 2 % such jumps are 72 % of the pixel pairs across two objects' shared outline and under
+    0.5 % of those inside one object (synthetic touching set, mOSD learn); 4 % keeps the objects' own steps out."""
+    slot = voxels.pixel_slot[::stride, ::stride]
+    kept = np.append(keep, False)  # index -1 (no voxel) maps to not kept
+    pv = np.where(slot >= 0, np.append(voxels.slot_voxel, -1)[slot], -1)
+    on = kept[pv]
+    rows, cols = np.flatnonzero(on.any(axis=1)), np.flatnonzero(on.any(axis=0))
+    if len(rows) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    window = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))  # the kept voxels' pixels
+    pv, on = pv[window], on[window]
+    z = np.asarray(depth, dtype=np.float32)[::stride, ::stride][window]
+    on &= z > 0
+    n = len(voxels)
+    codes = []
+    for a, b, za, zb, oa, ob in ((pv[:, :-1], pv[:, 1:], z[:, :-1], z[:, 1:], on[:, :-1], on[:, 1:]),
+                                 (pv[:-1], pv[1:], z[:-1], z[1:], on[:-1], on[1:])):
+        pair = oa & ob & (a != b)
+        step = jump * np.minimum(za, zb)
+        behind_a, behind_b = pair & (za > zb + step), pair & (zb > za + step)
+        codes += [b[behind_a].astype(np.int64) * n + a[behind_a], a[behind_b].astype(np.int64) * n + b[behind_b]]
+    code = np.unique(np.concatenate(codes))
+    return np.stack([code // n, code % n], axis=1)
+
+
+def depth_edges(voxels: VoxelCloud, keep: np.ndarray, depth: np.ndarray, stride: int, jump: float) -> np.ndarray:
+    """Kept voxels behind a depth edge (the far side of `depth_edge_pairs`), as a mask over the voxels."""
+    edge = np.zeros(len(voxels), dtype=bool)
+    edge[depth_edge_pairs(voxels, keep, depth, stride, jump)[:, 1]] = True
+    return edge
+
+
+def rejoin_unrelated(label: np.ndarray, before: np.ndarray, pairs) -> np.ndarray:
+    """`label` (pieces after the depth-edge cut) with the pieces of one piece of `before` (the crease cut alone)
+    rejoined where no depth edge has one in front of the other: a depth edge separates a nearer object from the
+    one behind it, not the two visible parts of an object seen on both sides of a nearer one. `pairs`: (near, far)
+    voxels across the edges, or a function returning them (called only when a crease piece fell apart)."""
+    n = len(label)
+    placed = np.flatnonzero((label >= 0) & (before >= 0))
+    code, count = np.unique(label[placed].astype(np.int64) * n + before[placed], return_counts=True)
+    if len(code) == 0:
+        return label
+    owner = {}
+    for piece, old, size in zip((code // n).tolist(), (code % n).tolist(), count.tolist()):
+        if size > owner.get(piece, (0, -1))[0]:
+            owner[piece] = (size, old)  # the crease piece most of this piece came from
+    if len(owner) == len(set(old for _, old in owner.values())):
+        return label  # no crease piece fell apart at the depth edges
+    pairs = pairs() if callable(pairs) else pairs
+    near, far = label[pairs[:, 0]], label[pairs[:, 1]]
+    across = (near >= 0) & (far >= 0) & (near != far)
+    front = set(zip(near[across].tolist(), far[across].tolist()))
+    groups: dict[int, list[list[int]]] = {}
+    for piece, (_, old) in sorted(owner.items()):
+        groups.setdefault(old, []).append([piece])
+    join = {}
+    for parts in groups.values():
+        merged: list[list[int]] = []
+        for part in parts:
+            for m in merged:
+                if not any((x, y) in front or (y, x) in front for x in m for y in part):
+                    m += part
+                    break
+            else:
+                merged.append(part)
+        for m in merged:
+            for piece in m:
+                join[piece] = min(m)
+    out = label.copy()
+    on = out >= 0
+    out[on] = [join.get(k, k) for k in out[on].tolist()]
+    return out
 
 
 def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, index: wp.array, grid: tuple,
@@ -64,12 +144,40 @@ def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, ind
     return core.numpy() != 0
 
 
+def _behind_edges(voxels: VoxelCloud, wp_keep: wp.array, depth: np.ndarray, stride: int, jump: float,
+                  device: str) -> wp.array | None:
+    """The voxels behind a depth edge (`depth_edge_pairs`' far side) as an int32 mask on the Warp device, by one
+    kernel over the hashed pixels; None when there are none."""
+    far = wp.zeros(len(voxels), dtype=wp.int32, device=device)
+    h, w = voxels.pixel_slot.shape
+    columns = -(-w // stride)
+    run = 16 if wp.get_device(device).is_cuda else columns  # grid pixels per thread along a row
+    wp.launch(ks.behind_depth_edges, dim=(-(-h // stride), -(-columns // run)),
+              inputs=[voxels.wp_pixel_slot, voxels.wp_slot_voxel, wp_keep,
+                      to_warp(np.ascontiguousarray(depth, dtype=np.float32), wp.float32, device), int(stride),
+                      int(run), float(jump)], outputs=[far], device=device)
+    return far if far.numpy().any() else None
+
+
+def _dilate(mask: wp.array, index: wp.array, voxels: VoxelCloud, origin, dense, device: str) -> wp.array:
+    """`mask` (int32 per voxel) grown by one cell over the voxels listed in `index`."""
+    grown = wp.zeros(len(voxels), dtype=wp.int32, device=device)
+    wp.launch(ks.dilate, dim=index.shape[0], inputs=[index, voxels.wp_grid, mask, origin, dense], outputs=[grown],
+              device=device)
+    return grown
+
+
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
-                   max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None) -> np.ndarray:
+                   max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None,
+                   depth: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
-    metres in front of their tangent plane, grown by cfg.crease_dilation cells to close gaps. Concave patches
-    (`_crease_patches`) and creases wider than cfg.max_crease_width metres are concave surfaces and do not cut.
+    metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane,
+    grown by cfg.crease_dilation cells to close gaps. Concave patches (`_crease_patches`) and creases wider than
+    cfg.max_crease_width metres are concave surfaces and do not cut. With the frame's `depth` image (metres; its
+    pixels hashed every `stride`), voxels behind a depth edge (`depth_edge_pairs`, cfg.edge_jump), grown likewise,
+    cut too (except in concave patches, where the edge is an object's own rim over its inside, as a bowl's), and
+    the pieces of one crease piece that no edge puts in front of each other are rejoined (`rejoin_unrelated`).
     Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
     `dense_grid` holding at least the clusters' voxels (else one is built)."""
@@ -87,19 +195,30 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     crease = wp.zeros(n, dtype=wp.int32, device=device)
     wp.launch(ks.crease_voxels, dim=index.shape[0],
               inputs=[index, voxels.wp_grid, voxels.wp_centroids, wp_keep, origin, dense, int(cfg.normal_reach),
-                      int(cfg.min_neighbours), float(cfg.crease_depth)], outputs=[crease], device=device)
+                      int(cfg.min_neighbours), float(cfg.crease_depth), float(cfg.crease_range)],
+              outputs=[crease], device=device)
+    edge = None
+    if depth is not None and cfg.edge_jump > 0:
+        edge = _behind_edges(voxels, wp_keep, depth, stride, cfg.edge_jump, device)
     for _ in range(cfg.crease_dilation):
-        grown = wp.zeros(n, dtype=wp.int32, device=device)
-        wp.launch(ks.dilate, dim=index.shape[0], inputs=[index, voxels.wp_grid, crease, origin, dense],
-                  outputs=[grown], device=device)
-        crease = grown
+        crease = _dilate(crease, index, voxels, origin, dense, device)
+        if edge is not None:
+            edge = _dilate(edge, index, voxels, origin, dense, device)
     cut = keep & (crease.numpy() != 0)
-    if not cut.any():
+    if not cut.any() and edge is None:
         return root
-    if cfg.patch_reach > 0:
-        cut &= ~_crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
-    crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
-    cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
+    patches = None
+    if cut.any():
+        if cfg.patch_reach > 0:
+            patches = _crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
+            cut &= ~patches
+        crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
+        cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
+    before = None
+    if edge is not None:
+        before = link_components(voxels, keep & ~cut, tolerance, grid, device)
+        behind = keep & (edge.numpy() != 0)
+        cut |= behind if patches is None else behind & ~patches  # behind a bowl's rim: its own inside
     label = link_components(voxels, keep & ~cut, tolerance, grid, device)
     small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
     label[(label >= 0) & small[np.maximum(label, 0)]] = -1
@@ -115,21 +234,25 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
             if size > largest.get(cluster, (0, -1))[0]:
                 largest[cluster] = (size, piece)
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
+    if before is not None:
+        label = rejoin_unrelated(label, before, lambda: depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump))
     return np.where(keep, label, -1).astype(np.int32)
 
 
 def split_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[np.ndarray], root: np.ndarray,
                   grid: tuple | None, tolerance: float, cfg: SplitConfig,
-                  max_dense_cells: int = ClusterConfig.max_dense_cells,
-                  device: str = "cpu") -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+                  max_dense_cells: int = ClusterConfig.max_dense_cells, device: str = "cpu",
+                  depth: np.ndarray | None = None,
+                  stride: int = 1) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """The stage: split the objects (voxel index arrays; `root`: their cluster label per voxel) of at least
-    cfg.min_voxels voxels at creases. Returns the objects that stay whole with their extents, and the piece
-    label per voxel (-1 elsewhere) of those that fell apart, whose pieces go through the filters again."""
+    cfg.min_voxels voxels at creases (and, given the frame's `depth` image hashed every `stride` pixels, at depth
+    edges). Returns the objects that stay whole with their extents, and the piece label per voxel (-1
+    elsewhere) of those that fell apart, whose pieces go through the filters again."""
     candidates = np.full(len(voxels), -1, dtype=np.int32)
     for c in objects:
         if len(c) >= cfg.min_voxels:
             candidates[c] = root[c]
-    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid)
+    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride)
     kept, kept_extents, cut = [], [], np.full(len(voxels), -1, dtype=np.int32)
     for c, e in zip(objects, extents):
         if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:
