@@ -1,0 +1,154 @@
+"""The stages after the support plane on the device buffers of the single-frame path: height band, the table's
+reach, base candidates, connected components (looked up in the frame's voxel hash table, which stays on the
+device) and per-cluster records gathered with atomics (kernels in geomdet.kernels.stages), so that the host
+receives the component label per voxel and one compact record per cluster in one wait.
+
+`band_clusters` takes the `DeviceVoxelCloud` of `geomdet.device_path.FrameVoxels`; `Pipeline` uses it whenever
+its voxel stage gives one (on a GPU by default). Its labels and clusters equal the host stages'
+(height_band, within_reach, cluster_voxels, base_candidates, components_to_clusters): the same arithmetic in
+float32 / float64, and component labels that do not depend on thread order.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .config import BaseConfig, ClusterConfig
+from .device_path import DeviceVoxelCloud
+from .kernels import stages as ks
+from .kernels import voxel as kv
+from .proposals.cluster import cell_reach, half_neighbourhood
+from .proposals.filters import TableRegion
+from .proposals.plane import Footprint, PlaneFit
+from .warp_arrays import mask_to_warp, to_warp
+
+
+@dataclass(frozen=True)
+class ClusterRecords:
+    """Compact records of K clusters (components of min_voxels..max_voxels voxels), in order of their smallest
+    voxel index `first`: voxel counts, mean centroids and covariances (metres, m^2), grid boxes (cells,
+    inclusive), top heights above the plane (metres) and voxels on the on-table / inner footprints (zero
+    without a table region)."""
+
+    first: np.ndarray
+    counts: np.ndarray
+    centroids: np.ndarray
+    covariances: np.ndarray
+    grid_min: np.ndarray
+    grid_max: np.ndarray
+    top: np.ndarray
+    on_table: np.ndarray
+    inner: np.ndarray
+
+    def largest_first(self) -> np.ndarray:
+        """Record order by size, ties by smallest voxel index (geomdet.proposals.cluster's cluster order)."""
+        return np.lexsort((self.first, -self.counts.astype(np.int64)))
+
+
+@dataclass(frozen=True)
+class BandClusters:
+    """What the device stages give the host: per voxel its component label (smallest member index, -1 for
+    voxels not kept) and base-candidate mask (None with bases off), the cluster of each voxel (record index,
+    -1 none) and the clusters' records."""
+
+    root: np.ndarray
+    base: np.ndarray | None
+    cluster: np.ndarray
+    records: ClusterRecords
+
+    @property
+    def keep(self) -> np.ndarray:
+        """The voxels clustered: in the band, over the reach (height_band + within_reach)."""
+        return self.root >= 0
+
+    def clusters(self) -> list[np.ndarray]:
+        """Voxel index arrays of the clusters, largest first (components_to_clusters' list)."""
+        order = np.argsort(self.cluster, kind="stable")
+        starts = np.searchsorted(self.cluster[order], np.arange(len(self.records.counts) + 1))
+        groups = [order[starts[k]:starts[k + 1]] for k in range(len(self.records.counts))]
+        return [groups[k] for k in self.records.largest_first()]
+
+
+def footprint_args(fp: Footprint | None) -> list:
+    """A footprint grid's kernel arguments: in-plane axes, origin, cell (metres) and the grid (uint8)."""
+    if fp is None:
+        return [wp.vec3d(0.0, 0.0, 0.0), wp.vec3d(0.0, 0.0, 0.0), wp.vec2d(0.0, 0.0), 1.0]
+    e1, e2 = (wp.vec3d(*(float(x) for x in row)) for row in fp.basis)
+    return [e1, e2, wp.vec2d(*(float(x) for x in fp.origin)), float(fp.cell)]
+
+
+def band_clusters(voxels: DeviceVoxelCloud, in_workspace: np.ndarray, fit: PlaneFit, region: TableRegion | None,
+                  floor: float, top: float, bases: BaseConfig, cluster: ClusterConfig,
+                  device: str) -> BandClusters:
+    """Band, reach, base candidates, components and cluster records of one frame's device voxels over the
+    support plane `fit` (inliers over all voxels); floor / top: the band (cut_height, band max_height, metres).
+    Uploads the workspace and inlier masks and the footprint grids; one wait for the results."""
+    n = len(voxels)
+    grid_empty = wp.zeros((1, 1), dtype=wp.uint8, device=device)
+    grids = {}
+    for name in ("reach", "on_table", "inner"):
+        fp = getattr(region, name) if region is not None else None
+        grids[name] = (to_warp(np.ascontiguousarray(fp.grid, dtype=np.uint8), wp.uint8, device) if fp is not None
+                       else grid_empty)
+    basis = footprint_args(region.reach if region is not None else None)
+    base_floor = bases.min_height if bases.enabled and bases.min_height < floor else float(floor)
+    heights = wp.empty(n, dtype=float, device=device)
+    keep = wp.empty(n, dtype=wp.int32, device=device)
+    base = wp.empty(n, dtype=wp.int32, device=device)
+    normal = wp.vec3(*(float(x) for x in fit.normal.astype(np.float32)))
+    wp.launch(ks.band_voxels, dim=n,
+              inputs=[voxels.wp_centroids, mask_to_warp(in_workspace, device), mask_to_warp(fit.inliers, device),
+                      normal, float(np.float32(fit.d)), float(floor), float(top), float(base_floor),
+                      int(region is not None), *basis, grids["reach"]],
+              outputs=[heights, keep, base], device=device)
+    reach = cell_reach(cluster.tolerance, voxels.leaf)
+    parent = wp.empty(n, dtype=wp.int32, device=device)
+    wp.launch(kv.iota, dim=n, outputs=[parent], device=device)
+    wp.launch(ks.link_kept, dim=n,
+              inputs=[voxels.wp_grid, voxels.wp_centroids, keep, voxels.wp_keys, voxels.wp_slot_voxel,
+                      to_warp(half_neighbourhood(reach), wp.vec3i, device), float(cluster.tolerance)],
+              outputs=[parent], device=device)
+    root = wp.empty(n, dtype=wp.int32, device=device)
+    size = wp.zeros(n, dtype=wp.int32, device=device)
+    wp.launch(ks.label_components, dim=n, inputs=[keep, parent], outputs=[root, size], device=device)
+    flag = wp.empty(n, dtype=wp.int32, device=device)
+    max_voxels = cluster.max_voxels if cluster.max_voxels is not None else n
+    wp.launch(ks.mark_clusters, dim=n, inputs=[root, size, int(cluster.min_voxels), int(max_voxels)],
+              outputs=[flag], device=device)
+    offset = wp.empty(n, dtype=wp.int32, device=device)
+    wp.utils.array_scan(flag, offset, inclusive=False)
+    total = wp.zeros(1, dtype=wp.int32, device=device)
+    wp.launch(ks.count_clusters, dim=1, inputs=[flag, offset, n], outputs=[total], device=device)
+    on_table, inner = (footprint_args(getattr(region, x) if region is not None else None)[2:]
+                       for x in ("on_table", "inner"))
+    out = dict(cluster=wp.empty(n, dtype=wp.int32, device=device), first=wp.empty(n, dtype=wp.int32, device=device),
+               counts=wp.zeros(n, dtype=wp.int32, device=device),
+               sums=wp.zeros((n, 3), dtype=wp.int64, device=device),
+               moments=wp.zeros((n, 9), dtype=wp.int64, device=device),
+               grid_min=wp.full((n, 3), 1 << 30, dtype=wp.int32, device=device),
+               grid_max=wp.full((n, 3), -(1 << 30), dtype=wp.int32, device=device),
+               top=wp.full(n, -1.0e30, dtype=float, device=device),
+               n_on_table=wp.zeros(n, dtype=wp.int32, device=device),
+               n_inner=wp.zeros(n, dtype=wp.int32, device=device))
+    wp.launch(ks.cluster_records, dim=n,
+              inputs=[root, flag, offset, voxels.wp_centroids, voxels.wp_grid, heights, int(region is not None),
+                      *basis[:2], *on_table, grids["on_table"], *inner, grids["inner"]],
+              outputs=list(out.values()), device=device)
+    k = int(total.numpy()[0])  # the one wait
+    host = {name: np.array(a.numpy() if name == "cluster" else a.numpy()[:k]) for name, a in out.items()}
+    counts = host["counts"]
+    first = host["first"]
+    scale = np.maximum(counts, 1).astype(np.float64)
+    centroids = host["sums"] / (scale[:, None] * 1.0e7)
+    m = host["moments"] / (scale[:, None] * 1.0e9)  # about the first voxel's centroid: E[q], E[q q^T]
+    mean_q = m[:, :3]
+    cov = np.empty((k, 3, 3))
+    for idx, (a, b) in enumerate([(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]):
+        cov[:, a, b] = cov[:, b, a] = m[:, 3 + idx] - mean_q[:, a] * mean_q[:, b]
+    records = ClusterRecords(first=first, counts=counts, centroids=centroids, covariances=cov,
+                             grid_min=host["grid_min"], grid_max=host["grid_max"], top=host["top"],
+                             on_table=host["n_on_table"], inner=host["n_inner"])
+    base_mask = np.array(base.numpy(), dtype=bool) if bases.enabled and bases.min_height < floor else None
+    return BandClusters(root=np.array(root.numpy()), base=base_mask, cluster=host["cluster"], records=records)

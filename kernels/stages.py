@@ -1,0 +1,147 @@
+"""The stages after the voxels, on the device buffers of the single-frame path (geomdet.device_stages): the
+height band over the support plane, the table's reach, the base candidates, connected components looked up in
+the voxel hash table, and per-cluster records (counts, centroid and moment sums, grid boxes, heights, footprint
+shares) gathered with atomics, so that the host receives one compact record per cluster.
+
+Sums are fixed point (as the voxel sums), so that records do not depend on the order threads add in.
+"""
+import warp as wp
+
+from .components import find_root, union
+from .voxel import find_slot, fixed_point, pack_key
+
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
+
+MOMENT_POINT = wp.constant(1.0e9)  # fixed-point units per metre (per square metre) for the first (second) moments
+
+
+@wp.func
+def on_grid(p: wp.vec3, e1: wp.vec3d, e2: wp.vec3d, origin: wp.vec2d, cell: wp.float64,
+            grid: wp.array2d(dtype=wp.uint8)):
+    """Whether point p's foot falls on a footprint grid (in-plane axes e1, e2, origin and cell in metres), as
+    geomdet.proposals.plane.Footprint.contains decides it (float64 arithmetic)."""
+    q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+    i = int(wp.floor((wp.dot(e1, q) - origin[0]) / cell))
+    j = int(wp.floor((wp.dot(e2, q) - origin[1]) / cell))
+    if i < 0 or j < 0 or i >= grid.shape[0] or j >= grid.shape[1]:
+        return False
+    return grid[i, j] != wp.uint8(0)
+
+
+@wp.kernel
+def band_voxels(centroids: wp.array(dtype=wp.vec3), in_workspace: wp.array(dtype=wp.int32),
+                inliers: wp.array(dtype=wp.int32), normal: wp.vec3, d: float, floor: float, top: float,
+                base_floor: float, use_reach: int, e1: wp.vec3d, e2: wp.vec3d, origin: wp.vec2d, cell: wp.float64,
+                reach: wp.array2d(dtype=wp.uint8), heights: wp.array(dtype=float), keep: wp.array(dtype=wp.int32),
+                base: wp.array(dtype=wp.int32)):
+    """Per voxel: height (metres) above the plane n.p + d = 0; keep = in the workspace, not an inlier, height in
+    (floor, top] and (with use_reach) over the reach footprint; base = in the workspace, not kept, height in
+    (base_floor, floor] (no base where base_floor >= floor)."""
+    i = wp.tid()
+    p = centroids[i]
+    h = p[0] * normal[0] + p[1] * normal[1] + p[2] * normal[2] + d
+    heights[i] = h
+    k = in_workspace[i] != 0 and inliers[i] == 0 and h > floor and h <= top
+    if k and use_reach != 0:
+        k = on_grid(p, e1, e2, origin, cell, reach)
+    keep[i] = wp.where(k, 1, 0)
+    base[i] = wp.where(in_workspace[i] != 0 and not k and h > base_floor and h <= floor, 1, 0)
+
+
+@wp.kernel
+def link_kept(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
+              keys: wp.array(dtype=wp.int64), slot_voxel: wp.array(dtype=wp.int32),
+              offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
+    """Union each kept voxel with its kept neighbours within `offsets` (a half neighbourhood) and `tolerance`
+    metres, found in the voxel hash table; launched over every voxel (parent starts as the identity)."""
+    i = wp.tid()
+    if keep[i] == 0:
+        return
+    g = grid[i]
+    c = centroids[i]
+    for k in range(offsets.shape[0]):
+        o = offsets[k]
+        slot = find_slot(keys, pack_key(g[0] + o[0], g[1] + o[1], g[2] + o[2]))
+        if slot >= 0:
+            j = slot_voxel[slot]
+            if keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
+                union(parent, i, j)
+
+
+@wp.kernel
+def label_components(keep: wp.array(dtype=wp.int32), parent: wp.array(dtype=wp.int32),
+                     root: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.int32)):
+    """root[i] = the component label (smallest member index) of a kept voxel, -1 otherwise; size[label] counts
+    the members (size starts zeroed)."""
+    i = wp.tid()
+    if keep[i] == 0:
+        root[i] = -1
+        return
+    r = find_root(parent, i)
+    root[i] = r
+    wp.atomic_add(size, r, 1)
+
+
+@wp.kernel
+def mark_clusters(root: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.int32), min_voxels: int,
+                  max_voxels: int, flag: wp.array(dtype=wp.int32)):
+    """flag[i] = 1 where voxel i labels a component of min_voxels..max_voxels members (a cluster)."""
+    i = wp.tid()
+    s = size[i]
+    flag[i] = wp.where(root[i] == i and s >= min_voxels and s <= max_voxels, 1, 0)
+
+
+@wp.kernel
+def count_clusters(flag: wp.array(dtype=wp.int32), offset: wp.array(dtype=wp.int32), n: int,
+                   total: wp.array(dtype=wp.int32)):
+    """total[0] = the number of clusters (an exclusive scan's last offset plus its last flag)."""
+    total[0] = offset[n - 1] + flag[n - 1]
+
+
+@wp.kernel
+def cluster_records(root: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int32),
+                    offset: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
+                    grid: wp.array(dtype=wp.vec3i), heights: wp.array(dtype=float), use_region: int, e1: wp.vec3d,
+                    e2: wp.vec3d, on_origin: wp.vec2d, on_cell: wp.float64, on_table: wp.array2d(dtype=wp.uint8),
+                    in_origin: wp.vec2d, in_cell: wp.float64, inner: wp.array2d(dtype=wp.uint8),
+                    cluster: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
+                    counts: wp.array(dtype=wp.int32), sums: wp.array2d(dtype=wp.int64),
+                    moments: wp.array2d(dtype=wp.int64), grid_min: wp.array2d(dtype=wp.int32),
+                    grid_max: wp.array2d(dtype=wp.int32), top: wp.array(dtype=float),
+                    n_on_table: wp.array(dtype=wp.int32), n_inner: wp.array(dtype=wp.int32)):
+    """Per voxel of a cluster k (cluster[i] = k, -1 for the others): add its centroid (fixed point, metres) and
+    its first and second moments about the cluster's first voxel (fixed point: metres, square metres) to k's sums, widen k's grid
+    box and top height (metres above the plane), count it on the on-table and inner footprints (use_region);
+    first[k] = the cluster's smallest voxel index. The accumulators start at zero (boxes and top at their
+    identities)."""
+    i = wp.tid()
+    r = root[i]
+    if r < 0 or flag[r] == 0:
+        cluster[i] = -1
+        return
+    k = offset[r]
+    cluster[i] = k
+    if i == r:
+        first[k] = i
+    p = centroids[i]
+    q = p - centroids[r]
+    wp.atomic_add(counts, k, 1)
+    for a in range(3):
+        wp.atomic_add(sums, k, a, fixed_point(wp.float64(p[a])))
+    for a in range(3):
+        wp.atomic_add(moments, k, a, wp.int64(wp.float64(q[a]) * wp.float64(MOMENT_POINT)))
+    m = 3
+    for a in range(3):
+        for b in range(a, 3):
+            wp.atomic_add(moments, k, m, wp.int64(wp.float64(q[a]) * wp.float64(q[b]) * wp.float64(MOMENT_POINT)))
+            m += 1
+    g = grid[i]
+    for a in range(3):
+        wp.atomic_min(grid_min, k, a, g[a])
+        wp.atomic_max(grid_max, k, a, g[a])
+    wp.atomic_max(top, k, heights[i])
+    if use_region != 0:
+        if on_grid(p, e1, e2, on_origin, on_cell, on_table):
+            wp.atomic_add(n_on_table, k, 1)
+        if on_grid(p, e1, e2, in_origin, in_cell, inner):
+            wp.atomic_add(n_inner, k, 1)
