@@ -15,20 +15,21 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .config import BaseConfig, ClusterConfig
+from .config import BaseConfig, ClusterConfig, FilterConfig
 from .device_path import DeviceVoxelCloud
 from .kernels import stages as ks
 from .kernels import voxel as kv
 from .proposals.cluster import cell_reach, half_neighbourhood
-from .proposals.filters import TableRegion
-from .proposals.plane import Footprint, PlaneFit
+from .proposals.filters import TableRegion, object_verdict
+from .proposals.plane import Footprint, PlaneFit, plane_basis
 from .warp_arrays import mask_to_warp, to_warp
 
 
 @dataclass(frozen=True)
 class ClusterRecords:
     """Compact records of K clusters (components of min_voxels..max_voxels voxels), in order of their smallest
-    voxel index `first`: voxel counts, mean centroids and covariances (metres, m^2), grid boxes (cells,
+    voxel index `first`: voxel counts, mean centroids and covariances (metres, m^2), the spans of their feet on
+    the plane along their major and minor axes (metres), grid boxes (cells,
     inclusive), top heights above the plane (metres) and voxels on the on-table / inner footprints (zero
     without a table region)."""
 
@@ -36,6 +37,7 @@ class ClusterRecords:
     counts: np.ndarray
     centroids: np.ndarray
     covariances: np.ndarray
+    spans: np.ndarray
     grid_min: np.ndarray
     grid_max: np.ndarray
     top: np.ndarray
@@ -49,10 +51,12 @@ class ClusterRecords:
 
 @dataclass(frozen=True)
 class BandClusters:
-    """What the device stages give the host: per voxel its component label (smallest member index, -1 for
+    """What the device stages give the host: per voxel its height above the plane (metres, float32), its
+    component label (smallest member index, -1 for
     voxels not kept) and base-candidate mask (None with bases off), the cluster of each voxel (record index,
     -1 none) and the clusters' records."""
 
+    heights: np.ndarray
     root: np.ndarray
     base: np.ndarray | None
     cluster: np.ndarray
@@ -136,19 +140,57 @@ def band_clusters(voxels: DeviceVoxelCloud, in_workspace: np.ndarray, fit: Plane
               inputs=[root, flag, offset, voxels.wp_centroids, voxels.wp_grid, heights, int(region is not None),
                       *basis[:2], *on_table, grids["on_table"], *inner, grids["inner"]],
               outputs=list(out.values()), device=device)
+    e1, e2 = (wp.vec3d(*(float(x) for x in row)) for row in plane_basis(fit.normal))
+    axis = wp.empty(n, dtype=wp.vec2d, device=device)
+    wp.launch(ks.cluster_axes, dim=n, inputs=[out["moments"], out["counts"], e1, e2], outputs=[axis], device=device)
+    lo = wp.full((n, 2), np.inf, dtype=wp.float64, device=device)
+    hi = wp.full((n, 2), -np.inf, dtype=wp.float64, device=device)
+    wp.launch(ks.cluster_spans, dim=n, inputs=[out["cluster"], out["first"], voxels.wp_centroids, e1, e2, axis],
+              outputs=[lo, hi], device=device)
     k = int(total.numpy()[0])  # the one wait
     host = {name: np.array(a.numpy() if name == "cluster" else a.numpy()[:k]) for name, a in out.items()}
     counts = host["counts"]
     first = host["first"]
     scale = np.maximum(counts, 1).astype(np.float64)
-    centroids = host["sums"] / (scale[:, None] * 1.0e7)
-    m = host["moments"] / (scale[:, None] * 1.0e9)  # about the first voxel's centroid: E[q], E[q q^T]
+    centroids = host["sums"] / (scale[:, None] * kv.FIXED_POINT)
+    m = host["moments"] / (scale[:, None] * ks.MOMENT_POINT)  # about the first voxel's centroid: E[q], E[q q^T]
     mean_q = m[:, :3]
     cov = np.empty((k, 3, 3))
     for idx, (a, b) in enumerate([(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]):
         cov[:, a, b] = cov[:, b, a] = m[:, 3 + idx] - mean_q[:, a] * mean_q[:, b]
-    records = ClusterRecords(first=first, counts=counts, centroids=centroids, covariances=cov,
+    spans = np.array(hi.numpy()[:k]) - np.array(lo.numpy()[:k])
+    records = ClusterRecords(first=first, counts=counts, centroids=centroids, covariances=cov, spans=spans,
                              grid_min=host["grid_min"], grid_max=host["grid_max"], top=host["top"],
                              on_table=host["n_on_table"], inner=host["n_inner"])
     base_mask = np.array(base.numpy(), dtype=bool) if bases.enabled and bases.min_height < floor else None
-    return BandClusters(root=np.array(root.numpy()), base=base_mask, cluster=host["cluster"], records=records)
+    return BandClusters(heights=np.array(heights.numpy()), root=np.array(root.numpy()), base=base_mask,
+                        cluster=host["cluster"], records=records)
+
+
+def record_extent(records: ClusterRecords, k: int, fit: PlaneFit) -> tuple[np.ndarray, float, float]:
+    """geomdet.proposals.objects.table_extent of cluster k from its record: (width, depth, height) in metres,
+    thickness (metres, +-2 sigma along its least principal axis) and |cos| of that axis to the table normal."""
+    vals, axes = np.linalg.eigh(records.covariances[k])
+    thickness = 4.0 * float(np.sqrt(max(vals[0], 0.0)))
+    alignment = float(abs(axes[:, 0] @ fit.normal))
+    return np.array([records.spans[k, 0], records.spans[k, 1], max(float(records.top[k]), 0.0)]), thickness, alignment
+
+
+def filter_records(band: BandClusters, fit: PlaneFit, region: TableRegion | None, cfg: FilterConfig,
+                   max_height: float, leaf: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """geomdet.proposals.filters.filter_objects on the device stages' cluster records: the clusters that are
+    objects (all of them without a table region), largest first, and their table-frame extents (metres)."""
+    r = band.records
+    clusters = band.clusters()
+    objects, extents = [], []
+    for c, k in zip(clusters, r.largest_first()):
+        extent, thickness, alignment = record_extent(r, k, fit)
+        if region is not None:
+            if r.on_table[k] / r.counts[k] < cfg.min_on_table:
+                continue
+            if not object_verdict(extent, thickness, alignment, lambda: r.inner[k] / r.counts[k], cfg, max_height,
+                                  leaf):
+                continue
+        objects.append(c)
+        extents.append(extent)
+    return objects, extents

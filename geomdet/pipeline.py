@@ -8,7 +8,8 @@ import numpy as np
 import warp as wp
 
 from .config import ProposalConfig
-from .device_path import FrameVoxels
+from .device_path import DeviceVoxelCloud, FrameVoxels
+from .device_stages import band_clusters, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
@@ -105,15 +106,20 @@ class Pipeline:
         plane = Plane(tuple(float(x) for x in fit.normal), float(fit.d), int(fit.inliers.sum()))
         if not support.qualified:
             return timer.empty(frame, plane, "nothing stands on the plane")
-        heights = fit.height(points)
-        keep = height_band(heights, in_ws, fit.inliers, floor, top)
         region = table_region(support.footprint, cfg.filters) if cfg.filters.enabled else None
-        if region is not None:
-            keep = within_reach(points, keep, region)
-        root = cluster_voxels(voxels, keep, cfg.cluster.tolerance, device, cfg.cluster.max_dense_cells)
-        objects, extents = filter_objects(points, root, fit, region, cfg.cluster, cfg.filters, top, leaf)
+        if isinstance(voxels, DeviceVoxelCloud):  # band, reach, components, records and bases on the device
+            band = band_clusters(voxels, in_ws, fit, region, floor, top, cfg.bases, cfg.cluster, device)
+            heights, root, base = band.heights, band.root, band.base
+            objects, extents = filter_records(band, fit, region, cfg.filters, top, leaf)
+        else:
+            heights = fit.height(points)
+            keep = height_band(heights, in_ws, fit.inliers, floor, top)
+            if region is not None:
+                keep = within_reach(points, keep, region)
+            root = cluster_voxels(voxels, keep, cfg.cluster.tolerance, device, cfg.cluster.max_dense_cells)
+            objects, extents = filter_objects(points, root, fit, region, cfg.cluster, cfg.filters, top, leaf)
+            base = base_candidates(heights, in_ws, keep, floor, cfg.bases)
         timer.lap("cluster")
-        base = base_candidates(heights, in_ws, keep, floor, cfg.bases)
         base, grid = bases_and_grid(voxels, objects, base, cfg.bases, cfg.cluster.max_dense_cells, device)
         if grid is None and objects:
             timer.warnings.append("objects span too large a box for the dense grid: not split, bases not regrown")

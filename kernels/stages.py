@@ -16,11 +16,17 @@ MOMENT_POINT = wp.constant(1.0e9)  # fixed-point units per metre (per square met
 
 
 @wp.func
+def to_double(p: wp.vec3):
+    """A float32 point as float64 (differences of such points are then exact)."""
+    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+
+
+@wp.func
 def on_grid(p: wp.vec3, e1: wp.vec3d, e2: wp.vec3d, origin: wp.vec2d, cell: wp.float64,
             grid: wp.array2d(dtype=wp.uint8)):
     """Whether point p's foot falls on a footprint grid (in-plane axes e1, e2, origin and cell in metres), as
     geomdet.proposals.plane.Footprint.contains decides it (float64 arithmetic)."""
-    q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+    q = to_double(p)
     i = int(wp.floor((wp.dot(e1, q) - origin[0]) / cell))
     j = int(wp.floor((wp.dot(e2, q) - origin[1]) / cell))
     if i < 0 or j < 0 or i >= grid.shape[0] or j >= grid.shape[1]:
@@ -110,10 +116,10 @@ def cluster_records(root: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int3
                     grid_max: wp.array2d(dtype=wp.int32), top: wp.array(dtype=float),
                     n_on_table: wp.array(dtype=wp.int32), n_inner: wp.array(dtype=wp.int32)):
     """Per voxel of a cluster k (cluster[i] = k, -1 for the others): add its centroid (fixed point, metres) and
-    its first and second moments about the cluster's first voxel (fixed point: metres, square metres) to k's sums, widen k's grid
-    box and top height (metres above the plane), count it on the on-table and inner footprints (use_region);
-    first[k] = the cluster's smallest voxel index. The accumulators start at zero (boxes and top at their
-    identities)."""
+    its first and second moments about the cluster's first voxel (fixed point, rounded: metres, square metres)
+    to k's sums, widen k's grid box and top height (metres above the plane), count it on the on-table and inner
+    footprints (use_region); first[k] = the cluster's smallest voxel index. The accumulators start at zero
+    (boxes and top at their identities)."""
     i = wp.tid()
     r = root[i]
     if r < 0 or flag[r] == 0:
@@ -124,16 +130,16 @@ def cluster_records(root: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int3
     if i == r:
         first[k] = i
     p = centroids[i]
-    q = p - centroids[r]
+    q = to_double(p) - to_double(centroids[r])
     wp.atomic_add(counts, k, 1)
     for a in range(3):
         wp.atomic_add(sums, k, a, fixed_point(wp.float64(p[a])))
     for a in range(3):
-        wp.atomic_add(moments, k, a, wp.int64(wp.float64(q[a]) * wp.float64(MOMENT_POINT)))
+        wp.atomic_add(moments, k, a, wp.int64(wp.round(q[a] * wp.float64(MOMENT_POINT))))
     m = 3
     for a in range(3):
         for b in range(a, 3):
-            wp.atomic_add(moments, k, m, wp.int64(wp.float64(q[a]) * wp.float64(q[b]) * wp.float64(MOMENT_POINT)))
+            wp.atomic_add(moments, k, m, wp.int64(wp.round(q[a] * q[b] * wp.float64(MOMENT_POINT))))
             m += 1
     g = grid[i]
     for a in range(3):
@@ -145,3 +151,49 @@ def cluster_records(root: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int3
             wp.atomic_add(n_on_table, k, 1)
         if on_grid(p, e1, e2, in_origin, in_cell, inner):
             wp.atomic_add(n_inner, k, 1)
+
+
+@wp.kernel
+def cluster_axes(moments: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32), e1: wp.vec3d, e2: wp.vec3d,
+                 axis: wp.array(dtype=wp.vec2d)):
+    """Per cluster: the major principal axis (unit, in-plane coordinates along e1, e2) of its voxels' feet on the
+    plane, from its moment sums (the covariance of the feet is B C B^T for in-plane axes B)."""
+    k = wp.tid()
+    s = wp.float64(wp.max(counts[k], 1)) * wp.float64(MOMENT_POINT)
+    mx = wp.float64(moments[k, 0]) / s
+    my = wp.float64(moments[k, 1]) / s
+    mz = wp.float64(moments[k, 2]) / s
+    c = wp.mat33d(wp.float64(moments[k, 3]) / s - mx * mx, wp.float64(moments[k, 4]) / s - mx * my,
+                  wp.float64(moments[k, 5]) / s - mx * mz, wp.float64(moments[k, 4]) / s - mx * my,
+                  wp.float64(moments[k, 6]) / s - my * my, wp.float64(moments[k, 7]) / s - my * mz,
+                  wp.float64(moments[k, 5]) / s - mx * mz, wp.float64(moments[k, 7]) / s - my * mz,
+                  wp.float64(moments[k, 8]) / s - mz * mz)
+    c1 = c * e1
+    c2 = c * e2
+    a = wp.dot(e1, c1)
+    b = wp.dot(e1, c2)
+    d = wp.dot(e2, c2)
+    t = wp.float64(0.5) * wp.atan2(wp.float64(2.0) * b, a - d)
+    axis[k] = wp.vec2d(wp.cos(t), wp.sin(t))
+
+
+@wp.kernel
+def cluster_spans(cluster: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
+                  centroids: wp.array(dtype=wp.vec3), e1: wp.vec3d, e2: wp.vec3d, axis: wp.array(dtype=wp.vec2d),
+                  lo: wp.array2d(dtype=wp.float64), hi: wp.array2d(dtype=wp.float64)):
+    """Per voxel of a cluster: widen the cluster's range (metres) of feet along its major and minor axes (lo
+    and hi start at +inf / -inf)."""
+    i = wp.tid()
+    k = cluster[i]
+    if k < 0:
+        return
+    q = to_double(centroids[i]) - to_double(centroids[first[k]])
+    u = wp.dot(e1, q)
+    v = wp.dot(e2, q)
+    ax = axis[k]
+    s = ax[0] * u + ax[1] * v
+    t = ax[0] * v - ax[1] * u
+    wp.atomic_min(lo, k, 0, s)
+    wp.atomic_max(hi, k, 0, s)
+    wp.atomic_min(lo, k, 1, t)
+    wp.atomic_max(hi, k, 1, t)

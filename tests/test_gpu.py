@@ -8,12 +8,21 @@ import pytest
 import warp as wp
 
 from geomdet import CameraModel, Intrinsics, load_png_pair
-from geomdet.proposals.cluster import cluster_voxels
-from geomdet.pipeline import Pipeline
-from geomdet.result import Detection
-from geomdet.proposals.plane import segment_plane
+from geomdet.config import ProposalConfig
 from geomdet.device_path import FrameVoxels
-from geomdet.proposals.voxels import VoxelHasher
+from geomdet.device_stages import band_clusters, filter_records, record_extent
+from geomdet.frame import Frame
+from geomdet.pipeline import Pipeline
+from geomdet.proposals.bases import base_candidates
+from geomdet.proposals.cluster import cluster_voxels, components_to_clusters
+from geomdet.proposals.filters import filter_objects, table_region, within_reach
+from geomdet.proposals.height_band import height_band
+from geomdet.proposals.objects import table_extent
+from geomdet.proposals.plane import segment_plane, support_plane
+from geomdet.proposals.voxels import VoxelCloud, VoxelHasher, voxelize
+from geomdet.proposals.workspace import workspace_mask
+from geomdet.result import Detection
+from scenes import KINECT, Scene, render
 
 wp.init()
 CUDA = bool(wp.get_cuda_device_count())
@@ -254,6 +263,102 @@ def test_device_path_in_threads(samples):
     for r in results:
         assert r == alone * 3
     assert all(w._hasher.graph_error is None for w in workers)
+
+
+SCENES = {  # the synthetic check set: box-world tables (analytic depth, 1.5 mm noise) seen from three sides
+    "boxes": (Scene(boxes=[((-0.25, -0.1, 0.0), (-0.1, 0.05, 0.12)), ((0.05, -0.05, 0.0), (0.2, 0.1, 0.2))],
+                    cylinders=[(0.0, 0.2, 0.04, 0.15)]), (0.0, -0.7, 0.5), (0, 0, 0)),
+    "wall": (Scene(boxes=[((-0.1, -0.05, 0.0), (0.05, 0.05, 0.1))], wall_y=0.45), (0.3, -0.8, 0.6), (0, 0.1, 0)),
+    "floor": (Scene(table=(0.6, 0.5), boxes=[((-0.15, -0.1, 0.0), (-0.05, 0.0, 0.15)),
+                                             ((0.05, 0.0, 0.0), (0.15, 0.12, 0.1))]), (0.0, -1.9, 1.3),
+              (0.0, 0.0, -0.3)),
+    "row": (Scene(boxes=[((x, 0.0, 0.0), (x + 0.06, 0.06, 0.08)) for x in (-0.3, -0.15, 0.0, 0.15)]),
+            (-0.3, -0.9, 0.45), (0, 0, 0)),
+}
+
+
+@pytest.fixture(scope="module", params=NAMES + list(SCENES))
+def check_frame(request, samples):
+    """The bundled frames and the synthetic check set."""
+    if request.param in SCENES:
+        scene, eye, target = SCENES[request.param]
+        return Frame.from_arrays(render(scene, eye, target, KINECT, noise_m=0.0015), None, CameraModel(KINECT))
+    cam = CameraModel.load(samples / "camera.json")
+    return load_png_pair(samples / f"{request.param}-color.png", samples / f"{request.param}-depth.png", cam)
+
+
+class HostStagesOn:
+    """FrameVoxels' voxels handed on as a plain VoxelCloud, so that the pipeline runs its host stages on the
+    device path's voxels (the same voxels in the same order)."""
+
+    def __init__(self, device):
+        self.voxels = FrameVoxels(device)
+
+    def __call__(self, *args, **kwargs):
+        v = self.voxels(*args, **kwargs)
+        return VoxelCloud(v.centroids, v.counts, v.grid, v.leaf, v.slot_voxel, v.pixel_slot, v.wp_centroids,
+                          v.wp_grid, v.wp_keys, v.wp_slot_voxel, v.wp_pixel_slot)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_stages_equal_host_stages(check_frame, device):
+    """Band, reach, base candidates, components and cluster records on the device buffers (geomdet.device_stages)
+    equal the host stages over the same voxels: the same masks and labels exactly, records equal to numpy's
+    over each cluster's voxels (fixed-point sums: centroids within 1e-6 m, covariances within 1e-10 m^2)."""
+    cfg = ProposalConfig()
+    floor, top, leaf = cfg.cut_height, cfg.band.max_height, cfg.voxels.leaf_size
+    v = voxelize(FrameVoxels(device), check_frame.depth, check_frame.camera.depth, cfg.voxels)
+    pts = v.centroids
+    ws = workspace_mask(pts, cfg.workspace)
+    support = support_plane(pts, v.counts, ws, floor, top, leaf, cfg.plane, cfg.support, device)
+    assert support is not None and support.qualified
+    fit = support.fit
+    region = table_region(support.footprint, cfg.filters)
+    heights = fit.height(pts)
+    keep = within_reach(pts, height_band(heights, ws, fit.inliers, floor, top), region)
+    root = cluster_voxels(v, keep, cfg.cluster.tolerance, device, cfg.cluster.max_dense_cells)
+    band = band_clusters(v, ws, fit, region, floor, top, cfg.bases, cfg.cluster, device)
+    np.testing.assert_allclose(band.heights, heights, atol=1e-6, rtol=0)
+    np.testing.assert_array_equal(band.keep, keep)
+    np.testing.assert_array_equal(band.root, root)
+    np.testing.assert_array_equal(band.base, base_candidates(heights, ws, keep, floor, cfg.bases))
+    clusters = components_to_clusters(root, cfg.cluster.min_voxels, cfg.cluster.max_voxels)
+    assert clusters, "every check frame has objects"
+    mine = band.clusters()
+    assert len(mine) == len(clusters) and all(np.array_equal(a, b) for a, b in zip(mine, clusters))
+    r = band.records
+    for c, k in zip(clusters, r.largest_first()):
+        p = pts[c].astype(np.float64)
+        assert r.counts[k] == len(c) and r.first[k] == c.min()
+        np.testing.assert_allclose(r.centroids[k], p.mean(axis=0), atol=1e-6, rtol=0)
+        np.testing.assert_allclose(r.covariances[k], np.cov(p.T, bias=True), atol=1e-10, rtol=0)
+        np.testing.assert_array_equal(r.grid_min[k], v.grid[c].min(axis=0))
+        np.testing.assert_array_equal(r.grid_max[k], v.grid[c].max(axis=0))
+        assert r.on_table[k] == region.on_table.contains(pts[c]).sum()
+        assert r.inner[k] == region.inner.contains(pts[c]).sum()
+        extent, thickness, alignment = table_extent(pts[c], fit)
+        ours = record_extent(r, k, fit)
+        np.testing.assert_allclose(ours[0], extent, atol=1e-6, rtol=0)
+        assert abs(ours[1] - thickness) < 1e-6 and abs(ours[2] - alignment) < 1e-6
+    objects, extents = filter_records(band, fit, region, cfg.filters, top, leaf)
+    ref, ref_extents = filter_objects(pts, root, fit, region, cfg.cluster, cfg.filters, top, leaf)
+    assert [len(o) for o in objects] == [len(o) for o in ref]
+    assert all(np.array_equal(a, b) for a, b in zip(objects, ref))
+    np.testing.assert_allclose(np.reshape(extents, (-1, 3)), np.reshape(ref_extents, (-1, 3)), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_stages_pipeline_equals_host_stages(check_frame, device):
+    """The pipeline on the device path (device stages after the support plane) gives exactly the objects and
+    label image of its host stages over the same voxels; extents within 1e-6 m (fixed-point moments)."""
+    dev = Pipeline(device=device, voxels=FrameVoxels(device)).detect(check_frame)
+    host = Pipeline(device=device, voxels=HostStagesOn(device)).detect(check_frame)
+    assert host.objects
+    a, b = [o.to_dict() for o in dev.objects], [o.to_dict() for o in host.objects]
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x.pop("extent"), y.pop("extent"), atol=1e-6, rtol=0)
+    assert a == b
+    np.testing.assert_array_equal(dev.labels, host.labels)
 
 
 BOXES = [[10, 20, 200, 300], [100, 100, 130, 140], [300, 200, 364, 264], [0, 0, 640, 480], [50, 60, 51, 61],

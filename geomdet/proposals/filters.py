@@ -45,12 +45,21 @@ def is_object(points: np.ndarray, fit: PlaneFit, region: TableRegion, cfg: Filte
     if region.on_table.contains(points).mean() < cfg.min_on_table:
         return False, np.zeros(3)
     extent, thickness, alignment = table_extent(points, fit)
+    return object_verdict(extent, thickness, alignment, lambda: region.inner.contains(points).mean(), cfg,
+                          max_height, leaf), extent
+
+
+def object_verdict(extent: np.ndarray, thickness: float, alignment: float, inner_share, cfg: FilterConfig,
+                   max_height: float, leaf: float) -> bool:
+    """The rule of FilterConfig's docstring for a cluster over the table, from its table-frame extent (metres),
+    thickness and alignment (geomdet.proposals.objects.table_extent); inner_share: a callable giving the share
+    of its voxels over the inner footprint (asked only for a thin cluster)."""
     thin = thickness < cfg.min_thickness
-    at_edge = thin and region.inner.contains(points).mean() < cfg.max_inner_share
+    at_edge = thin and inner_share() < cfg.max_inner_share
     table_piece = at_edge and alignment > cfg.fragment_alignment and extent[2] < cfg.fragment_height
     wall = (extent[0] > cfg.max_fragment_width and thickness < cfg.wall_flatness * extent[0]) or (
         thin and extent[2] > max_height - leaf) or (at_edge and alignment < cfg.wall_alignment)
-    return not (table_piece or wall), extent
+    return not (table_piece or wall)
 
 
 def filter_objects(centroids: np.ndarray, root: np.ndarray, fit: PlaneFit, region: TableRegion | None,
