@@ -28,12 +28,13 @@ RUN_CUDA = 16  # pixels per thread along a row on a GPU (VoxelHasher's choice)
 
 class DeviceVoxelCloud(VoxelCloud):
     """A `VoxelCloud` whose pixel -> slot and slot -> voxel maps stay on the device until the host asks for
-    them (only the occlusion merge does); valid until the `FrameVoxels` call after the one that made it."""
+    them (only the occlusion merge does), with the frame's depth image on the device; valid until the `FrameVoxels` call after the one that made it."""
 
     def __init__(self, centroids: np.ndarray, counts: np.ndarray, grid: np.ndarray, leaf: float,
                  wp_centroids: wp.array, wp_grid: wp.array, wp_keys: wp.array, wp_slot_voxel: wp.array,
-                 wp_pixel_slot: wp.array):
+                 wp_pixel_slot: wp.array, wp_depth: wp.array):
         self.centroids, self.counts, self.grid, self.leaf = centroids, counts, grid, leaf
+        self.wp_depth = wp_depth  # the frame's depth image (metres) on the device, for the object pixels
         self.wp_centroids, self.wp_grid, self.wp_keys = wp_centroids, wp_grid, wp_keys
         self.wp_slot_voxel, self.wp_pixel_slot = wp_slot_voxel, wp_pixel_slot
         self._host: dict[str, np.ndarray] = {}
@@ -117,7 +118,7 @@ class FrameVoxels:
                 centroids=copy(self._centroids[:n]).reshape(-1, 3), counts=copy(self._counts[:n]),
                 grid=copy(self._grid[:n]).reshape(-1, 3), leaf=float(leaf), wp_centroids=self._centroids[:n],
                 wp_grid=self._grid[:n], wp_keys=self._keys, wp_slot_voxel=self._slot_voxel,
-                wp_pixel_slot=self._pixel_slot)
+                wp_pixel_slot=self._pixel_slot, wp_depth=self._depth)
 
     def _allocate(self, shape: tuple, stride: int) -> None:
         """Buffers for frames of this shape and stride (the graph refers to them: it is captured anew)."""

@@ -15,12 +15,15 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .camera import CameraModel
 from .config import BaseConfig, ClusterConfig, FilterConfig
 from .device_path import DeviceVoxelCloud
+from .kernels import objects as ko
 from .kernels import stages as ks
 from .kernels import voxel as kv
-from .proposals.cluster import cell_reach, half_neighbourhood
+from .proposals.cluster import cell_reach, cluster_labels, half_neighbourhood
 from .proposals.filters import TableRegion, object_verdict
+from .proposals.objects import ObjectPixels, _pixel_regions
 from .proposals.plane import Footprint, PlaneFit, plane_basis
 from .warp_arrays import mask_to_warp, to_warp
 
@@ -194,3 +197,44 @@ def filter_records(band: BandClusters, fit: PlaneFit, region: TableRegion | None
         objects.append(c)
         extents.append(extent)
     return objects, extents
+
+
+def device_object_pixels(voxels: DeviceVoxelCloud, camera: CameraModel, clusters: list[np.ndarray],
+                         min_depth: float, max_depth: float, device: str) -> ObjectPixels:
+    """geomdet.proposals.objects.object_pixels on the frame's depth image already on the device (no second
+    upload): the pixel regions painted there from the clusters' boxes, the label image and the per-object
+    accumulators initialised there; uploads the voxel -> object map and the boxes, downloads the label image
+    and K records."""
+    k = len(clusters)
+    kk = max(k, 1)
+    h, w = voxels.wp_depth.shape
+    boxes = _pixel_regions(voxels, clusters, camera, w, h)
+    region = wp.zeros((h, w), dtype=wp.uint8, device=device)
+    if k:
+        wp.launch(ks.paint_boxes, dim=(k, h), inputs=[to_warp(boxes.astype(np.int32), wp.int32, device)],
+                  outputs=[region], device=device)
+    u0, u1 = (int(boxes[:, 0].min()), int(boxes[:, 1].max())) if k else (0, 0)
+    v0, v1 = (int(boxes[:, 2].min()), int(boxes[:, 3].max())) if k else (0, 0)
+    labels = wp.zeros((h, w), dtype=wp.uint16, device=device)
+    counts = wp.zeros(kk, dtype=wp.int32, device=device)
+    sums = wp.zeros((kk, 3), dtype=wp.int64, device=device)
+    bmin = wp.full(kk, wp.vec3(np.inf, np.inf, np.inf), dtype=wp.vec3, device=device)
+    bmax = wp.full(kk, wp.vec3(-np.inf, -np.inf, -np.inf), dtype=wp.vec3, device=device)
+    box2d = wp.full((kk, 4), np.inf, dtype=float, device=device)
+    box2d[:, 2:].fill_(-np.inf)
+    t = camera.depth_to_color
+    di, ci = camera.depth, camera.color
+    wp.launch(ko.object_pixels, dim=max(v1 - v0, 0),
+              inputs=[voxels.wp_depth, 1.0 / di.fx, 1.0 / di.fy, di.cx, di.cy, 1.0 / voxels.leaf, float(min_depth),
+                      float(max_depth), voxels.wp_keys, voxels.wp_slot_voxel,
+                      to_warp(cluster_labels(clusters, len(voxels)), wp.int32, device),
+                      wp.mat33(t[:3, :3].astype(np.float32)), wp.vec3(*t[:3, 3].astype(np.float32)),
+                      ci.fx, ci.fy, ci.cx, ci.cy, region, u0, u1, v0],
+              outputs=[labels, counts, sums, bmin, bmax, box2d], device=device)
+    n = np.array(counts.numpy()[:k])
+    ext = np.array(box2d.numpy()[:k], dtype=np.float64)
+    ext[~np.isfinite(ext)] = np.nan
+    return ObjectPixels(labels=np.array(labels.numpy()), counts=n,
+                        centroids=np.array(sums.numpy()[:k]) / (np.maximum(n, 1)[:, None] * kv.FIXED_POINT),
+                        box_min=np.array(bmin.numpy()[:k], dtype=np.float64).reshape(-1, 3),
+                        box_max=np.array(bmax.numpy()[:k], dtype=np.float64).reshape(-1, 3), image_extent=ext)

@@ -9,7 +9,7 @@ import warp as wp
 
 from .config import ProposalConfig
 from .device_path import DeviceVoxelCloud, FrameVoxels
-from .device_stages import band_clusters, filter_records
+from .device_stages import band_clusters, device_object_pixels, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
@@ -140,8 +140,12 @@ class Pipeline:
             return timer.empty(frame, plane)
         if base is not None:
             objects = grow_objects(voxels, objects, base, cfg.bases.steps, device, grid)
-        stats = object_pixels(frame.depth, frame.camera, voxels, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
-                              device)
+        if isinstance(voxels, DeviceVoxelCloud):  # the depth image is already on the device
+            stats = device_object_pixels(voxels, frame.camera, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
+                                         device)
+        else:
+            stats = object_pixels(frame.depth, frame.camera, voxels, objects, cfg.voxels.min_depth,
+                                  cfg.voxels.max_depth, device)
         if cfg.masks.fill_holes:
             stats = fill_object_holes(stats, frame.depth, frame.camera, cfg.voxels.min_depth, cfg.voxels.max_depth,
                                       max_hole_fraction=cfg.masks.max_hole_fraction, max_behind=cfg.masks.max_behind)

@@ -197,3 +197,13 @@ def cluster_spans(cluster: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.in
     wp.atomic_max(hi, k, 0, s)
     wp.atomic_min(lo, k, 1, t)
     wp.atomic_max(hi, k, 1, t)
+
+
+@wp.kernel
+def paint_boxes(boxes: wp.array2d(dtype=wp.int32), region: wp.array2d(dtype=wp.uint8)):
+    """region[v, u] = 1 inside each box [u0, u1) x [v0, v1) (pixels); launched over (boxes, image rows)."""
+    k, v = wp.tid()
+    if v < boxes[k, 2] or v >= boxes[k, 3]:
+        return
+    for u in range(boxes[k, 0], boxes[k, 1]):
+        region[v, u] = wp.uint8(1)

@@ -349,8 +349,9 @@ def test_device_stages_equal_host_stages(check_frame, device):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_device_stages_pipeline_equals_host_stages(check_frame, device):
-    """The pipeline on the device path (device stages after the support plane) gives exactly the objects and
-    label image of its host stages over the same voxels; extents within 1e-6 m (fixed-point moments)."""
+    """The pipeline on the device path (device stages after the support plane, the object pixels gathered from
+    the depth image already on the device) gives exactly the objects and label image of its host stages over
+    the same voxels; extents within 1e-6 m (fixed-point moments)."""
     dev = Pipeline(device=device, voxels=FrameVoxels(device)).detect(check_frame)
     host = Pipeline(device=device, voxels=HostStagesOn(device)).detect(check_frame)
     assert host.objects
