@@ -28,7 +28,8 @@ RUN_CUDA = 16  # pixels per thread along a row on a GPU (VoxelHasher's choice)
 
 class DeviceVoxelCloud(VoxelCloud):
     """A `VoxelCloud` whose pixel -> slot and slot -> voxel maps stay on the device until the host asks for
-    them (only the occlusion merge does), with the frame's depth image on the device; valid until the `FrameVoxels` call after the one that made it."""
+    them (only the occlusion merge does; it gets the pixel -> voxel map), with the frame's depth image on the
+    device; valid until the `FrameVoxels` call after the one that made it."""
 
     def __init__(self, centroids: np.ndarray, counts: np.ndarray, grid: np.ndarray, leaf: float,
                  wp_centroids: wp.array, wp_grid: wp.array, wp_keys: wp.array, wp_slot_voxel: wp.array,
@@ -41,14 +42,19 @@ class DeviceVoxelCloud(VoxelCloud):
 
     @property
     def slot_voxel(self) -> np.ndarray:
-        if "slot_voxel" not in self._host:
-            self._host["slot_voxel"] = self.wp_slot_voxel.numpy()
-        return self._host["slot_voxel"]
+        """On the host the slots are renumbered as the voxels (see pixel_slot): the identity."""
+        return np.arange(len(self.centroids), dtype=np.int32)
 
     @property
     def pixel_slot(self) -> np.ndarray:
+        """(H, W) voxel index of each pixel (-1 none), mapped on the device: the host sees the hash slots
+        renumbered as the voxels (slot_voxel the identity), so that it receives one image-sized map instead of
+        the map and the twice-the-pixels slot table."""
         if "pixel_slot" not in self._host:
-            self._host["pixel_slot"] = self.wp_pixel_slot.numpy()
+            wp_pixel_voxel = wp.empty(self.wp_pixel_slot.shape, dtype=wp.int32, device=self.wp_pixel_slot.device)
+            wp.launch(kf.pixel_voxels, dim=self.wp_pixel_slot.shape, inputs=[self.wp_pixel_slot, self.wp_slot_voxel],
+                      outputs=[wp_pixel_voxel], device=self.wp_pixel_slot.device)
+            self._host["pixel_slot"] = wp_pixel_voxel.numpy()
         return self._host["pixel_slot"]
 
 

@@ -57,13 +57,14 @@ class BandClusters:
     """What the device stages give the host: per voxel its height above the plane (metres, float32), its
     component label (smallest member index, -1 for
     voxels not kept) and base-candidate mask (None with bases off), the cluster of each voxel (record index,
-    -1 none) and the clusters' records."""
+    -1 none), the clusters' records and the device time of the launches (ms, CUDA events; None on the CPU)."""
 
     heights: np.ndarray
     root: np.ndarray
     base: np.ndarray | None
     cluster: np.ndarray
     records: ClusterRecords
+    device_ms: float | None = None
 
     @property
     def keep(self) -> np.ndarray:
@@ -93,6 +94,10 @@ def band_clusters(voxels: DeviceVoxelCloud, in_workspace: np.ndarray, fit: Plane
     support plane `fit` (inliers over all voxels); floor / top: the band (cut_height, band max_height, metres).
     Uploads the workspace and inlier masks and the footprint grids; one wait for the results."""
     n = len(voxels)
+    events = None
+    if wp.get_device(device).is_cuda:
+        events = [wp.Event(device, enable_timing=True) for _ in range(2)]
+        wp.get_stream(device).record_event(events[0])
     grid_empty = wp.zeros((1, 1), dtype=wp.uint8, device=device)
     grids = {}
     for name in ("reach", "on_table", "inner"):
@@ -150,7 +155,10 @@ def band_clusters(voxels: DeviceVoxelCloud, in_workspace: np.ndarray, fit: Plane
     hi = wp.full((n, 2), -np.inf, dtype=wp.float64, device=device)
     wp.launch(ks.cluster_spans, dim=n, inputs=[out["cluster"], out["first"], voxels.wp_centroids, e1, e2, axis],
               outputs=[lo, hi], device=device)
+    if events is not None:
+        wp.get_stream(device).record_event(events[1])
     k = int(total.numpy()[0])  # the one wait
+    device_ms = wp.get_event_elapsed_time(*events) if events is not None else None
     host = {name: np.array(a.numpy() if name == "cluster" else a.numpy()[:k]) for name, a in out.items()}
     counts = host["counts"]
     first = host["first"]
@@ -167,7 +175,7 @@ def band_clusters(voxels: DeviceVoxelCloud, in_workspace: np.ndarray, fit: Plane
                              on_table=host["n_on_table"], inner=host["n_inner"])
     base_mask = np.array(base.numpy(), dtype=bool) if bases.enabled and bases.min_height < floor else None
     return BandClusters(heights=np.array(heights.numpy()), root=np.array(root.numpy()), base=base_mask,
-                        cluster=host["cluster"], records=records)
+                        cluster=host["cluster"], records=records, device_ms=device_ms)
 
 
 def record_extent(records: ClusterRecords, k: int, fit: PlaneFit) -> tuple[np.ndarray, float, float]:

@@ -77,11 +77,18 @@ class Pipeline:
         if voxels is None:
             voxels = FrameVoxels(self.device) if wp.get_device(self.device).is_cuda else VoxelHasher(self.device)
         self._hasher = voxels
+        self._cluster_device_ms: float | None = None
 
     @property
     def voxel_device_ms(self) -> float | None:
         """Device time (ms) of the last frame's voxel stage where the stage measures it (FrameVoxels on a GPU)."""
         return getattr(self._hasher, "device_ms", None)
+
+    @property
+    def device_ms(self) -> dict[str, float | None]:
+        """Device time (ms, CUDA events) of the last frame's device-resident stages: the voxels and the band /
+        clusters / records (geomdet.device_stages); None where not measured (the CPU, a frame that ended early)."""
+        return {"voxels": self.voxel_device_ms, "cluster": self._cluster_device_ms}
 
     def warmup(self) -> None:
         """Preload the kernels for this pipeline's device."""
@@ -90,6 +97,7 @@ class Pipeline:
     def detect(self, frame: Frame) -> Detection:
         """Find the objects standing on the supporting plane of one frame."""
         cfg, device, timer = self.config, self.device, StageTimer()
+        self._cluster_device_ms = None
         leaf, floor, top = cfg.voxels.leaf_size, cfg.cut_height, cfg.band.max_height
 
         voxels = voxelize(self._hasher, frame.depth, frame.camera.depth, cfg.voxels)
@@ -109,7 +117,7 @@ class Pipeline:
         region = table_region(support.footprint, cfg.filters) if cfg.filters.enabled else None
         if isinstance(voxels, DeviceVoxelCloud):  # band, reach, components, records and bases on the device
             band = band_clusters(voxels, in_ws, fit, region, floor, top, cfg.bases, cfg.cluster, device)
-            heights, root, base = band.heights, band.root, band.base
+            heights, root, base, self._cluster_device_ms = band.heights, band.root, band.base, band.device_ms
             objects, extents = filter_records(band, fit, region, cfg.filters, top, leaf)
         else:
             heights = fit.height(points)

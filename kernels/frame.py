@@ -21,4 +21,13 @@ def finish_voxels_bounded(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(
         finish_voxel(i, order, voxel_slot, keys, sums, counts, slot_voxel, centroids, voxel_count, voxel_grid)
 
 
+@wp.kernel
+def pixel_voxels(pixel_slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dtype=wp.int32),
+                 pixel_voxel: wp.array2d(dtype=wp.int32)):
+    """pixel_voxel[v, u] = the voxel of pixel (v, u)'s slot, -1 where the pixel was not hashed."""
+    v, u = wp.tid()
+    s = pixel_slot[v, u]
+    pixel_voxel[v, u] = wp.where(s >= 0, slot_voxel[s], -1)
+
+
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})

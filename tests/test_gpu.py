@@ -362,6 +362,27 @@ def test_device_stages_pipeline_equals_host_stages(check_frame, device):
     np.testing.assert_array_equal(dev.labels, host.labels)
 
 
+@pytest.mark.slow
+def test_bench_device_path_times_host_path_beside_it():
+    """`geomdet bench --device-path` (on a GPU: --device cuda:0) runs the device path and the host path in one
+    process: per-stage medians of both and their ratios, and the device times where it measures them."""
+    import json
+    import subprocess
+    import sys
+
+    device = "cuda:0" if CUDA else "cpu"
+    p = subprocess.run([sys.executable, "-m", "geomdet.cli", "bench", "--device", device, "--device-path",
+                        "--repeat", "1", "--no-open3d", "--json"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["device"] == device and r["host_cpu_ms"]["total"] > 0 and r["geomdet_ms"]["cluster"] > 0
+    assert r["host_cpu_ratio"]["total"] == pytest.approx(r["host_cpu_ms"]["total"] / r["geomdet_ms"]["total"])
+    if CUDA:
+        assert r["device_voxels_ms"] > 0 and r["device_cluster_ms"] > 0 and r["voxel_graph"]
+    else:
+        assert r["device_voxels_ms"] is None and r["device_cluster_ms"] is None
+
+
 BOXES = [[10, 20, 200, 300], [100, 100, 130, 140], [300, 200, 364, 264], [0, 0, 640, 480], [50, 60, 51, 61],
          [600, 400, 700, 500]]
 

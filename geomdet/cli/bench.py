@@ -26,6 +26,9 @@ def add_arguments(p):
     p.add_argument("--camera", help="camera.json (default: FRAMES/camera.json)")
     p.add_argument("--repeat", type=int, default=10, help="passes over the frames (default 10)")
     p.add_argument("--device", default="cpu", help="Warp device for geomdet: cpu or cuda:N")
+    p.add_argument("--device-path", action="store_true",
+                   help="on the CPU, run the device-resident path (geomdet.device_path + device_stages) on Warp's "
+                        "CPU device and time the host path beside it (a GPU runs the device path anyway)")
     p.add_argument("--model", help="also classify every object with this model folder ('default': the shipped one)")
     p.add_argument("--config", help="JSON file of ProposalConfig overrides")
     p.add_argument("--batch", type=batch_sizes, default=[],
@@ -99,23 +102,31 @@ def run(args) -> int:
     camera = CameraModel.load(args.camera or folder / "camera.json")
     frames = load_frames(folder, camera)
     cfg = load_config(args.config)
-    pipe = Pipeline(cfg, device=args.device, classifier=load_classifier(args.model))
+    voxels = None
+    if args.device_path:
+        from ..device_path import FrameVoxels
+
+        voxels = FrameVoxels(args.device)
+    pipe = Pipeline(cfg, device=args.device, classifier=load_classifier(args.model), voxels=voxels)
     pipe.warmup()
     for f in frames:
         pipe.detect(f)
     ours = {s: [] for s in STAGES}
     theirs = {s: [] for s in STAGES if s not in ("split", "merge", "objects", "classify")}
     counts_ours, counts_o3d, matched = [], [], []
-    host = host_baseline(pipe, cfg, frames)
+    host = host_baseline(pipe, cfg, frames, args.device_path)
     host_ms = {s: [] for s in STAGES}
-    device_voxels_ms = []
+    device_voxels_ms, device_cluster_ms = [], []
     for _ in tqdm(range(args.repeat), desc="bench", unit="pass", file=sys.stderr, disable=args.json):
         for f in frames:
             det = pipe.detect(f)
             for s in STAGES:
                 ours[s].append(det.timing_ms.get(s, 0.0))
-            if pipe.voxel_device_ms is not None:
-                device_voxels_ms.append(pipe.voxel_device_ms)
+            dev = pipe.device_ms
+            if dev["voxels"] is not None:
+                device_voxels_ms.append(dev["voxels"])
+            if dev["cluster"] is not None:
+                device_cluster_ms.append(dev["cluster"])
             if host is not None:
                 h = host.detect(f)
                 for s in STAGES:
@@ -142,6 +153,7 @@ def run(args) -> int:
         result["host_cpu_ratio"] = {s: (result["host_cpu_ms"][s] / result["geomdet_ms"][s]
                                         if result["geomdet_ms"][s] else None) for s in STAGES}
         result["device_voxels_ms"] = med(device_voxels_ms)
+        result["device_cluster_ms"] = med(device_cluster_ms)
         result["voxel_graph"] = getattr(pipe._hasher, "graphs", None)
         result["voxel_graph_error"] = getattr(pipe._hasher, "graph_error", None)
         result["classifier"] = type(pipe.classifier).__name__ if pipe.classifier is not None else None
@@ -187,9 +199,10 @@ def run(args) -> int:
                 print(f"{s:10s} {d:11.2f} {c:12.2f} {c / d if d else float('nan'):7.2f}x")
         graph = ("replayed from a graph" if result["voxel_graph"]
                  else f"launched one by one ({result['voxel_graph_error']})")
-        dv = result["device_voxels_ms"]
+        dv, dc = result["device_voxels_ms"], result["device_cluster_ms"]
         print(f"voxel stage on {pipe.device}: {dv if dv is None else round(dv, 3)} ms device time (CUDA events), "
-              f"{graph}; classifier: {result['classifier']}")
+              f"{graph}; band + clusters + records: {dc if dc is None else round(dc, 3)} ms device time; "
+              f"classifier: {result['classifier']}")
     print(f"geomdet {result['geomdet_fps']:.0f} frames/s, {result['objects_per_frame']:.0f} objects/frame median"
           + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
     if args.batch:
@@ -204,14 +217,14 @@ def run(args) -> int:
     return 0
 
 
-def host_baseline(pipe, cfg, frames: list[Frame]):
-    """For a pipeline on a GPU: the same pipeline on the host CPU, warmed up on the frames, to time beside it in
-    the same run (None for a CPU pipeline)."""
+def host_baseline(pipe, cfg, frames: list[Frame], device_path: bool = False):
+    """For a pipeline on a GPU (or on the device path on the CPU): the host path on the host CPU, warmed up on
+    the frames, to time beside it in the same run (None for a CPU pipeline on the host path)."""
     import warp as wp
 
     from ..pipeline import Pipeline
 
-    if not wp.get_device(pipe.device).is_cuda:
+    if not wp.get_device(pipe.device).is_cuda and not device_path:
         return None
     host = Pipeline(cfg, device="cpu", classifier=getattr(pipe.classifier, "base", pipe.classifier))  # the host one
     host.warmup()
