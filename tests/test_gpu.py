@@ -348,13 +348,16 @@ def test_device_stages_equal_host_stages(check_frame, device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_device_stages_pipeline_equals_host_stages(check_frame, device):
+@pytest.mark.parametrize("paper", [False, True])
+def test_device_stages_pipeline_equals_host_stages(check_frame, device, paper):
     """The pipeline on the device path (device stages after the support plane, the object pixels gathered from
     the depth image already on the device) gives exactly the objects and label image of its host stages over
-    the same voxels; extents within 1e-6 m (fixed-point moments)."""
-    dev = Pipeline(device=device, voxels=FrameVoxels(device)).detect(check_frame)
-    host = Pipeline(device=device, voxels=HostStagesOn(device)).detect(check_frame)
-    assert host.objects
+    the same voxels; extents within 1e-6 m (fixed-point moments). Also with the paper's configuration (no
+    support rule, no filters, bases, split or merge)."""
+    cfg = ProposalConfig.paper() if paper else ProposalConfig()
+    dev = Pipeline(cfg, device=device, voxels=FrameVoxels(device)).detect(check_frame)
+    host = Pipeline(cfg, device=device, voxels=HostStagesOn(device)).detect(check_frame)
+    assert host.objects or paper
     a, b = [o.to_dict() for o in dev.objects], [o.to_dict() for o in host.objects]
     for x, y in zip(a, b):
         np.testing.assert_allclose(x.pop("extent"), y.pop("extent"), atol=1e-6, rtol=0)
