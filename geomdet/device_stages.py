@@ -141,11 +141,12 @@ def band_clusters(voxels: DeviceVoxelCloud, in_workspace: np.ndarray, fit: Plane
                moments=wp.zeros((n, 9), dtype=wp.int64, device=device),
                grid_min=wp.full((n, 3), 1 << 30, dtype=wp.int32, device=device),
                grid_max=wp.full((n, 3), -(1 << 30), dtype=wp.int32, device=device),
-               top=wp.full(n, -1.0e30, dtype=float, device=device),
+               top=wp.full(n, -1.0e30, dtype=wp.float64, device=device),
                n_on_table=wp.zeros(n, dtype=wp.int32, device=device),
                n_inner=wp.zeros(n, dtype=wp.int32, device=device))
     wp.launch(ks.cluster_records, dim=n,
-              inputs=[root, flag, offset, voxels.wp_centroids, voxels.wp_grid, heights, int(region is not None),
+              inputs=[root, flag, offset, voxels.wp_centroids, voxels.wp_grid,
+                      wp.vec3d(*(float(x) for x in fit.normal)), float(fit.d), int(region is not None),
                       *basis[:2], *on_table, grids["on_table"], *inner, grids["inner"]],
               outputs=list(out.values()), device=device)
     e1, e2 = (wp.vec3d(*(float(x) for x in row)) for row in plane_basis(fit.normal))

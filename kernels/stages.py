@@ -107,17 +107,18 @@ def count_clusters(flag: wp.array(dtype=wp.int32), offset: wp.array(dtype=wp.int
 @wp.kernel
 def cluster_records(root: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int32),
                     offset: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
-                    grid: wp.array(dtype=wp.vec3i), heights: wp.array(dtype=float), use_region: int, e1: wp.vec3d,
+                    grid: wp.array(dtype=wp.vec3i), normal: wp.vec3d, d: wp.float64, use_region: int, e1: wp.vec3d,
                     e2: wp.vec3d, on_origin: wp.vec2d, on_cell: wp.float64, on_table: wp.array2d(dtype=wp.uint8),
                     in_origin: wp.vec2d, in_cell: wp.float64, inner: wp.array2d(dtype=wp.uint8),
                     cluster: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32),
                     counts: wp.array(dtype=wp.int32), sums: wp.array2d(dtype=wp.int64),
                     moments: wp.array2d(dtype=wp.int64), grid_min: wp.array2d(dtype=wp.int32),
-                    grid_max: wp.array2d(dtype=wp.int32), top: wp.array(dtype=float),
+                    grid_max: wp.array2d(dtype=wp.int32), top: wp.array(dtype=wp.float64),
                     n_on_table: wp.array(dtype=wp.int32), n_inner: wp.array(dtype=wp.int32)):
     """Per voxel of a cluster k (cluster[i] = k, -1 for the others): add its centroid (fixed point, metres) and
     its first and second moments about the cluster's first voxel (fixed point, rounded: metres, square metres)
-    to k's sums, widen k's grid box and top height (metres above the plane), count it on the on-table and inner
+    to k's sums, widen k's grid box and top height (metres above the plane n.p + d = 0, in float64 as the host
+    measures it), count it on the on-table and inner
     footprints (use_region); first[k] = the cluster's smallest voxel index. The accumulators start at zero
     (boxes and top at their identities)."""
     i = wp.tid()
@@ -145,7 +146,7 @@ def cluster_records(root: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int3
     for a in range(3):
         wp.atomic_min(grid_min, k, a, g[a])
         wp.atomic_max(grid_max, k, a, g[a])
-    wp.atomic_max(top, k, heights[i])
+    wp.atomic_max(top, k, wp.dot(normal, to_double(p)) + d)
     if use_region != 0:
         if on_grid(p, e1, e2, on_origin, on_cell, on_table):
             wp.atomic_add(n_on_table, k, 1)

@@ -361,6 +361,7 @@ def test_device_stages_pipeline_equals_host_stages(check_frame, device, paper):
     a, b = [o.to_dict() for o in dev.objects], [o.to_dict() for o in host.objects]
     for x, y in zip(a, b):
         np.testing.assert_allclose(x.pop("extent"), y.pop("extent"), atol=1e-6, rtol=0)
+        np.testing.assert_allclose(x.pop("height"), y.pop("height"), atol=1e-5, rtol=0)  # rounded to 10 um
     assert a == b
     np.testing.assert_array_equal(dev.labels, host.labels)
 
