@@ -229,8 +229,7 @@ def device_object_pixels(voxels: DeviceVoxelCloud, camera: CameraModel, clusters
     sums = wp.zeros((kk, 3), dtype=wp.int64, device=device)
     bmin = wp.full(kk, wp.vec3(np.inf, np.inf, np.inf), dtype=wp.vec3, device=device)
     bmax = wp.full(kk, wp.vec3(-np.inf, -np.inf, -np.inf), dtype=wp.vec3, device=device)
-    box2d = wp.full((kk, 4), np.inf, dtype=float, device=device)
-    box2d[:, 2:].fill_(-np.inf)
+    box2d = to_warp(np.tile(np.array([np.inf, np.inf, -np.inf, -np.inf], np.float32), (kk, 1)), float, device)
     t = camera.depth_to_color
     di, ci = camera.depth, camera.color
     wp.launch(ko.object_pixels, dim=max(v1 - v0, 0),
