@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 
 import numpy as np
 import warp as wp
@@ -24,6 +25,70 @@ from .kernels import voxel as kv
 from .proposals.voxels import VoxelCloud, VoxelHasher
 
 RUN_CUDA = 16  # pixels per thread along a row on a GPU (VoxelHasher's choice)
+CAPTURE_WAIT_S = 60.0  # longest wait for the devices (a capture waits for the frames in flight, they for it)
+
+
+class DeviceWork:
+    """The process's device work, shared by pipelines in several threads and exclusive for a graph capture:
+    Warp's current stream and its capture state belong to a device (a process-wide state on the CPU), not to
+    a thread, so another thread's launches during a capture would be recorded into the graph. Re-entrant for
+    a thread that already shares it; a waiting capture goes before new frames."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._users = 0
+        self._capturing = False
+        self._waiting = 0
+        self._local = threading.local()
+
+    def held(self) -> bool:
+        """Whether this thread shares the devices now."""
+        return getattr(self._local, "depth", 0) > 0
+
+    def _wait(self, busy, what: str) -> None:
+        deadline = time.monotonic() + CAPTURE_WAIT_S
+        while busy():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"{what}: the device stayed busy for {CAPTURE_WAIT_S:.0f} s")
+            self._cond.wait(left)
+
+    @contextlib.contextmanager
+    def shared(self):
+        """Device work of one frame: waits while a capture runs or waits (TimeoutError after CAPTURE_WAIT_S)."""
+        if not self.held():
+            with self._cond:
+                self._wait(lambda: self._capturing or self._waiting, "a frame waited for a graph capture")
+                self._users += 1
+        self._local.depth = getattr(self._local, "depth", 0) + 1
+        try:
+            yield
+        finally:
+            self._local.depth -= 1
+            if self._local.depth == 0:
+                with self._cond:
+                    self._users -= 1
+                    self._cond.notify_all()
+
+    @contextlib.contextmanager
+    def exclusive(self):
+        """A graph capture: waits for the frames in flight and holds new ones back (TimeoutError after
+        CAPTURE_WAIT_S). Not from a thread that shares the devices (it would wait for itself)."""
+        if self.held():
+            raise RuntimeError("a graph capture cannot start inside a frame's shared device work")
+        with self._cond:
+            self._waiting += 1
+            try:
+                self._wait(lambda: self._capturing or self._users, "a graph capture waited for the frames")
+            finally:
+                self._waiting -= 1
+            self._capturing = True
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._capturing = False
+                self._cond.notify_all()
 
 
 class DeviceVoxelCloud(VoxelCloud):
@@ -68,11 +133,13 @@ class FrameVoxels:
     After each call `device_ms` is the device time of the frame's launches (CUDA events; None on the CPU).
 
     On a GPU the launches and the copies run on a stream of the instance's own, so that pipelines in several
-    threads (the service's workers) neither join each other's captures nor wait on each other's frames; one
-    capture runs at a time in the process.
+    threads (the service's workers) do not wait on each other's frames. A capture holds `work` exclusively
+    (no other thread's device work runs meanwhile); `Pipeline.detect` calls `prepare` (which captures, if
+    needed, before the frame) and then shares `work` for the frame. A call that needs a new graph while its
+    thread shares `work` launches directly, and the next `prepare` captures.
     """
 
-    _capture_lock = threading.Lock()  # Warp keeps one capture state per device
+    work = DeviceWork()  # one for the process: Warp's stream and capture state are per device, not per thread
 
     def __init__(self, device: str = "cuda:0", graphs: bool | None = None):
         wp.init()
@@ -91,18 +158,8 @@ class FrameVoxels:
                  max_depth: float = VoxelConfig.max_depth, stride: int = 1) -> VoxelCloud:
         """Downsample a (H, W) metres depth image (numpy, or a float32 Warp array on this device: no upload) to
         one centroid per occupied leaf-sized voxel (metres), in key order."""
-        shape = tuple(depth.shape)
-        if len(shape) != 2:
-            raise ValueError(f"depth must be a (H, W) image, got shape {shape}")
-        if int(stride) < 1:
-            raise ValueError(f"pixel stride must be >= 1, got {stride}")
-        if self._layout != (shape, int(stride)):
-            self._allocate(shape, int(stride))
-        params = (float(leaf), float(min_depth), float(max_depth), intrinsics.fx, intrinsics.fy, intrinsics.cx,
-                  intrinsics.cy)
-        if params != self._params:
-            self._params, self._graph = params, None
-        with wp.ScopedStream(self._stream) if self._cuda else contextlib.nullcontext():
+        self.prepare(tuple(depth.shape), intrinsics, leaf, min_depth, max_depth, stride)
+        with self.work.shared(), self._on_stream():
             self._load(depth)
             start = end = None
             if self._cuda:
@@ -116,15 +173,55 @@ class FrameVoxels:
         if overflow:  # a probe run past MAX_PROBES: the growing table of the host path takes the frame
             if self._fallback is None:
                 self._fallback = VoxelHasher(self.device)
-            return self._fallback(np.asarray(depth.numpy() if isinstance(depth, wp.array) else depth), intrinsics,
-                                  leaf, min_depth, max_depth, stride)
+            with self.work.shared():
+                return self._fallback(np.asarray(depth.numpy() if isinstance(depth, wp.array) else depth),
+                                      intrinsics, leaf, min_depth, max_depth, stride)
         copy = (lambda a: a.numpy()) if self._cuda else (lambda a: np.array(a.numpy()))  # host buffers get reused
-        with wp.ScopedStream(self._stream) if self._cuda else contextlib.nullcontext():
+        with self.work.shared(), self._on_stream():
             return DeviceVoxelCloud(
                 centroids=copy(self._centroids[:n]).reshape(-1, 3), counts=copy(self._counts[:n]),
                 grid=copy(self._grid[:n]).reshape(-1, 3), leaf=float(leaf), wp_centroids=self._centroids[:n],
                 wp_grid=self._grid[:n], wp_keys=self._keys, wp_slot_voxel=self._slot_voxel,
                 wp_pixel_slot=self._pixel_slot, wp_depth=self._depth)
+
+    def prepare(self, shape: tuple, intrinsics: Intrinsics, leaf: float, min_depth: float = VoxelConfig.min_depth,
+                max_depth: float = VoxelConfig.max_depth, stride: int = 1) -> None:
+        """Buffers and, with graphs, the captured launch sequence for frames of this (H, W) shape and these
+        parameters (the arguments of a call), before a frame shares `work`: a capture waits for the other
+        threads' frames in flight."""
+        self._configure(tuple(shape), intrinsics, leaf, min_depth, max_depth, stride)
+        if not self.graphs or self._graph is not None or self.work.held():
+            return
+        with self.work.shared(), self._on_stream():  # first-use allocations (the sort scratch) before the capture
+            self._depth.zero_()
+            self._launches()
+        try:
+            with self.work.exclusive(), self._on_stream(), wp.ScopedCapture(device=self.device,
+                                                                              stream=self._stream) as capture:
+                self._launches()
+            self._graph = capture.graph
+        except TimeoutError:
+            raise
+        except Exception as e:  # capture unsupported here (driver, CPU replay of an operation): launch directly
+            self.graphs, self.graph_error = False, f"{type(e).__name__}: {e}"
+
+    def _on_stream(self):
+        """This instance's stream as the device's current one (on a GPU)."""
+        return wp.ScopedStream(self._stream) if self._cuda else contextlib.nullcontext()
+
+    def _configure(self, shape: tuple, intrinsics: Intrinsics, leaf: float, min_depth: float, max_depth: float,
+                   stride: int) -> None:
+        """Check the frame's shape and stride; new buffers for a new layout, a new graph for new parameters."""
+        if len(shape) != 2:
+            raise ValueError(f"depth must be a (H, W) image, got shape {shape}")
+        if int(stride) < 1:
+            raise ValueError(f"pixel stride must be >= 1, got {stride}")
+        if self._layout != (shape, int(stride)):
+            self._allocate(shape, int(stride))
+        params = (float(leaf), float(min_depth), float(max_depth), intrinsics.fx, intrinsics.fy, intrinsics.cx,
+                  intrinsics.cy)
+        if params != self._params:
+            self._params, self._graph = params, None
 
     def _allocate(self, shape: tuple, stride: int) -> None:
         """Buffers for frames of this shape and stride (the graph refers to them: it is captured anew)."""
@@ -168,18 +265,9 @@ class FrameVoxels:
             wp.copy(self._depth, self._staging)  # page-locked: an asynchronous copy, ordered before the launches
 
     def _replay(self) -> None:
-        """The frame's launch sequence: from the captured graph where there is one."""
-        if not self.graphs:
+        """The frame's launch sequence: from the graph `prepare` captured where there is one."""
+        if self._graph is None:  # no graphs, a failed capture, or none yet inside a frame's shared work
             self._launches()
-            return
-        if self._graph is None:
-            self._launches()  # the frame itself, and any first-use allocation (sort scratch) before the capture
-            try:
-                with self._capture_lock, wp.ScopedCapture(device=self.device, stream=self._stream) as capture:
-                    self._launches()
-                self._graph = capture.graph
-            except Exception as e:  # capture unsupported here (driver, CPU replay of an operation): launch directly
-                self.graphs, self.graph_error = False, f"{type(e).__name__}: {e}"
             return
         wp.capture_launch(self._graph, stream=self._stream)
 

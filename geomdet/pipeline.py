@@ -96,6 +96,16 @@ class Pipeline:
 
     def detect(self, frame: Frame) -> Detection:
         """Find the objects standing on the supporting plane of one frame."""
+        work = getattr(self._hasher, "work", None)
+        if work is None:
+            return self._detect(frame)
+        v = self.config.voxels  # a device-resident voxel stage captures its graph before the frame's work
+        self._hasher.prepare(frame.depth.shape, frame.camera.depth, v.leaf_size, v.min_depth, v.max_depth,
+                             v.pixel_stride)
+        with work.shared():
+            return self._detect(frame)
+
+    def _detect(self, frame: Frame) -> Detection:
         cfg, device, timer = self.config, self.device, StageTimer()
         self._cluster_device_ms = None
         leaf, floor, top = cfg.voxels.leaf_size, cfg.cut_height, cfg.band.max_height

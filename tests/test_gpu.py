@@ -366,6 +366,107 @@ def test_device_stages_pipeline_equals_host_stages(check_frame, device, paper):
     np.testing.assert_array_equal(dev.labels, host.labels)
 
 
+def test_device_work_capture_excludes_frames(monkeypatch):
+    """DeviceWork: a capture waits for the frames in flight and holds new ones back until it ends; a thread's
+    shared work is re-entrant, cannot start a capture, and every wait ends (TimeoutError) when the device stays
+    busy."""
+    import threading
+    import time
+
+    from geomdet import device_path
+    from geomdet.device_path import DeviceWork
+
+    work = DeviceWork()
+    order, in_frame, release = [], threading.Event(), threading.Event()
+
+    def frame():
+        with work.shared():
+            with work.shared():  # re-entrant
+                in_frame.set()
+                release.wait(10)
+                order.append("frame")
+
+    def capture():
+        with work.exclusive():
+            order.append("capture")
+
+    def late_frame():
+        with work.shared():
+            order.append("late frame")
+
+    t1 = threading.Thread(target=frame)
+    t1.start()
+    assert in_frame.wait(10)
+    t2 = threading.Thread(target=capture)
+    t2.start()
+    time.sleep(0.2)  # the capture now waits for the frame in flight ...
+    t3 = threading.Thread(target=late_frame)
+    t3.start()
+    time.sleep(0.2)  # ... and a new frame waits behind the capture
+    assert order == []
+    release.set()
+    for t in (t1, t2, t3):
+        t.join(10)
+        assert not t.is_alive()
+    assert order == ["frame", "capture", "late frame"]
+    with work.shared():
+        with pytest.raises(RuntimeError, match="inside a frame"):
+            with work.exclusive():
+                pass
+    monkeypatch.setattr(device_path, "CAPTURE_WAIT_S", 0.2)
+    hold, held = threading.Event(), threading.Event()
+
+    def holder():
+        with work.shared():
+            held.set()
+            hold.wait(10)
+
+    t = threading.Thread(target=holder)
+    t.start()
+    assert held.wait(10)
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match="busy"):
+        with work.exclusive():
+            pass
+    assert time.monotonic() - t0 < 5
+    hold.set()
+    t.join(10)
+    with work.exclusive():  # free again
+        pass
+
+
+def half_frame(f):
+    """A frame at half resolution (every other depth pixel, intrinsics halved; no colour)."""
+    i = f.camera.depth
+    half = Intrinsics(i.width // 2, i.height // 2, i.fx / 2, i.fy / 2, (i.cx - 0.5) / 2, (i.cy - 0.5) / 2)
+    return Frame.from_arrays(np.ascontiguousarray(f.depth[::2, ::2]), None, CameraModel(half))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_path_threads_capture_while_others_work(samples, device):
+    """Pipelines in two threads whose voxel graphs are captured anew every frame (frame shapes alternate) while
+    the other thread's stages run: Warp's current stream and capture state are per device, not per thread, so
+    a capture must not record another thread's launches. Each frame's objects are those of a pipeline alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from geomdet.cli.bench import load_frames
+
+    full = load_frames(samples, CameraModel.load(samples / "camera.json"))[:3]
+    frames = [g for f in full for g in (f, half_frame(f))]
+    alone = [[o.to_dict() for o in Pipeline(device=device, voxels=FrameVoxels(device, graphs=True)).detect(f).objects]
+             for f in frames]
+    workers = [Pipeline(device=device, voxels=FrameVoxels(device, graphs=True)) for _ in range(2)]
+
+    def run(k):
+        return [[o.to_dict() for o in workers[k].detect(f).objects] for f in frames * 2]
+
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(run, range(2)))
+    for r in results:
+        assert r == alone * 2
+    assert all(w._hasher.graph_error is None and w._hasher.graphs for w in workers)
+
+
 @pytest.mark.slow
 def test_bench_device_path_times_host_path_beside_it():
     """`geomdet bench --device-path` (on a GPU: --device cuda:0) runs the device path and the host path in one
