@@ -32,9 +32,8 @@ from .warp_arrays import mask_to_warp, to_warp
 class ClusterRecords:
     """Compact records of K clusters (components of min_voxels..max_voxels voxels), in order of their smallest
     voxel index `first`: voxel counts, mean centroids and covariances (metres, m^2), the spans of their feet on
-    the plane along their major and minor axes (metres), grid boxes (cells,
-    inclusive), top heights above the plane (metres) and voxels on the on-table / inner footprints (zero
-    without a table region)."""
+    the plane along their major and minor axes (metres), grid boxes (cells, inclusive), top heights above the
+    plane (metres) and voxels on the on-table / inner footprints (zero without a table region)."""
 
     first: np.ndarray
     counts: np.ndarray
@@ -55,9 +54,9 @@ class ClusterRecords:
 @dataclass(frozen=True)
 class BandClusters:
     """What the device stages give the host: per voxel its height above the plane (metres, float32), its
-    component label (smallest member index, -1 for
-    voxels not kept) and base-candidate mask (None with bases off), the cluster of each voxel (record index,
-    -1 none), the clusters' records and the device time of the launches (ms, CUDA events; None on the CPU)."""
+    component label (smallest member index, -1 for voxels not kept) and base-candidate mask (None with bases
+    off), the cluster of each voxel (record index, -1 none), the clusters' records and the device time of the
+    launches (ms, CUDA events; None on the CPU)."""
 
     heights: np.ndarray
     root: np.ndarray
@@ -87,96 +86,124 @@ def footprint_args(fp: Footprint | None) -> list:
     return [e1, e2, wp.vec2d(*(float(x) for x in fp.origin)), float(fp.cell)]
 
 
+class BandStage:
+    """The device stages after the support plane (`__call__`), with buffers on `device` reused across frames
+    (grown to a power of two of the voxel count) and reset by one launch per frame; the host receives the
+    cluster count (the one wait), one packed table of the cluster records and four per-voxel arrays."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self._cuda = wp.get_device(device).is_cuda
+        self._capacity = 0
+        self._offsets: dict[int, wp.array] = {}
+
+    def _reserve(self, n: int) -> None:
+        if n <= self._capacity:
+            return
+        cap = 1 << int(np.ceil(np.log2(max(n, 2))))
+        dev, self._capacity = self.device, cap
+        i32 = lambda *shape: wp.empty(shape, dtype=wp.int32, device=dev)
+        self.heights = wp.empty(cap, dtype=float, device=dev)
+        for name in ("keep", "base", "parent", "root", "size", "flag", "offset", "cluster", "first", "counts",
+                     "on_table", "inner"):
+            setattr(self, name, i32(cap))
+        self.grid_min, self.grid_max = i32(cap, 3), i32(cap, 3)
+        self.sums = wp.empty((cap, 3), dtype=wp.int64, device=dev)
+        self.moments = wp.empty((cap, 9), dtype=wp.int64, device=dev)
+        self.top = wp.empty(cap, dtype=wp.float64, device=dev)
+        self.lo = wp.empty((cap, 2), dtype=wp.float64, device=dev)
+        self.hi = wp.empty((cap, 2), dtype=wp.float64, device=dev)
+        self.axis = wp.empty(cap, dtype=wp.vec2d, device=dev)
+        self.packed = wp.empty((cap, ks.RECORD_COLUMNS), dtype=wp.float64, device=dev)
+        self.total = i32(1)
+        self.no_grid = wp.zeros((1, 1), dtype=wp.uint8, device=dev)
+
+    def _neighbourhood(self, reach: int) -> wp.array:
+        if reach not in self._offsets:
+            self._offsets[reach] = to_warp(half_neighbourhood(reach), wp.vec3i, self.device)
+        return self._offsets[reach]
+
+    def __call__(self, voxels: DeviceVoxelCloud, in_workspace: np.ndarray, fit: PlaneFit, region: TableRegion | None,
+                 floor: float, top: float, bases: BaseConfig, cluster: ClusterConfig) -> BandClusters:
+        """Band, reach, base candidates, components and cluster records of one frame's device voxels over the
+        support plane `fit` (inliers over all voxels); floor / top: the band (cut_height, band max_height,
+        metres). Uploads the workspace and inlier masks and the footprint grids."""
+        device, n = self.device, len(voxels)
+        self._reserve(n)
+        events = None
+        if self._cuda:
+            events = [wp.Event(device, enable_timing=True) for _ in range(2)]
+            wp.get_stream(device).record_event(events[0])
+        grids = {name: (to_warp(np.ascontiguousarray(getattr(region, name).grid, dtype=np.uint8), wp.uint8, device)
+                        if region is not None else self.no_grid) for name in ("reach", "on_table", "inner")}
+        basis = footprint_args(region.reach if region is not None else None)
+        with_bases = bases.enabled and bases.min_height < floor
+        base_floor = bases.min_height if with_bases else float(floor)
+        normal = wp.vec3(*(float(x) for x in fit.normal.astype(np.float32)))
+        wp.launch(ks.reset_records, dim=n, outputs=[self.parent, self.size, self.counts, self.sums, self.moments,
+                                                    self.grid_min, self.grid_max, self.top, self.on_table,
+                                                    self.inner, self.lo, self.hi], device=device)
+        wp.launch(ks.band_voxels, dim=n,
+                  inputs=[voxels.wp_centroids, mask_to_warp(in_workspace, device), mask_to_warp(fit.inliers, device),
+                          normal, float(np.float32(fit.d)), float(floor), float(top), float(base_floor),
+                          int(region is not None), *basis, grids["reach"]],
+                  outputs=[self.heights, self.keep, self.base], device=device)
+        wp.launch(ks.link_kept, dim=n,
+                  inputs=[voxels.wp_grid, voxels.wp_centroids, self.keep, voxels.wp_keys, voxels.wp_slot_voxel,
+                          self._neighbourhood(cell_reach(cluster.tolerance, voxels.leaf)), float(cluster.tolerance)],
+                  outputs=[self.parent], device=device)
+        wp.launch(ks.label_components, dim=n, inputs=[self.keep, self.parent], outputs=[self.root, self.size],
+                  device=device)
+        max_voxels = cluster.max_voxels if cluster.max_voxels is not None else n
+        wp.launch(ks.mark_clusters, dim=n, inputs=[self.root, self.size, int(cluster.min_voxels), int(max_voxels)],
+                  outputs=[self.flag], device=device)
+        wp.utils.array_scan(self.flag[:n], self.offset[:n], inclusive=False)
+        wp.launch(ks.count_clusters, dim=1, inputs=[self.flag, self.offset, n], outputs=[self.total], device=device)
+        on_table, inner = (footprint_args(getattr(region, x) if region is not None else None)[2:]
+                           for x in ("on_table", "inner"))
+        wp.launch(ks.cluster_records, dim=n,
+                  inputs=[self.root, self.flag, self.offset, voxels.wp_centroids, voxels.wp_grid,
+                          wp.vec3d(*(float(x) for x in fit.normal)), float(fit.d), int(region is not None),
+                          *basis[:2], *on_table, grids["on_table"], *inner, grids["inner"]],
+                  outputs=[self.cluster, self.first, self.counts, self.sums, self.moments, self.grid_min,
+                           self.grid_max, self.top, self.on_table, self.inner], device=device)
+        e1, e2 = (wp.vec3d(*(float(x) for x in row)) for row in plane_basis(fit.normal))
+        wp.launch(ks.cluster_axes, dim=n, inputs=[self.moments, self.counts, e1, e2], outputs=[self.axis],
+                  device=device)
+        wp.launch(ks.cluster_spans, dim=n, inputs=[self.cluster, self.first, voxels.wp_centroids, e1, e2, self.axis],
+                  outputs=[self.lo, self.hi], device=device)
+        wp.launch(ks.pack_records, dim=n,
+                  inputs=[self.total, self.first, self.counts, self.sums, self.moments, self.grid_min, self.grid_max,
+                          self.top, self.on_table, self.inner, self.lo, self.hi], outputs=[self.packed],
+                  device=device)
+        if events is not None:
+            wp.get_stream(device).record_event(events[1])
+        k = int(self.total.numpy()[0])  # the one wait
+        device_ms = wp.get_event_elapsed_time(*events) if events is not None else None
+        host = lambda a: np.array(a[:n].numpy())  # copies: the buffers are reused
+        packed = np.array(self.packed[:k].numpy()) if k else np.zeros((0, ks.RECORD_COLUMNS))
+        counts = packed[:, 1].astype(np.int32)
+        scale = np.maximum(counts, 1).astype(np.float64)[:, None]
+        m = packed[:, 5:14] / (scale * ks.MOMENT_POINT)  # about the first voxel's centroid: E[q], E[q q^T]
+        cov = np.empty((k, 3, 3))
+        for idx, (a, b) in enumerate([(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]):
+            cov[:, a, b] = cov[:, b, a] = m[:, 3 + idx] - m[:, a] * m[:, b]
+        records = ClusterRecords(first=packed[:, 0].astype(np.int32), counts=counts,
+                                 centroids=packed[:, 2:5] / (scale * kv.FIXED_POINT), covariances=cov,
+                                 spans=packed[:, 25:27] - packed[:, 23:25], grid_min=packed[:, 14:17].astype(np.int32),
+                                 grid_max=packed[:, 17:20].astype(np.int32), top=packed[:, 20],
+                                 on_table=packed[:, 21].astype(np.int32), inner=packed[:, 22].astype(np.int32))
+        return BandClusters(heights=host(self.heights), root=host(self.root),
+                            base=host(self.base).astype(bool) if with_bases else None, cluster=host(self.cluster),
+                            records=records, device_ms=device_ms)
+
+
 def band_clusters(voxels: DeviceVoxelCloud, in_workspace: np.ndarray, fit: PlaneFit, region: TableRegion | None,
                   floor: float, top: float, bases: BaseConfig, cluster: ClusterConfig,
                   device: str) -> BandClusters:
-    """Band, reach, base candidates, components and cluster records of one frame's device voxels over the
-    support plane `fit` (inliers over all voxels); floor / top: the band (cut_height, band max_height, metres).
-    Uploads the workspace and inlier masks and the footprint grids; one wait for the results."""
-    n = len(voxels)
-    events = None
-    if wp.get_device(device).is_cuda:
-        events = [wp.Event(device, enable_timing=True) for _ in range(2)]
-        wp.get_stream(device).record_event(events[0])
-    grid_empty = wp.zeros((1, 1), dtype=wp.uint8, device=device)
-    grids = {}
-    for name in ("reach", "on_table", "inner"):
-        fp = getattr(region, name) if region is not None else None
-        grids[name] = (to_warp(np.ascontiguousarray(fp.grid, dtype=np.uint8), wp.uint8, device) if fp is not None
-                       else grid_empty)
-    basis = footprint_args(region.reach if region is not None else None)
-    base_floor = bases.min_height if bases.enabled and bases.min_height < floor else float(floor)
-    heights = wp.empty(n, dtype=float, device=device)
-    keep = wp.empty(n, dtype=wp.int32, device=device)
-    base = wp.empty(n, dtype=wp.int32, device=device)
-    normal = wp.vec3(*(float(x) for x in fit.normal.astype(np.float32)))
-    wp.launch(ks.band_voxels, dim=n,
-              inputs=[voxels.wp_centroids, mask_to_warp(in_workspace, device), mask_to_warp(fit.inliers, device),
-                      normal, float(np.float32(fit.d)), float(floor), float(top), float(base_floor),
-                      int(region is not None), *basis, grids["reach"]],
-              outputs=[heights, keep, base], device=device)
-    reach = cell_reach(cluster.tolerance, voxels.leaf)
-    parent = wp.empty(n, dtype=wp.int32, device=device)
-    wp.launch(kv.iota, dim=n, outputs=[parent], device=device)
-    wp.launch(ks.link_kept, dim=n,
-              inputs=[voxels.wp_grid, voxels.wp_centroids, keep, voxels.wp_keys, voxels.wp_slot_voxel,
-                      to_warp(half_neighbourhood(reach), wp.vec3i, device), float(cluster.tolerance)],
-              outputs=[parent], device=device)
-    root = wp.empty(n, dtype=wp.int32, device=device)
-    size = wp.zeros(n, dtype=wp.int32, device=device)
-    wp.launch(ks.label_components, dim=n, inputs=[keep, parent], outputs=[root, size], device=device)
-    flag = wp.empty(n, dtype=wp.int32, device=device)
-    max_voxels = cluster.max_voxels if cluster.max_voxels is not None else n
-    wp.launch(ks.mark_clusters, dim=n, inputs=[root, size, int(cluster.min_voxels), int(max_voxels)],
-              outputs=[flag], device=device)
-    offset = wp.empty(n, dtype=wp.int32, device=device)
-    wp.utils.array_scan(flag, offset, inclusive=False)
-    total = wp.zeros(1, dtype=wp.int32, device=device)
-    wp.launch(ks.count_clusters, dim=1, inputs=[flag, offset, n], outputs=[total], device=device)
-    on_table, inner = (footprint_args(getattr(region, x) if region is not None else None)[2:]
-                       for x in ("on_table", "inner"))
-    out = dict(cluster=wp.empty(n, dtype=wp.int32, device=device), first=wp.empty(n, dtype=wp.int32, device=device),
-               counts=wp.zeros(n, dtype=wp.int32, device=device),
-               sums=wp.zeros((n, 3), dtype=wp.int64, device=device),
-               moments=wp.zeros((n, 9), dtype=wp.int64, device=device),
-               grid_min=wp.full((n, 3), 1 << 30, dtype=wp.int32, device=device),
-               grid_max=wp.full((n, 3), -(1 << 30), dtype=wp.int32, device=device),
-               top=wp.full(n, -1.0e30, dtype=wp.float64, device=device),
-               n_on_table=wp.zeros(n, dtype=wp.int32, device=device),
-               n_inner=wp.zeros(n, dtype=wp.int32, device=device))
-    wp.launch(ks.cluster_records, dim=n,
-              inputs=[root, flag, offset, voxels.wp_centroids, voxels.wp_grid,
-                      wp.vec3d(*(float(x) for x in fit.normal)), float(fit.d), int(region is not None),
-                      *basis[:2], *on_table, grids["on_table"], *inner, grids["inner"]],
-              outputs=list(out.values()), device=device)
-    e1, e2 = (wp.vec3d(*(float(x) for x in row)) for row in plane_basis(fit.normal))
-    axis = wp.empty(n, dtype=wp.vec2d, device=device)
-    wp.launch(ks.cluster_axes, dim=n, inputs=[out["moments"], out["counts"], e1, e2], outputs=[axis], device=device)
-    lo = wp.full((n, 2), np.inf, dtype=wp.float64, device=device)
-    hi = wp.full((n, 2), -np.inf, dtype=wp.float64, device=device)
-    wp.launch(ks.cluster_spans, dim=n, inputs=[out["cluster"], out["first"], voxels.wp_centroids, e1, e2, axis],
-              outputs=[lo, hi], device=device)
-    if events is not None:
-        wp.get_stream(device).record_event(events[1])
-    k = int(total.numpy()[0])  # the one wait
-    device_ms = wp.get_event_elapsed_time(*events) if events is not None else None
-    host = {name: np.array(a.numpy() if name == "cluster" else a.numpy()[:k]) for name, a in out.items()}
-    counts = host["counts"]
-    first = host["first"]
-    scale = np.maximum(counts, 1).astype(np.float64)
-    centroids = host["sums"] / (scale[:, None] * kv.FIXED_POINT)
-    m = host["moments"] / (scale[:, None] * ks.MOMENT_POINT)  # about the first voxel's centroid: E[q], E[q q^T]
-    mean_q = m[:, :3]
-    cov = np.empty((k, 3, 3))
-    for idx, (a, b) in enumerate([(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]):
-        cov[:, a, b] = cov[:, b, a] = m[:, 3 + idx] - mean_q[:, a] * mean_q[:, b]
-    spans = np.array(hi.numpy()[:k]) - np.array(lo.numpy()[:k])
-    records = ClusterRecords(first=first, counts=counts, centroids=centroids, covariances=cov, spans=spans,
-                             grid_min=host["grid_min"], grid_max=host["grid_max"], top=host["top"],
-                             on_table=host["n_on_table"], inner=host["n_inner"])
-    base_mask = np.array(base.numpy(), dtype=bool) if bases.enabled and bases.min_height < floor else None
-    return BandClusters(heights=np.array(heights.numpy()), root=np.array(root.numpy()), base=base_mask,
-                        cluster=host["cluster"], records=records, device_ms=device_ms)
+    """`BandStage` for one frame (fresh buffers): band, reach, base candidates, components and cluster records
+    over the support plane `fit`."""
+    return BandStage(device)(voxels, in_workspace, fit, region, floor, top, bases, cluster)
 
 
 def record_extent(records: ClusterRecords, k: int, fit: PlaneFit) -> tuple[np.ndarray, float, float]:

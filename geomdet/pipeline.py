@@ -9,7 +9,7 @@ import warp as wp
 
 from .config import ProposalConfig
 from .device_path import DeviceVoxelCloud, FrameVoxels
-from .device_stages import band_clusters, device_object_pixels, filter_records
+from .device_stages import BandStage, device_object_pixels, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
@@ -78,6 +78,7 @@ class Pipeline:
             voxels = FrameVoxels(self.device) if wp.get_device(self.device).is_cuda else VoxelHasher(self.device)
         self._hasher = voxels
         self._cluster_device_ms: float | None = None
+        self._band = BandStage(self.device)  # used where the voxel stage keeps the voxels on the device
 
     @property
     def voxel_device_ms(self) -> float | None:
@@ -126,7 +127,7 @@ class Pipeline:
             return timer.empty(frame, plane, "nothing stands on the plane")
         region = table_region(support.footprint, cfg.filters) if cfg.filters.enabled else None
         if isinstance(voxels, DeviceVoxelCloud):  # band, reach, components, records and bases on the device
-            band = band_clusters(voxels, in_ws, fit, region, floor, top, cfg.bases, cfg.cluster, device)
+            band = self._band(voxels, in_ws, fit, region, floor, top, cfg.bases, cfg.cluster)
             heights, root, base, self._cluster_device_ms = band.heights, band.root, band.base, band.device_ms
             objects, extents = filter_records(band, fit, region, cfg.filters, top, leaf)
         else:

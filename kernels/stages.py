@@ -208,3 +208,63 @@ def paint_boxes(boxes: wp.array2d(dtype=wp.int32), region: wp.array2d(dtype=wp.u
         return
     for u in range(boxes[k, 0], boxes[k, 1]):
         region[v, u] = wp.uint8(1)
+
+
+BIG_CELL = wp.constant(1 << 30)  # grid-box identities (cells): beyond any packed grid coordinate
+RECORD_COLUMNS = 27  # pack_records' columns
+
+
+@wp.kernel
+def reset_records(parent: wp.array(dtype=wp.int32), size: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+                  sums: wp.array2d(dtype=wp.int64), moments: wp.array2d(dtype=wp.int64),
+                  grid_min: wp.array2d(dtype=wp.int32), grid_max: wp.array2d(dtype=wp.int32),
+                  top: wp.array(dtype=wp.float64), n_on_table: wp.array(dtype=wp.int32),
+                  n_inner: wp.array(dtype=wp.int32), lo: wp.array2d(dtype=wp.float64),
+                  hi: wp.array2d(dtype=wp.float64)):
+    """One frame's start for entry i of the reused buffers: parent the identity, sizes and sums zero, boxes,
+    top heights and spans at their identities."""
+    i = wp.tid()
+    parent[i] = i
+    size[i] = 0
+    counts[i] = 0
+    n_on_table[i] = 0
+    n_inner[i] = 0
+    top[i] = wp.float64(-1.0e30)
+    for a in range(3):
+        sums[i, a] = wp.int64(0)
+        grid_min[i, a] = BIG_CELL
+        grid_max[i, a] = -BIG_CELL
+    for a in range(9):
+        moments[i, a] = wp.int64(0)
+    for a in range(2):
+        lo[i, a] = wp.float64(1.0e30)
+        hi[i, a] = wp.float64(-1.0e30)
+
+
+@wp.kernel
+def pack_records(total: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+                 sums: wp.array2d(dtype=wp.int64), moments: wp.array2d(dtype=wp.int64),
+                 grid_min: wp.array2d(dtype=wp.int32), grid_max: wp.array2d(dtype=wp.int32),
+                 top: wp.array(dtype=wp.float64), n_on_table: wp.array(dtype=wp.int32),
+                 n_inner: wp.array(dtype=wp.int32), lo: wp.array2d(dtype=wp.float64),
+                 hi: wp.array2d(dtype=wp.float64), packed: wp.array2d(dtype=wp.float64)):
+    """The first total[0] cluster records as rows of one float64 table (one download): first voxel, count,
+    centroid sums (3), moment sums (9), grid box low and high (3 + 3), top, on-table and inner counts, span
+    low and high (2 + 2). The integer sums stay exact (below 2^53)."""
+    k = wp.tid()
+    if k >= total[0]:
+        return
+    packed[k, 0] = wp.float64(first[k])
+    packed[k, 1] = wp.float64(counts[k])
+    for a in range(3):
+        packed[k, 2 + a] = wp.float64(sums[k, a])
+        packed[k, 14 + a] = wp.float64(grid_min[k, a])
+        packed[k, 17 + a] = wp.float64(grid_max[k, a])
+    for a in range(9):
+        packed[k, 5 + a] = wp.float64(moments[k, a])
+    packed[k, 20] = top[k]
+    packed[k, 21] = wp.float64(n_on_table[k])
+    packed[k, 22] = wp.float64(n_inner[k])
+    for a in range(2):
+        packed[k, 23 + a] = lo[k, a]
+        packed[k, 25 + a] = hi[k, a]

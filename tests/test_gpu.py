@@ -348,6 +348,33 @@ def test_device_stages_equal_host_stages(check_frame, device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_band_stage_reuses_its_buffers(samples, device):
+    """One BandStage over frames of fewer and more voxels (buffers reused, reset per frame, grown once) gives
+    each frame what fresh buffers give."""
+    from dataclasses import fields
+
+    from geomdet.device_stages import BandStage
+
+    cfg = ProposalConfig()
+    floor, top, leaf = cfg.cut_height, cfg.band.max_height, cfg.voxels.leaf_size
+    cam = CameraModel.load(samples / "camera.json")
+    full = [load_png_pair(samples / f"{n}-color.png", samples / f"{n}-depth.png", cam) for n in NAMES[:3]]
+    stage, voxels = BandStage(device), FrameVoxels(device)
+    for f in [half_frame(full[0])] + full + [half_frame(full[1])]:
+        v = voxelize(voxels, f.depth, f.camera.depth, cfg.voxels)
+        ws = workspace_mask(v.centroids, cfg.workspace)
+        support = support_plane(v.centroids, v.counts, ws, floor, top, leaf, cfg.plane, cfg.support, device)
+        region = table_region(support.footprint, cfg.filters)
+        a = stage(v, ws, support.fit, region, floor, top, cfg.bases, cfg.cluster)
+        b = band_clusters(v, ws, support.fit, region, floor, top, cfg.bases, cfg.cluster, device)
+        for name in ("heights", "root", "base", "cluster"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert len(a.records.counts) > 0
+        for fld in fields(a.records):
+            np.testing.assert_array_equal(getattr(a.records, fld.name), getattr(b.records, fld.name))
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("paper", [False, True])
 def test_device_stages_pipeline_equals_host_stages(check_frame, device, paper):
     """The pipeline on the device path (device stages after the support plane, the object pixels gathered from
