@@ -107,6 +107,7 @@ class Pipeline:
             return self._detect(frame)
 
     def _detect(self, frame: Frame) -> Detection:
+        """The stages of `detect`, in order."""
         cfg, device, timer = self.config, self.device, StageTimer()
         self._cluster_device_ms = None
         leaf, floor, top = cfg.voxels.leaf_size, cfg.cut_height, cfg.band.max_height

@@ -214,7 +214,9 @@ def test_device_path_same_objects_as_host_path(frame, device):
 def test_cuda_device_path_equals_cpu_in_key_order(frame):
     """Where the arithmetic is the same (voxels in key order on both devices) the GPU's objects are the CPU's."""
     cpu = Pipeline(device="cpu", voxels=FrameVoxels("cpu")).detect(frame)
-    gpu = Pipeline(device="cuda:0").detect(frame)
+    pipe = Pipeline(device="cuda:0")
+    gpu = pipe.detect(frame)
+    assert pipe.device_ms["voxels"] > 0 and pipe.device_ms["cluster"] > 0  # both device stages ran, timed
     assert [o.n_voxels for o in gpu.objects] == [o.n_voxels for o in cpu.objects]
     assert [o.n_points for o in gpu.objects] == [o.n_points for o in cpu.objects]
     assert [o.box for o in gpu.objects] == [o.box for o in cpu.objects]
