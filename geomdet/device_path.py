@@ -1,10 +1,10 @@
 """The device-resident front of the single-frame pipeline: one upload of the depth image into fixed-size device
-buffers sized from the frame, voxel hashing, compaction and key sort without a host round trip, the whole
+buffers sized from the frame, voxel hashing, compaction and ordering without a host round trip, the whole
 launch sequence captured once as a graph (Warp's capture API; CUDA graphs on a GPU) and replayed every frame,
 and one wait for the voxel count before the compact voxel records come back.
 
-`FrameVoxels` is a drop-in for `geomdet.proposals.voxels.VoxelHasher` (same call, same `VoxelCloud`, voxels in
-key order as VoxelHasher gives them on CUDA); `Pipeline(device="cuda:N")` uses it. The stages after the
+`FrameVoxels` is a drop-in for `geomdet.proposals.voxels.VoxelHasher` (same call, same `VoxelCloud`: the same
+voxels in the same first-pixel order on every device); `Pipeline(device="cuda:N")` uses it. The stages after the
 voxels (support plane, band, clusters, filters, split, merge, bases, objects, masks) are still
 `geomdet.pipeline`'s: their kernels run on the device, their glue on the host over the compact per-voxel
 arrays.
@@ -22,7 +22,7 @@ from .camera import Intrinsics
 from .config import VoxelConfig
 from .kernels import frame as kf
 from .kernels import voxel as kv
-from .proposals.voxels import VoxelCloud, VoxelHasher
+from .proposals.voxels import VoxelCloud, VoxelHasher, raster_bits
 
 RUN_CUDA = 16  # pixels per thread along a row on a GPU (VoxelHasher's choice)
 CAPTURE_WAIT_S = 60.0  # longest wait for the devices (a capture waits for the frames in flight, they for it)
@@ -157,7 +157,7 @@ class FrameVoxels:
     def __call__(self, depth, intrinsics: Intrinsics, leaf: float, min_depth: float = VoxelConfig.min_depth,
                  max_depth: float = VoxelConfig.max_depth, stride: int = 1) -> VoxelCloud:
         """Downsample a (H, W) metres depth image (numpy, or a float32 Warp array on this device: no upload) to
-        one centroid per occupied leaf-sized voxel (metres), in key order."""
+        one centroid per occupied leaf-sized voxel (metres), in first-pixel order."""
         self.prepare(tuple(depth.shape), intrinsics, leaf, min_depth, max_depth, stride)
         with self.work.shared(), self._on_stream():
             self._load(depth)
@@ -230,6 +230,7 @@ class FrameVoxels:
         points = max(-(-h // stride) * -(-w // stride), 2)  # pixels on the stride grid: at most one voxel each
         capacity = 1 << int(np.ceil(np.log2(2 * points)))
         self._layout, self._graph, self._points, self._capacity = (shape, stride), None, points, capacity
+        self._sort_bits = raster_bits(h * w)
         self._depth = wp.empty(shape, dtype=float, device=dev)
         self._staging = wp.empty(shape, dtype=float, device="cpu", pinned=True) if self._cuda else None
         self._keys = wp.empty(capacity, dtype=wp.int64, device=dev)
@@ -237,11 +238,13 @@ class FrameVoxels:
         self._slot_counts = wp.empty(capacity, dtype=wp.int32, device=dev)
         self._slot_voxel = wp.empty(capacity, dtype=wp.int32, device=dev)
         self._n_keys = wp.empty(2, dtype=wp.int32, device=dev)
+        self._slot_rank = wp.empty(capacity, dtype=wp.int32, device=dev)
+        self._first_pixel = wp.empty(capacity, dtype=wp.int32, device=dev)
         self._occupied = wp.empty(capacity, dtype=wp.int32, device=dev)
         self._offsets = wp.empty(capacity, dtype=wp.int32, device=dev)
         self._scan_temp = wp.empty(max(wp.utils.array_scan_temp_storage_size(capacity, wp.int32, dev), 1),
                                    dtype=wp.uint8, device=dev)
-        self._sort_keys = wp.empty(2 * points, dtype=wp.int64, device=dev)  # radix sort scratch: twice the count
+        self._sort_keys = wp.empty(2 * points, dtype=wp.int32, device=dev)  # radix sort scratch: twice the count
         self._sort_order = wp.empty(2 * points, dtype=wp.int32, device=dev)
         self._voxel_slot = wp.empty(points, dtype=wp.int32, device=dev)
         self._centroids = wp.empty(points, dtype=wp.vec3, device=dev)
@@ -272,8 +275,9 @@ class FrameVoxels:
         wp.capture_launch(self._graph, stream=self._stream)
 
     def _launches(self) -> None:
-        """Hash every valid pixel, compact the occupied slots, sort them by key, finish the voxels: fixed
-        launch dimensions, the voxel count staying on the device."""
+        """Hash every valid pixel, then list the voxels in first-pixel order: on the CPU by their insertion rank
+        (its threads run in turn), on a GPU compacted and sorted by first pixel; fixed launch dimensions, the
+        voxel count staying on the device."""
         dev = self.device
         leaf, min_depth, max_depth, fx, fy, cx, cy = self._params
         (h, w), stride = self._layout
@@ -282,16 +286,23 @@ class FrameVoxels:
         self._sums.zero_()
         self._slot_counts.zero_()
         self._n_keys.zero_()
+        self._first_pixel.fill_(kv.NO_PIXEL)
         wp.launch(kv.hash_pixels, dim=h * -(-w // run),
                   inputs=[self._depth, 1.0 / fx, 1.0 / fy, cx, cy, 1.0 / leaf, min_depth, max_depth, stride, run,
-                          self._keys, self._sums, self._slot_counts, self._n_keys, self._pixel_slot], device=dev)
+                          self._keys, self._sums, self._slot_counts, self._n_keys, self._pixel_slot,
+                          self._slot_rank, self._first_pixel], device=dev)
+        if not self._cuda:
+            wp.launch(kv.finish_voxels_ranked, dim=self._capacity,
+                      inputs=[self._keys, self._slot_rank, self._sums, self._slot_counts],
+                      outputs=[self._slot_voxel, self._centroids, self._counts, self._grid], device=dev)
+            return
         wp.launch(kv.mark_occupied, dim=self._capacity, inputs=[self._keys], outputs=[self._occupied], device=dev)
         wp.utils.array_scan(self._occupied, self._offsets, inclusive=False, temp_storage=self._scan_temp)
-        self._sort_keys.fill_(kf.PAD_KEY)
-        wp.launch(kv.gather_voxels, dim=self._capacity, inputs=[self._keys, self._offsets],
+        self._sort_keys.fill_((1 << self._sort_bits) - 1)  # pads: at or after every first pixel, kept last (stable)
+        wp.launch(kv.gather_first_pixels, dim=self._capacity, inputs=[self._keys, self._first_pixel, self._offsets],
                   outputs=[self._sort_keys, self._voxel_slot], device=dev)
         wp.launch(kv.iota, dim=2 * self._points, outputs=[self._sort_order], device=dev)
-        wp.utils.radix_sort_pairs(self._sort_keys, self._sort_order, self._points)
+        wp.utils.radix_sort_pairs(self._sort_keys, self._sort_order, self._points, end_bit=self._sort_bits)
         self._slot_voxel.fill_(-1)
         wp.launch(kf.finish_voxels_bounded, dim=self._points,
                   inputs=[self._sort_order, self._voxel_slot, self._keys, self._sums, self._slot_counts,

@@ -5,8 +5,6 @@ import warp as wp
 
 from .voxel import finish_voxel
 
-PAD_KEY = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))  # sorts after every packed key (keys are < 2**63 - 1)
-
 
 @wp.kernel
 def finish_voxels_bounded(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(dtype=wp.int32),
@@ -14,7 +12,7 @@ def finish_voxels_bounded(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(
                           counts: wp.array(dtype=wp.int32), n_keys: wp.array(dtype=wp.int32),
                           slot_voxel: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
                           voxel_count: wp.array(dtype=wp.int32), voxel_grid: wp.array(dtype=wp.vec3i)):
-    """geomdet.kernels.voxel.finish_voxels for the first n_keys[0] of a fixed-size, key-sorted list: voxel i
+    """geomdet.kernels.voxel.finish_voxels for the first n_keys[0] of a fixed-size, sorted list: voxel i
     gets its centroid (metres), pixel count and grid cell, and its slot maps back to i."""
     i = wp.tid()
     if i < n_keys[0]:

@@ -2,7 +2,14 @@
 
 Voxels live in an open-addressing hash table keyed by their packed grid coordinate; every valid pixel adds
 its point to its voxel with atomics, so one launch builds the whole downsampled cloud. Sums are kept in
-fixed point (0.1 micrometre) so that the result does not depend on the order threads add in.
+fixed point (0.1 micrometre), each pixel's point converted on its own, so that the result depends neither on
+the order threads add in nor on how pixels are split into runs (one row a thread on the CPU, 16 pixels on
+CUDA): every device gives the same centroids to the bit.
+
+Voxels are listed in one canonical order on every device, whatever the table's size: that of each voxel's
+first pixel in raster order (v * W + u). The insertion records it twice: the insertion rank of each slot
+(that order where threads run in turn, as on Warp's CPU device) and the smallest raster index of its pixels
+(an atomic min: that order once sorted, where threads race for slots, as on CUDA).
 """
 import warp as wp
 
@@ -14,6 +21,7 @@ FIXED_POINT = wp.constant(1.0e7)  # fixed-point units per metre for the centroid
 # voxels than the table holds gives up here (counted as overflow, so the table grows) instead of probing the
 # whole full table for every pixel (O(pixels x slots): seconds for one 640x480 frame of noise).
 MAX_PROBES = wp.constant(256)
+NO_PIXEL = wp.constant(2147483647)  # first pixel of an empty slot: after every raster index
 
 
 @wp.func
@@ -71,30 +79,37 @@ def deproject(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx: 
 
 
 @wp.func
-def insert_key(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.array(dtype=wp.int32)):
-    """Slot of key, inserting it if new (n_keys[0] counts insertions); -1 and n_keys[1] += 1 when the table is
-    full. Past 7/8 load the table is full: such a pass must grow the table and run again whatever this call
+def insert_key_ranked(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.array(dtype=wp.int32)):
+    """Slot of key, inserting it if new (n_keys[0] counts insertions), and the key's insertion rank (n_keys[0]
+    before it; -1 where the key was there already); slot -1 and n_keys[1] += 1 when the table is full.
+    Past 7/8 load the table is full: such a pass must grow the table and run again whatever this call
     returns (geomdet.proposals.voxels.VoxelTable.fill), so it gives up at once instead of probing."""
     if n_keys[0] >= keys.shape[0] - keys.shape[0] / 8:
         wp.atomic_add(n_keys, 1, 1)
-        return -1
+        return -1, -1
     mask = keys.shape[0] - 1
     slot = hash_slot(key, mask)
     for _probe in range(wp.min(keys.shape[0], MAX_PROBES)):
         prev = wp.atomic_cas(keys, slot, EMPTY, key)
         if prev == EMPTY:
-            wp.atomic_add(n_keys, 0, 1)
-            return slot
+            return slot, wp.atomic_add(n_keys, 0, 1)
         if prev == key:
-            return slot
+            return slot, -1
         slot = (slot + 1) & mask
     wp.atomic_add(n_keys, 1, 1)
-    return -1
+    return -1, -1
+
+
+@wp.func
+def insert_key(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.array(dtype=wp.int32)):
+    """Slot of key, inserting it if new (insert_key_ranked without the rank)."""
+    slot, _rank = insert_key_ranked(keys, key, n_keys)
+    return slot
 
 
 @wp.func
 def fixed_point(x: wp.float64):
-    """Metres -> fixed-point units (truncated; the bias is below 1e-7 m)."""
+    """Metres -> fixed-point units (truncated toward zero; the bias is below 1e-7 m)."""
     return wp.int64(x * wp.float64(FIXED_POINT))
 
 
@@ -117,12 +132,24 @@ def flush_voxel(sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int3
     wp.atomic_add(counts, slot, n)
 
 
+@wp.func
+def flush_fixed(sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32), slot: int,
+                sx: wp.int64, sy: wp.int64, sz: wp.int64, n: int):
+    """Add a run's fixed-point sums (one conversion a pixel) and pixel count to its voxel."""
+    wp.atomic_add(sums, slot, 0, sx)
+    wp.atomic_add(sums, slot, 1, sy)
+    wp.atomic_add(sums, slot, 2, sz)
+    wp.atomic_add(counts, slot, n)
+
+
 @wp.kernel
 def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx: float, cy: float,
                 inv_leaf: float, min_depth: float, max_depth: float, stride: int, run: int,
                 keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
-                n_keys: wp.array(dtype=wp.int32), pixel_slot: wp.array2d(dtype=wp.int32)):
-    """Insert every valid pixel's point into its voxel: key, fixed-point coordinate sums and pixel count.
+                n_keys: wp.array(dtype=wp.int32), pixel_slot: wp.array2d(dtype=wp.int32),
+                slot_rank: wp.array(dtype=wp.int32), first_pixel: wp.array(dtype=wp.int32)):
+    """Insert every valid pixel's point into its voxel: key, fixed-point coordinate sums and pixel count, the
+    slot's insertion rank and the smallest raster index (v * W + u) of its pixels (pre-fill with NO_PIXEL).
 
     Each thread walks a run of `run` pixels along a row, where neighbours mostly share a voxel, and adds to
     the table only when the voxel changes. Pixels off the stride grid are left untouched (pre-fill with -1).
@@ -137,9 +164,9 @@ def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx
         return
     cur_key = EMPTY
     cur_slot = int(-1)
-    sx = wp.float64(0.0)
-    sy = wp.float64(0.0)
-    sz = wp.float64(0.0)
+    sx = wp.int64(0)
+    sy = wp.int64(0)
+    sz = wp.int64(0)
     n = int(0)
     for u in range((u0 + stride - 1) / stride * stride, u1, stride):  # the stride grid, wherever the run starts
         slot_out = int(-1)
@@ -149,22 +176,26 @@ def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx
             key = pack_key(cell(p[0] * inv_leaf), cell(p[1] * inv_leaf), cell(p[2] * inv_leaf))
             if key != cur_key:
                 if n > 0:
-                    flush_voxel(sums, counts, cur_slot, sx, sy, sz, n)
+                    flush_fixed(sums, counts, cur_slot, sx, sy, sz, n)
                 cur_key = key
-                cur_slot = insert_key(keys, key, n_keys)
-                sx = wp.float64(0.0)
-                sy = wp.float64(0.0)
-                sz = wp.float64(0.0)
+                cur_slot, rank = insert_key_ranked(keys, key, n_keys)
+                if rank >= 0:
+                    slot_rank[cur_slot] = rank
+                if cur_slot >= 0:
+                    wp.atomic_min(first_pixel, cur_slot, v * width + u)
+                sx = wp.int64(0)
+                sy = wp.int64(0)
+                sz = wp.int64(0)
                 n = 0
             if cur_slot >= 0:
-                sx += wp.float64(p[0])
-                sy += wp.float64(p[1])
-                sz += wp.float64(p[2])
+                sx += fixed_point(wp.float64(p[0]))
+                sy += fixed_point(wp.float64(p[1]))
+                sz += fixed_point(wp.float64(p[2]))
                 n += 1
                 slot_out = cur_slot
         pixel_slot[v, u] = slot_out
     if n > 0:
-        flush_voxel(sums, counts, cur_slot, sx, sy, sz, n)
+        flush_fixed(sums, counts, cur_slot, sx, sy, sz, n)
 
 
 @wp.kernel
@@ -192,6 +223,19 @@ def gather_voxels(keys: wp.array(dtype=wp.int64), offsets: wp.array(dtype=wp.int
         voxel_slot[i] = s
 
 
+@wp.kernel
+def gather_first_pixels(keys: wp.array(dtype=wp.int64), first_pixel: wp.array(dtype=wp.int32),
+                        offsets: wp.array(dtype=wp.int32), voxel_first: wp.array(dtype=wp.int32),
+                        voxel_slot: wp.array(dtype=wp.int32)):
+    """Compact the occupied slots into a dense list (slot order) of their first pixels and slots, to be sorted
+    by first pixel."""
+    s = wp.tid()
+    if keys[s] != EMPTY:
+        i = offsets[s]
+        voxel_first[i] = first_pixel[s]
+        voxel_slot[i] = s
+
+
 @wp.func
 def voxel_centroid(sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32), slot: int):
     """Mean of the points (metres) a slot's pixels added in fixed point."""
@@ -205,7 +249,7 @@ def finish_voxel(i: int, order: wp.array(dtype=wp.int32), voxel_slot: wp.array(d
                  keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
                  slot_voxel: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
                  voxel_count: wp.array(dtype=wp.int32), voxel_grid: wp.array(dtype=wp.vec3i)):
-    """Voxel i of the key-sorted list gets its centroid (metres), pixel count and grid cell; its slot maps back to i."""
+    """Voxel i of the sorted list gets its centroid (metres), pixel count and grid cell; its slot maps back to i."""
     s = voxel_slot[order[i]]
     centroids[i] = voxel_centroid(sums, counts, s)
     voxel_count[i] = counts[s]
@@ -218,7 +262,26 @@ def finish_voxels(order: wp.array(dtype=wp.int32), voxel_slot: wp.array(dtype=wp
                   keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
                   slot_voxel: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
                   voxel_count: wp.array(dtype=wp.int32), voxel_grid: wp.array(dtype=wp.vec3i)):
-    """Voxel i (sorted by key) gets its centroid (metres), pixel count and grid coordinate; its slot maps back to i."""
+    """Voxel i (of the list sorted by `order`) gets its centroid (metres), pixel count and grid coordinate; its
+    slot maps back to i."""
     finish_voxel(wp.tid(), order, voxel_slot, keys, sums, counts, slot_voxel, centroids, voxel_count, voxel_grid)
+
+
+@wp.kernel
+def finish_voxels_ranked(keys: wp.array(dtype=wp.int64), slot_rank: wp.array(dtype=wp.int32),
+                         sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
+                         slot_voxel: wp.array(dtype=wp.int32), centroids: wp.array(dtype=wp.vec3),
+                         voxel_count: wp.array(dtype=wp.int32), voxel_grid: wp.array(dtype=wp.vec3i)):
+    """Over every slot: an occupied slot's voxel is its insertion rank (the first-pixel order where threads run
+    in turn); it gets its centroid (metres), pixel count and grid coordinate; empty slots map to voxel -1."""
+    s = wp.tid()
+    if keys[s] == EMPTY:
+        slot_voxel[s] = -1
+        return
+    i = slot_rank[s]
+    centroids[i] = voxel_centroid(sums, counts, s)
+    voxel_count[i] = counts[s]
+    voxel_grid[i] = unpack_key(keys[s])
+    slot_voxel[s] = i
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})

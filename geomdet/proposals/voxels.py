@@ -14,7 +14,9 @@ from ..warp_arrays import to_warp
 
 @dataclass
 class VoxelCloud:
-    """The downsampled cloud: one entry per occupied voxel, in a reproducible order (by key on CUDA).
+    """The downsampled cloud: one entry per occupied voxel, in the order of each voxel's first pixel in raster
+    order (v * W + u): the same on every device and path, whatever the hash table's size or history, so that
+    the stages that sample voxels by index (RANSAC) give the same answer everywhere.
 
     centroids: (N, 3) float32 metres, depth-camera frame; counts: (N,) pixels per voxel; grid: (N, 3) int32 cell
     coordinates (floor(p * (1 / leaf))); pixel_slot: (H, W) hash slot of each pixel (-1 if invalid) and slot_voxel
@@ -52,14 +54,21 @@ def deproject(depth: np.ndarray, intrinsics: Intrinsics, device: str = "cpu") ->
     return points.numpy()
 
 
+def raster_bits(pixels: int) -> int:
+    """Bits of a raster index (v * W + u) in a frame of `pixels` pixels: the radix sort's key width."""
+    return max(1, int(pixels - 1).bit_length())
+
+
 class VoxelTable:
     """A voxel hash table on a device: per slot the key, fixed-point point sums and pixel count, plus the slot ->
-    voxel map and compaction scratch. Capacities are powers of two; buffers change only with the capacity."""
+    voxel map and compaction scratch; with `ordered`, also per slot its insertion rank and first pixel (raster
+    index) for the canonical voxel order. Capacities are powers of two; buffers change only with the capacity."""
 
-    def __init__(self, device: str, capacity: int, smallest: int = 1 << 10, largest: int | None = None):
+    def __init__(self, device: str, capacity: int, smallest: int = 1 << 10, largest: int | None = None,
+                 ordered: bool = False):
         self.device = device
         self.capacity = 0
-        self._smallest, self._largest = smallest, largest
+        self._smallest, self._largest, self._ordered = smallest, largest, ordered
         self.reserve(capacity)
 
     def reserve(self, capacity: int) -> None:
@@ -79,6 +88,9 @@ class VoxelTable:
         self.n_keys = wp.empty(2, dtype=wp.int32, device=dev)
         self._occupied = wp.empty(capacity, dtype=wp.int32, device=dev)
         self._offsets = wp.empty(capacity, dtype=wp.int32, device=dev)
+        if self._ordered:
+            self.slot_rank = wp.empty(capacity, dtype=wp.int32, device=dev)
+            self.first_pixel = wp.empty(capacity, dtype=wp.int32, device=dev)
 
     def fill(self, insert) -> int:
         """Empty the table and call insert() (a launch adding points to keys, sums, counts and n_keys) until
@@ -88,6 +100,8 @@ class VoxelTable:
             self.sums.zero_()
             self.counts.zero_()
             self.n_keys.zero_()
+            if self._ordered:
+                self.first_pixel.fill_(kv.NO_PIXEL)
             insert()
             n, overflow = (int(x) for x in self.n_keys.numpy())
             if overflow == 0 and 2 * n <= self.capacity:
@@ -112,19 +126,37 @@ class VoxelTable:
             wp.utils.radix_sort_pairs(keys, order, n)
         return slots, keys, order
 
+    def by_first_pixel(self, n: int, pixels: int) -> tuple[wp.array, wp.array]:
+        """The n occupied slots compacted in slot order and, for the voxels in first-pixel order, each one's
+        position in that list (the canonical order where threads race for slots; `ordered` tables, frames
+        of `pixels` pixels)."""
+        dev = self.device
+        m = max(2 * n, 2)
+        first = wp.empty(m, dtype=wp.int32, device=dev)
+        slots = wp.empty(m, dtype=wp.int32, device=dev)
+        order = wp.empty(m, dtype=wp.int32, device=dev)
+        wp.launch(kv.mark_occupied, dim=self.capacity, inputs=[self.keys], outputs=[self._occupied], device=dev)
+        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
+        wp.launch(kv.gather_first_pixels, dim=self.capacity, inputs=[self.keys, self.first_pixel, self._offsets],
+                  outputs=[first, slots], device=dev)
+        wp.launch(kv.iota, dim=m, outputs=[order], device=dev)
+        if n > 1:
+            wp.utils.radix_sort_pairs(first, order, n, end_bit=raster_bits(pixels))
+        return slots, order
+
 
 class VoxelHasher:
-    """Voxel-hash downsampling with buffers reused across frames; the table grows when a frame overflows it."""
+    """Voxel-hash downsampling with buffers reused across frames; the table grows when a frame overflows it.
+    The voxels come in first-pixel order whatever the table's size: on the CPU, where the insertion's threads
+    run in turn, by their insertion rank (no sort); on CUDA, where they race, sorted by first pixel."""
 
     def __init__(self, device: str = "cpu", capacity: int = 1 << 15):
         self.device = device
         cuda = wp.get_device(device).is_cuda
         self._run = 16 if cuda else 1 << 30  # pixels per thread along a row
-        # CUDA threads race for hash slots, so voxels are sorted by key to make their order reproducible;
-        # the CPU runs threads in order and needs no sort.
         self._sort = cuda
         self._shape = None
-        self._table = VoxelTable(device, capacity)
+        self._table = VoxelTable(device, capacity, ordered=True)
 
     def __call__(self, depth: np.ndarray, intrinsics: Intrinsics, leaf: float,
                  min_depth: float = VoxelConfig.min_depth, max_depth: float = VoxelConfig.max_depth,
@@ -139,14 +171,20 @@ class VoxelHasher:
         n = table.fill(lambda: wp.launch(
             kv.hash_pixels, dim=d.shape[0] * -(-d.shape[1] // run),
             inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / float(leaf), float(min_depth), float(max_depth),
-                    int(stride), run, table.keys, table.sums, table.counts, table.n_keys, pixel_slot], device=dev))
-        order, slots = self._compact(n)
+                    int(stride), run, table.keys, table.sums, table.counts, table.n_keys, pixel_slot,
+                    table.slot_rank, table.first_pixel], device=dev))
         centroids = wp.empty(n, dtype=wp.vec3, device=dev)
         counts = wp.empty(n, dtype=wp.int32, device=dev)
         grid = wp.empty(n, dtype=wp.vec3i, device=dev)
-        table.slot_voxel.fill_(-1)
-        if n:
-            wp.launch(kv.finish_voxels, dim=n, inputs=[order, slots, table.keys, table.sums, table.counts],
+        if self._sort:
+            slots, order = table.by_first_pixel(n, d.shape[0] * d.shape[1])
+            table.slot_voxel.fill_(-1)
+            if n:
+                wp.launch(kv.finish_voxels, dim=n, inputs=[order, slots, table.keys, table.sums, table.counts],
+                          outputs=[table.slot_voxel, centroids, counts, grid], device=dev)
+        else:
+            wp.launch(kv.finish_voxels_ranked, dim=table.capacity,
+                      inputs=[table.keys, table.slot_rank, table.sums, table.counts],
                       outputs=[table.slot_voxel, centroids, counts, grid], device=dev)
         return VoxelCloud(centroids=centroids.numpy().reshape(-1, 3), counts=counts.numpy(),
                           grid=grid.numpy().reshape(-1, 3), leaf=float(leaf), slot_voxel=table.slot_voxel.numpy(),
@@ -162,16 +200,6 @@ class VoxelHasher:
             if stride > 1:
                 self._pixel_slot.fill_(-1)
         return self._pixel_slot
-
-    def _compact(self, n: int) -> tuple[wp.array, wp.array]:
-        """The n occupied slots as a dense list in slot order, and the order voxels take them in (by key on CUDA,
-        where the slots fill in a racy order; slot order on the CPU, compacted in numpy)."""
-        if self._sort:
-            slots, _, order = self._table.by_key(n)
-            return order, slots
-        dev = self.device
-        return (to_warp(np.arange(max(2 * n, 2), dtype=np.int32), wp.int32, dev),
-                to_warp(np.flatnonzero(self._table.keys.numpy() != -1).astype(np.int32), wp.int32, dev))
 
 
 def voxelize(hasher: VoxelHasher, depth: np.ndarray, intrinsics: Intrinsics, cfg: VoxelConfig) -> VoxelCloud:
