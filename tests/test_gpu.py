@@ -105,24 +105,13 @@ def test_batch_cuda_equals_cpu(samples):
             np.testing.assert_allclose(x.position, y.position, atol=1e-6)
 
 
-def key_order(v):
-    """A cloud's voxels in key order (VoxelHasher on the CPU gives them in slot order) and the pixel -> voxel map
-    renumbered to that order."""
-    order = np.lexsort(v.grid.T[::-1])
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    pv = v.pixel_voxel
-    return v.grid[order], v.counts[order], v.centroids[order], np.where(pv >= 0, rank[np.maximum(pv, 0)], -1)
-
-
 def assert_same_voxels(ours, reference):
-    """FrameVoxels' cloud equals VoxelHasher's: the same cells, pixel counts and pixel -> voxel map, centroids
-    equal (fixed-point sums over the same pixels; float32 division may round differently on a GPU)."""
-    g, c, p, pv = key_order(reference)
-    np.testing.assert_array_equal(ours.grid, g)  # already in key order
-    np.testing.assert_array_equal(ours.counts, c)
-    np.testing.assert_allclose(ours.centroids, p, atol=1e-6, rtol=0)
-    np.testing.assert_array_equal(ours.pixel_voxel, pv)
+    """FrameVoxels' cloud equals VoxelHasher's: the same voxels in the same (first-pixel) order, the same cells,
+    pixel counts, pixel -> voxel map and centroids (fixed-point sums over the same pixels)."""
+    np.testing.assert_array_equal(ours.grid, reference.grid)
+    np.testing.assert_array_equal(ours.counts, reference.counts)
+    np.testing.assert_array_equal(ours.centroids, reference.centroids)
+    np.testing.assert_array_equal(ours.pixel_voxel, reference.pixel_voxel)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -194,26 +183,22 @@ def assert_same_objects(a, b, metres=0.001, pixels=1):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_device_path_same_objects_as_host_path(frame, device):
-    """The pipeline on the device path (on the CPU: FrameVoxels on Warp's CPU device) finds the host path's
-    objects: the same number, centroids within 1 mm, and each object's voxels the same or one apart, boxes within
-    1 mm / 1 pixel where they are the same. The host path's voxels come in hash-slot order, the device path's in
-    key order, and the base regrowth is not quite independent of that order: on learn36 one object gains a
-    base voxel, which moves its box edge by 9 mm (5 pixels)."""
+    """The pipeline on the device path (on the CPU: FrameVoxels on Warp's CPU device) finds exactly the host
+    path's objects: both list the voxels in the same first-pixel order, so RANSAC samples the same points."""
     host = Pipeline(device="cpu").detect(frame)
     dev = Pipeline(device=device, voxels=FrameVoxels(device)).detect(frame)
     assert host.objects, "the bundled frames all have objects"
-    for x, y in match_objects(dev, host):
-        assert np.abs(np.subtract(x.position, y.position)).max() <= 0.001
-        assert abs(x.n_voxels - y.n_voxels) <= 1
-    same = [(x, y) for x, y in match_objects(dev, host) if x.n_voxels == y.n_voxels]
-    assert len(same) >= len(host.objects) - 1
-    assert_same_objects(Detection([x for x, _ in same], None), Detection([y for _, y in same], None))
+    assert [o.n_voxels for o in dev.objects] == [o.n_voxels for o in host.objects]
+    assert_same_objects(dev, host)
+    if device == "cpu":
+        assert [o.to_dict() for o in dev.objects] == [o.to_dict() for o in host.objects]
+        np.testing.assert_array_equal(dev.labels, host.labels)
 
 
 @needs_cuda
-def test_cuda_device_path_equals_cpu_in_key_order(frame):
-    """Where the arithmetic is the same (voxels in key order on both devices) the GPU's objects are the CPU's."""
-    cpu = Pipeline(device="cpu", voxels=FrameVoxels("cpu")).detect(frame)
+def test_cuda_device_path_equals_cpu(frame):
+    """The same voxels in the same order on both devices: the GPU's objects are the CPU's."""
+    cpu = Pipeline(device="cpu").detect(frame)
     pipe = Pipeline(device="cuda:0")
     gpu = pipe.detect(frame)
     assert pipe.device_ms["voxels"] > 0 and pipe.device_ms["cluster"] > 0  # both device stages ran, timed
