@@ -53,20 +53,19 @@ def test_voxel_table_grows_when_full(frame):
     np.testing.assert_array_equal(np.sort(vox.counts), np.sort(ref.counts))
 
 
-def test_key_sorted_compaction_gives_the_same_voxels(frame):
-    """The GPU orders voxels by key (its threads fill the table in a racy order); run on the CPU, that path
-    gives the same voxels as the CPU's slot order, and every pixel the same voxel cell."""
-    cpu = VoxelHasher()(frame.depth, frame.camera.depth, 0.01, stride=2)
+@pytest.mark.parametrize("stride", [1, 2])
+def test_sorted_compaction_gives_the_same_voxels(frame, stride):
+    """The GPU sorts voxels by first pixel (its threads fill the table in a racy order, 16 pixels a run); run on
+    the CPU, that path gives the CPU's voxels (ranked by insertion, one row a run) in the same order, bit for
+    bit: centroids, counts, cells and every pixel's voxel."""
+    cpu = VoxelHasher()(frame.depth, frame.camera.depth, 0.01, stride=stride)
     hasher = VoxelHasher()
-    hasher._sort = True  # the CUDA path
-    gpu = hasher(frame.depth, frame.camera.depth, 0.01, stride=2)
-    assert np.all(np.diff(np.lexsort(gpu.grid.T[::-1])) == 1)  # sorted by cell (the key's order)
-    as_dict = lambda v: {tuple(g): (tuple(c), n) for g, c, n in zip(v.grid.tolist(), v.centroids.tolist(),
-                                                                     v.counts.tolist())}
-    assert as_dict(cpu) == as_dict(gpu)
-    a, b = cpu.pixel_voxel, gpu.pixel_voxel
-    np.testing.assert_array_equal(a >= 0, b >= 0)
-    np.testing.assert_array_equal(cpu.grid[a[a >= 0]], gpu.grid[b[b >= 0]])
+    hasher._sort, hasher._run = True, 16  # the CUDA path
+    gpu = hasher(frame.depth, frame.camera.depth, 0.01, stride=stride)
+    np.testing.assert_array_equal(gpu.grid, cpu.grid)
+    np.testing.assert_array_equal(gpu.counts, cpu.counts)
+    np.testing.assert_array_equal(gpu.centroids, cpu.centroids)
+    np.testing.assert_array_equal(gpu.pixel_voxel, cpu.pixel_voxel)
 
 
 def noisy_plane(rng, normal, d, n=20000, noise=0.003, outliers=0.4):
