@@ -286,11 +286,12 @@ class FrameVoxels:
         self._sums.zero_()
         self._slot_counts.zero_()
         self._n_keys.zero_()
-        self._first_pixel.fill_(kv.NO_PIXEL)
+        if self._cuda:
+            self._first_pixel.fill_(kv.NO_PIXEL)
         wp.launch(kv.hash_pixels, dim=h * -(-w // run),
                   inputs=[self._depth, 1.0 / fx, 1.0 / fy, cx, cy, 1.0 / leaf, min_depth, max_depth, stride, run,
                           self._keys, self._sums, self._slot_counts, self._n_keys, self._pixel_slot,
-                          self._slot_rank, self._first_pixel], device=dev)
+                          self._slot_rank, self._first_pixel, int(self._cuda)], device=dev)
         if not self._cuda:
             wp.launch(kv.finish_voxels_ranked, dim=self._capacity,
                       inputs=[self._keys, self._slot_rank, self._sums, self._slot_counts],

@@ -147,9 +147,10 @@ def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx
                 inv_leaf: float, min_depth: float, max_depth: float, stride: int, run: int,
                 keys: wp.array(dtype=wp.int64), sums: wp.array2d(dtype=wp.int64), counts: wp.array(dtype=wp.int32),
                 n_keys: wp.array(dtype=wp.int32), pixel_slot: wp.array2d(dtype=wp.int32),
-                slot_rank: wp.array(dtype=wp.int32), first_pixel: wp.array(dtype=wp.int32)):
+                slot_rank: wp.array(dtype=wp.int32), first_pixel: wp.array(dtype=wp.int32), track_first: int):
     """Insert every valid pixel's point into its voxel: key, fixed-point coordinate sums and pixel count, the
-    slot's insertion rank and the smallest raster index (v * W + u) of its pixels (pre-fill with NO_PIXEL).
+    slot's insertion rank and, with track_first (where threads race), the smallest raster index (v * W + u) of
+    its pixels (pre-fill with NO_PIXEL).
 
     Each thread walks a run of `run` pixels along a row, where neighbours mostly share a voxel, and adds to
     the table only when the voxel changes. Pixels off the stride grid are left untouched (pre-fill with -1).
@@ -181,7 +182,7 @@ def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx
                 cur_slot, rank = insert_key_ranked(keys, key, n_keys)
                 if rank >= 0:
                     slot_rank[cur_slot] = rank
-                if cur_slot >= 0:
+                if track_first != 0 and cur_slot >= 0:
                     wp.atomic_min(first_pixel, cur_slot, v * width + u)
                 sx = wp.int64(0)
                 sy = wp.int64(0)

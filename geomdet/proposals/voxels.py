@@ -62,7 +62,7 @@ def raster_bits(pixels: int) -> int:
 class VoxelTable:
     """A voxel hash table on a device: per slot the key, fixed-point point sums and pixel count, plus the slot ->
     voxel map and compaction scratch; with `ordered`, also per slot its insertion rank and first pixel (raster
-    index) for the canonical voxel order. Capacities are powers of two; buffers change only with the capacity."""
+    index) for the canonical voxel order (the inserting launch resets the first pixels where it uses them). Capacities are powers of two; buffers change only with the capacity."""
 
     def __init__(self, device: str, capacity: int, smallest: int = 1 << 10, largest: int | None = None,
                  ordered: bool = False):
@@ -100,8 +100,6 @@ class VoxelTable:
             self.sums.zero_()
             self.counts.zero_()
             self.n_keys.zero_()
-            if self._ordered:
-                self.first_pixel.fill_(kv.NO_PIXEL)
             insert()
             n, overflow = (int(x) for x in self.n_keys.numpy())
             if overflow == 0 and 2 * n <= self.capacity:
@@ -168,11 +166,16 @@ class VoxelHasher:
         i = intrinsics
         table = self._table
         run = min(self._run, d.shape[1])
-        n = table.fill(lambda: wp.launch(
-            kv.hash_pixels, dim=d.shape[0] * -(-d.shape[1] // run),
-            inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / float(leaf), float(min_depth), float(max_depth),
-                    int(stride), run, table.keys, table.sums, table.counts, table.n_keys, pixel_slot,
-                    table.slot_rank, table.first_pixel], device=dev))
+
+        def insert() -> None:
+            if self._sort:
+                table.first_pixel.fill_(kv.NO_PIXEL)
+            wp.launch(kv.hash_pixels, dim=d.shape[0] * -(-d.shape[1] // run),
+                      inputs=[d, 1.0 / i.fx, 1.0 / i.fy, i.cx, i.cy, 1.0 / float(leaf), float(min_depth),
+                              float(max_depth), int(stride), run, table.keys, table.sums, table.counts, table.n_keys,
+                              pixel_slot, table.slot_rank, table.first_pixel, int(self._sort)], device=dev)
+
+        n = table.fill(insert)
         centroids = wp.empty(n, dtype=wp.vec3, device=dev)
         counts = wp.empty(n, dtype=wp.int32, device=dev)
         grid = wp.empty(n, dtype=wp.vec3i, device=dev)
