@@ -62,7 +62,8 @@ def raster_bits(pixels: int) -> int:
 class VoxelTable:
     """A voxel hash table on a device: per slot the key, fixed-point point sums and pixel count, plus the slot ->
     voxel map and compaction scratch; with `ordered`, also per slot its insertion rank and first pixel (raster
-    index) for the canonical voxel order (the inserting launch resets the first pixels where it uses them). Capacities are powers of two; buffers change only with the capacity."""
+    index) for the canonical voxel order (the insert callable resets the first pixels where it records them).
+    Capacities are powers of two; buffers change only with the capacity."""
 
     def __init__(self, device: str, capacity: int, smallest: int = 1 << 10, largest: int | None = None,
                  ordered: bool = False):
