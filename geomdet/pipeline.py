@@ -8,7 +8,8 @@ import numpy as np
 import warp as wp
 
 from .config import ProposalConfig
-from .device_path import FrameVoxels
+from .device_path import DeviceVoxelCloud, FrameVoxels
+from .device_stages import BandStage, device_object_pixels, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
@@ -76,11 +77,19 @@ class Pipeline:
         if voxels is None:
             voxels = FrameVoxels(self.device) if wp.get_device(self.device).is_cuda else VoxelHasher(self.device)
         self._hasher = voxels
+        self._cluster_device_ms: float | None = None
+        self._band = BandStage(self.device)  # used where the voxel stage keeps the voxels on the device
 
     @property
     def voxel_device_ms(self) -> float | None:
         """Device time (ms) of the last frame's voxel stage where the stage measures it (FrameVoxels on a GPU)."""
         return getattr(self._hasher, "device_ms", None)
+
+    @property
+    def device_ms(self) -> dict[str, float | None]:
+        """Device time (ms, CUDA events) of the last frame's device-resident stages: the voxels and the band /
+        clusters / records (geomdet.device_stages); None where not measured (the CPU, a frame that ended early)."""
+        return {"voxels": self.voxel_device_ms, "cluster": self._cluster_device_ms}
 
     def warmup(self) -> None:
         """Preload the kernels for this pipeline's device."""
@@ -88,7 +97,19 @@ class Pipeline:
 
     def detect(self, frame: Frame) -> Detection:
         """Find the objects standing on the supporting plane of one frame."""
+        work = getattr(self._hasher, "work", None)
+        if work is None:
+            return self._detect(frame)
+        v = self.config.voxels  # a device-resident voxel stage captures its graph before the frame's work
+        self._hasher.prepare(frame.depth.shape, frame.camera.depth, v.leaf_size, v.min_depth, v.max_depth,
+                             v.pixel_stride)
+        with work.shared():
+            return self._detect(frame)
+
+    def _detect(self, frame: Frame) -> Detection:
+        """The stages of `detect`, in order."""
         cfg, device, timer = self.config, self.device, StageTimer()
+        self._cluster_device_ms = None
         leaf, floor, top = cfg.voxels.leaf_size, cfg.cut_height, cfg.band.max_height
 
         voxels = voxelize(self._hasher, frame.depth, frame.camera.depth, cfg.voxels)
@@ -105,15 +126,20 @@ class Pipeline:
         plane = Plane(tuple(float(x) for x in fit.normal), float(fit.d), int(fit.inliers.sum()))
         if not support.qualified:
             return timer.empty(frame, plane, "nothing stands on the plane")
-        heights = fit.height(points)
-        keep = height_band(heights, in_ws, fit.inliers, floor, top)
         region = table_region(support.footprint, cfg.filters) if cfg.filters.enabled else None
-        if region is not None:
-            keep = within_reach(points, keep, region)
-        root = cluster_voxels(voxels, keep, cfg.cluster.tolerance, device, cfg.cluster.max_dense_cells)
-        objects, extents = filter_objects(points, root, fit, region, cfg.cluster, cfg.filters, top, leaf)
+        if isinstance(voxels, DeviceVoxelCloud):  # band, reach, components, records and bases on the device
+            band = self._band(voxels, in_ws, fit, region, floor, top, cfg.bases, cfg.cluster)
+            heights, root, base, self._cluster_device_ms = band.heights, band.root, band.base, band.device_ms
+            objects, extents = filter_records(band, fit, region, cfg.filters, top, leaf)
+        else:
+            heights = fit.height(points)
+            keep = height_band(heights, in_ws, fit.inliers, floor, top)
+            if region is not None:
+                keep = within_reach(points, keep, region)
+            root = cluster_voxels(voxels, keep, cfg.cluster.tolerance, device, cfg.cluster.max_dense_cells)
+            objects, extents = filter_objects(points, root, fit, region, cfg.cluster, cfg.filters, top, leaf)
+            base = base_candidates(heights, in_ws, keep, floor, cfg.bases)
         timer.lap("cluster")
-        base = base_candidates(heights, in_ws, keep, floor, cfg.bases)
         base, grid = bases_and_grid(voxels, objects, base, cfg.bases, cfg.cluster.max_dense_cells, device)
         if grid is None and objects:
             timer.warnings.append("objects span too large a box for the dense grid: not split, bases not regrown")
@@ -138,8 +164,12 @@ class Pipeline:
             return timer.empty(frame, plane)
         if base is not None:
             objects = grow_objects(voxels, objects, base, cfg.bases.steps, device, grid)
-        stats = object_pixels(frame.depth, frame.camera, voxels, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
-                              device)
+        if isinstance(voxels, DeviceVoxelCloud):  # the depth image is already on the device
+            stats = device_object_pixels(voxels, frame.camera, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
+                                         device)
+        else:
+            stats = object_pixels(frame.depth, frame.camera, voxels, objects, cfg.voxels.min_depth,
+                                  cfg.voxels.max_depth, device)
         if cfg.masks.fill_holes:
             stats = fill_object_holes(stats, frame.depth, frame.camera, cfg.voxels.min_depth, cfg.voxels.max_depth,
                                       max_hole_fraction=cfg.masks.max_hole_fraction, max_behind=cfg.masks.max_behind)

@@ -8,12 +8,21 @@ import pytest
 import warp as wp
 
 from geomdet import CameraModel, Intrinsics, load_png_pair
-from geomdet.proposals.cluster import cluster_voxels
-from geomdet.pipeline import Pipeline
-from geomdet.result import Detection
-from geomdet.proposals.plane import segment_plane
+from geomdet.config import ProposalConfig
 from geomdet.device_path import FrameVoxels
-from geomdet.proposals.voxels import VoxelHasher
+from geomdet.device_stages import band_clusters, filter_records, record_extent
+from geomdet.frame import Frame
+from geomdet.pipeline import Pipeline
+from geomdet.proposals.bases import base_candidates
+from geomdet.proposals.cluster import cluster_voxels, components_to_clusters
+from geomdet.proposals.filters import filter_objects, table_region, within_reach
+from geomdet.proposals.height_band import height_band
+from geomdet.proposals.objects import table_extent
+from geomdet.proposals.plane import segment_plane, support_plane
+from geomdet.proposals.voxels import VoxelCloud, VoxelHasher, voxelize
+from geomdet.proposals.workspace import workspace_mask
+from geomdet.result import Detection
+from scenes import KINECT, Scene, render
 
 wp.init()
 CUDA = bool(wp.get_cuda_device_count())
@@ -96,24 +105,13 @@ def test_batch_cuda_equals_cpu(samples):
             np.testing.assert_allclose(x.position, y.position, atol=1e-6)
 
 
-def key_order(v):
-    """A cloud's voxels in key order (VoxelHasher on the CPU gives them in slot order) and the pixel -> voxel map
-    renumbered to that order."""
-    order = np.lexsort(v.grid.T[::-1])
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    pv = v.pixel_voxel
-    return v.grid[order], v.counts[order], v.centroids[order], np.where(pv >= 0, rank[np.maximum(pv, 0)], -1)
-
-
 def assert_same_voxels(ours, reference):
-    """FrameVoxels' cloud equals VoxelHasher's: the same cells, pixel counts and pixel -> voxel map, centroids
-    equal (fixed-point sums over the same pixels; float32 division may round differently on a GPU)."""
-    g, c, p, pv = key_order(reference)
-    np.testing.assert_array_equal(ours.grid, g)  # already in key order
-    np.testing.assert_array_equal(ours.counts, c)
-    np.testing.assert_allclose(ours.centroids, p, atol=1e-6, rtol=0)
-    np.testing.assert_array_equal(ours.pixel_voxel, pv)
+    """FrameVoxels' cloud equals VoxelHasher's: the same voxels in the same (first-pixel) order, the same cells,
+    pixel counts, pixel -> voxel map and centroids (fixed-point sums over the same pixels)."""
+    np.testing.assert_array_equal(ours.grid, reference.grid)
+    np.testing.assert_array_equal(ours.counts, reference.counts)
+    np.testing.assert_array_equal(ours.centroids, reference.centroids)
+    np.testing.assert_array_equal(ours.pixel_voxel, reference.pixel_voxel)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -185,27 +183,25 @@ def assert_same_objects(a, b, metres=0.001, pixels=1):
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_device_path_same_objects_as_host_path(frame, device):
-    """The pipeline on the device path (on the CPU: FrameVoxels on Warp's CPU device) finds the host path's
-    objects: the same number, centroids within 1 mm, and each object's voxels the same or one apart, boxes within
-    1 mm / 1 pixel where they are the same. The host path's voxels come in hash-slot order, the device path's in
-    key order, and the base regrowth is not quite independent of that order: on learn36 one object gains a
-    base voxel, which moves its box edge by 9 mm (5 pixels)."""
+    """The pipeline on the device path (on the CPU: FrameVoxels on Warp's CPU device) finds exactly the host
+    path's objects: both list the voxels in the same first-pixel order, so RANSAC samples the same points."""
     host = Pipeline(device="cpu").detect(frame)
     dev = Pipeline(device=device, voxels=FrameVoxels(device)).detect(frame)
     assert host.objects, "the bundled frames all have objects"
-    for x, y in match_objects(dev, host):
-        assert np.abs(np.subtract(x.position, y.position)).max() <= 0.001
-        assert abs(x.n_voxels - y.n_voxels) <= 1
-    same = [(x, y) for x, y in match_objects(dev, host) if x.n_voxels == y.n_voxels]
-    assert len(same) >= len(host.objects) - 1
-    assert_same_objects(Detection([x for x, _ in same], None), Detection([y for _, y in same], None))
+    assert [o.n_voxels for o in dev.objects] == [o.n_voxels for o in host.objects]
+    assert_same_objects(dev, host)
+    if device == "cpu":
+        assert [o.to_dict() for o in dev.objects] == [o.to_dict() for o in host.objects]
+        np.testing.assert_array_equal(dev.labels, host.labels)
 
 
 @needs_cuda
-def test_cuda_device_path_equals_cpu_in_key_order(frame):
-    """Where the arithmetic is the same (voxels in key order on both devices) the GPU's objects are the CPU's."""
-    cpu = Pipeline(device="cpu", voxels=FrameVoxels("cpu")).detect(frame)
-    gpu = Pipeline(device="cuda:0").detect(frame)
+def test_cuda_device_path_equals_cpu(frame):
+    """The same voxels in the same order on both devices: the GPU's objects are the CPU's."""
+    cpu = Pipeline(device="cpu").detect(frame)
+    pipe = Pipeline(device="cuda:0")
+    gpu = pipe.detect(frame)
+    assert pipe.device_ms["voxels"] > 0 and pipe.device_ms["cluster"] > 0  # both device stages ran, timed
     assert [o.n_voxels for o in gpu.objects] == [o.n_voxels for o in cpu.objects]
     assert [o.n_points for o in gpu.objects] == [o.n_points for o in cpu.objects]
     assert [o.box for o in gpu.objects] == [o.box for o in cpu.objects]
@@ -254,6 +250,256 @@ def test_device_path_in_threads(samples):
     for r in results:
         assert r == alone * 3
     assert all(w._hasher.graph_error is None for w in workers)
+
+
+SCENES = {  # the synthetic check set: box-world tables (analytic depth, 1.5 mm noise) seen from three sides
+    "boxes": (Scene(boxes=[((-0.25, -0.1, 0.0), (-0.1, 0.05, 0.12)), ((0.05, -0.05, 0.0), (0.2, 0.1, 0.2))],
+                    cylinders=[(0.0, 0.2, 0.04, 0.15)]), (0.0, -0.7, 0.5), (0, 0, 0)),
+    "wall": (Scene(boxes=[((-0.1, -0.05, 0.0), (0.05, 0.05, 0.1))], wall_y=0.45), (0.3, -0.8, 0.6), (0, 0.1, 0)),
+    "floor": (Scene(table=(0.6, 0.5), boxes=[((-0.15, -0.1, 0.0), (-0.05, 0.0, 0.15)),
+                                             ((0.05, 0.0, 0.0), (0.15, 0.12, 0.1))]), (0.0, -1.9, 1.3),
+              (0.0, 0.0, -0.3)),
+    "row": (Scene(boxes=[((x, 0.0, 0.0), (x + 0.06, 0.06, 0.08)) for x in (-0.3, -0.15, 0.0, 0.15)]),
+            (-0.3, -0.9, 0.45), (0, 0, 0)),
+}
+
+
+@pytest.fixture(scope="module", params=NAMES + list(SCENES))
+def check_frame(request, samples):
+    """The bundled frames and the synthetic check set."""
+    if request.param in SCENES:
+        scene, eye, target = SCENES[request.param]
+        return Frame.from_arrays(render(scene, eye, target, KINECT, noise_m=0.0015), None, CameraModel(KINECT))
+    cam = CameraModel.load(samples / "camera.json")
+    return load_png_pair(samples / f"{request.param}-color.png", samples / f"{request.param}-depth.png", cam)
+
+
+class HostStagesOn:
+    """FrameVoxels' voxels handed on as a plain VoxelCloud, so that the pipeline runs its host stages on the
+    device path's voxels (the same voxels in the same order)."""
+
+    def __init__(self, device):
+        self.voxels = FrameVoxels(device)
+
+    def __call__(self, *args, **kwargs):
+        v = self.voxels(*args, **kwargs)
+        return VoxelCloud(v.centroids, v.counts, v.grid, v.leaf, v.slot_voxel, v.pixel_slot, v.wp_centroids,
+                          v.wp_grid, v.wp_keys, v.wp_slot_voxel, v.wp_pixel_slot)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_stages_equal_host_stages(check_frame, device):
+    """Band, reach, base candidates, components and cluster records on the device buffers (geomdet.device_stages)
+    equal the host stages over the same voxels: the same masks and labels exactly, records equal to numpy's
+    over each cluster's voxels (fixed-point sums: centroids within 1e-6 m, covariances within 1e-10 m^2)."""
+    cfg = ProposalConfig()
+    floor, top, leaf = cfg.cut_height, cfg.band.max_height, cfg.voxels.leaf_size
+    v = voxelize(FrameVoxels(device), check_frame.depth, check_frame.camera.depth, cfg.voxels)
+    pts = v.centroids
+    ws = workspace_mask(pts, cfg.workspace)
+    support = support_plane(pts, v.counts, ws, floor, top, leaf, cfg.plane, cfg.support, device)
+    assert support is not None and support.qualified
+    fit = support.fit
+    region = table_region(support.footprint, cfg.filters)
+    heights = fit.height(pts)
+    keep = within_reach(pts, height_band(heights, ws, fit.inliers, floor, top), region)
+    root = cluster_voxels(v, keep, cfg.cluster.tolerance, device, cfg.cluster.max_dense_cells)
+    band = band_clusters(v, ws, fit, region, floor, top, cfg.bases, cfg.cluster, device)
+    np.testing.assert_allclose(band.heights, heights, atol=1e-6, rtol=0)
+    np.testing.assert_array_equal(band.keep, keep)
+    np.testing.assert_array_equal(band.root, root)
+    np.testing.assert_array_equal(band.base, base_candidates(heights, ws, keep, floor, cfg.bases))
+    clusters = components_to_clusters(root, cfg.cluster.min_voxels, cfg.cluster.max_voxels)
+    assert clusters, "every check frame has objects"
+    mine = band.clusters()
+    assert len(mine) == len(clusters) and all(np.array_equal(a, b) for a, b in zip(mine, clusters))
+    r = band.records
+    for c, k in zip(clusters, r.largest_first()):
+        p = pts[c].astype(np.float64)
+        assert r.counts[k] == len(c) and r.first[k] == c.min()
+        np.testing.assert_allclose(r.centroids[k], p.mean(axis=0), atol=1e-6, rtol=0)
+        np.testing.assert_allclose(r.covariances[k], np.cov(p.T, bias=True), atol=1e-10, rtol=0)
+        np.testing.assert_array_equal(r.grid_min[k], v.grid[c].min(axis=0))
+        np.testing.assert_array_equal(r.grid_max[k], v.grid[c].max(axis=0))
+        assert r.on_table[k] == region.on_table.contains(pts[c]).sum()
+        assert r.inner[k] == region.inner.contains(pts[c]).sum()
+        extent, thickness, alignment = table_extent(pts[c], fit)
+        ours = record_extent(r, k, fit)
+        np.testing.assert_allclose(ours[0], extent, atol=1e-6, rtol=0)
+        assert abs(ours[1] - thickness) < 1e-6 and abs(ours[2] - alignment) < 1e-6
+    objects, extents = filter_records(band, fit, region, cfg.filters, top, leaf)
+    ref, ref_extents = filter_objects(pts, root, fit, region, cfg.cluster, cfg.filters, top, leaf)
+    assert [len(o) for o in objects] == [len(o) for o in ref]
+    assert all(np.array_equal(a, b) for a, b in zip(objects, ref))
+    np.testing.assert_allclose(np.reshape(extents, (-1, 3)), np.reshape(ref_extents, (-1, 3)), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_band_stage_reuses_its_buffers(samples, device):
+    """One BandStage over frames of fewer and more voxels (buffers reused, reset per frame, grown once) gives
+    each frame what fresh buffers give."""
+    from dataclasses import fields
+
+    from geomdet.device_stages import BandStage
+
+    cfg = ProposalConfig()
+    floor, top, leaf = cfg.cut_height, cfg.band.max_height, cfg.voxels.leaf_size
+    cam = CameraModel.load(samples / "camera.json")
+    full = [load_png_pair(samples / f"{n}-color.png", samples / f"{n}-depth.png", cam) for n in NAMES[:3]]
+    stage, voxels = BandStage(device), FrameVoxels(device)
+    for f in [half_frame(full[0])] + full + [half_frame(full[1])]:
+        v = voxelize(voxels, f.depth, f.camera.depth, cfg.voxels)
+        ws = workspace_mask(v.centroids, cfg.workspace)
+        support = support_plane(v.centroids, v.counts, ws, floor, top, leaf, cfg.plane, cfg.support, device)
+        region = table_region(support.footprint, cfg.filters)
+        a = stage(v, ws, support.fit, region, floor, top, cfg.bases, cfg.cluster)
+        b = band_clusters(v, ws, support.fit, region, floor, top, cfg.bases, cfg.cluster, device)
+        for name in ("heights", "root", "base", "cluster"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert len(a.records.counts) > 0
+        for fld in fields(a.records):
+            np.testing.assert_array_equal(getattr(a.records, fld.name), getattr(b.records, fld.name))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("paper", [False, True])
+def test_device_stages_pipeline_equals_host_stages(check_frame, device, paper):
+    """The pipeline on the device path (device stages after the support plane, the object pixels gathered from
+    the depth image already on the device) gives exactly the objects and label image of its host stages over
+    the same voxels; extents within 1e-6 m (fixed-point moments). Also with the paper's configuration (no
+    support rule, no filters, bases, split or merge)."""
+    cfg = ProposalConfig.paper() if paper else ProposalConfig()
+    dev = Pipeline(cfg, device=device, voxels=FrameVoxels(device)).detect(check_frame)
+    host = Pipeline(cfg, device=device, voxels=HostStagesOn(device)).detect(check_frame)
+    assert host.objects or paper
+    a, b = [o.to_dict() for o in dev.objects], [o.to_dict() for o in host.objects]
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x.pop("extent"), y.pop("extent"), atol=1e-6, rtol=0)
+        np.testing.assert_allclose(x.pop("height"), y.pop("height"), atol=1e-5, rtol=0)  # rounded to 10 um
+    assert a == b
+    np.testing.assert_array_equal(dev.labels, host.labels)
+
+
+def test_device_work_capture_excludes_frames(monkeypatch):
+    """DeviceWork: a capture waits for the frames in flight and holds new ones back until it ends; a thread's
+    shared work is re-entrant, cannot start a capture, and every wait ends (TimeoutError) when the device stays
+    busy."""
+    import threading
+    import time
+
+    from geomdet import device_path
+    from geomdet.device_path import DeviceWork
+
+    work = DeviceWork()
+    order, in_frame, release = [], threading.Event(), threading.Event()
+
+    def frame():
+        with work.shared():
+            with work.shared():  # re-entrant
+                in_frame.set()
+                release.wait(10)
+                order.append("frame")
+
+    def capture():
+        with work.exclusive():
+            order.append("capture")
+
+    def late_frame():
+        with work.shared():
+            order.append("late frame")
+
+    t1 = threading.Thread(target=frame)
+    t1.start()
+    assert in_frame.wait(10)
+    t2 = threading.Thread(target=capture)
+    t2.start()
+    time.sleep(0.2)  # the capture now waits for the frame in flight ...
+    t3 = threading.Thread(target=late_frame)
+    t3.start()
+    time.sleep(0.2)  # ... and a new frame waits behind the capture
+    assert order == []
+    release.set()
+    for t in (t1, t2, t3):
+        t.join(10)
+        assert not t.is_alive()
+    assert order == ["frame", "capture", "late frame"]
+    with work.shared():
+        with pytest.raises(RuntimeError, match="inside a frame"):
+            with work.exclusive():
+                pass
+    monkeypatch.setattr(device_path, "CAPTURE_WAIT_S", 0.2)
+    hold, held = threading.Event(), threading.Event()
+
+    def holder():
+        with work.shared():
+            held.set()
+            hold.wait(10)
+
+    t = threading.Thread(target=holder)
+    t.start()
+    assert held.wait(10)
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match="busy"):
+        with work.exclusive():
+            pass
+    assert time.monotonic() - t0 < 5
+    hold.set()
+    t.join(10)
+    with work.exclusive():  # free again
+        pass
+
+
+def half_frame(f):
+    """A frame at half resolution (every other depth pixel, intrinsics halved; no colour)."""
+    i = f.camera.depth
+    half = Intrinsics(i.width // 2, i.height // 2, i.fx / 2, i.fy / 2, (i.cx - 0.5) / 2, (i.cy - 0.5) / 2)
+    return Frame.from_arrays(np.ascontiguousarray(f.depth[::2, ::2]), None, CameraModel(half))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_path_threads_capture_while_others_work(samples, device):
+    """Pipelines in two threads whose voxel graphs are captured anew every frame (frame shapes alternate) while
+    the other thread's stages run: Warp's current stream and capture state are per device, not per thread, so
+    a capture must not record another thread's launches. Each frame's objects are those of a pipeline alone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from geomdet.cli.bench import load_frames
+
+    full = load_frames(samples, CameraModel.load(samples / "camera.json"))[:3]
+    frames = [g for f in full for g in (f, half_frame(f))]
+    alone = [[o.to_dict() for o in Pipeline(device=device, voxels=FrameVoxels(device, graphs=True)).detect(f).objects]
+             for f in frames]
+    workers = [Pipeline(device=device, voxels=FrameVoxels(device, graphs=True)) for _ in range(2)]
+
+    def run(k):
+        return [[o.to_dict() for o in workers[k].detect(f).objects] for f in frames * 2]
+
+    with ThreadPoolExecutor(2) as pool:
+        results = list(pool.map(run, range(2)))
+    for r in results:
+        assert r == alone * 2
+    assert all(w._hasher.graph_error is None and w._hasher.graphs for w in workers)
+
+
+@pytest.mark.slow
+def test_bench_device_path_times_host_path_beside_it():
+    """`geomdet bench --device-path` (on a GPU: --device cuda:0) runs the device path and the host path in one
+    process: per-stage medians of both and their ratios, and the device times where it measures them."""
+    import json
+    import subprocess
+    import sys
+
+    device = "cuda:0" if CUDA else "cpu"
+    p = subprocess.run([sys.executable, "-m", "geomdet.cli", "bench", "--device", device, "--device-path",
+                        "--repeat", "1", "--no-open3d", "--json"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["device"] == device and r["host_cpu_ms"]["total"] > 0 and r["geomdet_ms"]["cluster"] > 0
+    assert r["host_cpu_ratio"]["total"] == pytest.approx(r["host_cpu_ms"]["total"] / r["geomdet_ms"]["total"])
+    if CUDA:
+        assert r["device_voxels_ms"] > 0 and r["device_cluster_ms"] > 0 and r["voxel_graph"]
+    else:
+        assert r["device_voxels_ms"] is None and r["device_cluster_ms"] is None
 
 
 BOXES = [[10, 20, 200, 300], [100, 100, 130, 140], [300, 200, 364, 264], [0, 0, 640, 480], [50, 60, 51, 61],
