@@ -84,6 +84,32 @@ def dilate(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask
 
 
 @wp.kernel
+def dilate_pair(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), a_in: wp.array(dtype=wp.int32),
+                b_in: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32),
+                a_out: wp.array(dtype=wp.int32), b_out: wp.array(dtype=wp.int32)):
+    """`dilate` of two masks in one pass over the neighbourhoods (the creases and the voxels behind depth edges):
+    a_out and b_out (starting at 0) are a_in and b_in grown by one cell over the voxels listed in index."""
+    i = index[wp.tid()]
+    a = a_in[i]
+    b = b_in[i]
+    if a == 0 or b == 0:
+        g = grid[i] - origin
+        lo = window_lo(g, 1)
+        hi = window_hi(dense, g, 1)
+        for x in range(lo[0], hi[0] + 1):
+            for y in range(lo[1], hi[1] + 1):
+                for z in range(lo[2], hi[2] + 1):
+                    j = dense[x, y, z]
+                    if j >= 0:
+                        if a_in[j] != 0:
+                            a = 1
+                        if b_in[j] != 0:
+                            b = 1
+    a_out[i] = a
+    b_out[i] = b
+
+
+@wp.kernel
 def erode(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask_in: wp.array(dtype=wp.int32),
           keep: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int,
           mask_out: wp.array(dtype=wp.int32)):

@@ -136,11 +136,16 @@ def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, ind
     if not inner.any():
         return inner
     core = mask_to_warp(inner, device)
+    count = int(inner.sum())
     for _ in range(reach + int(cfg.patch_grow)):
         grown = wp.zeros(n, dtype=wp.int32, device=device)
         wp.launch(ks.dilate_within, dim=index.shape[0], inputs=[index, voxels.wp_grid, core, crease, origin, dense],
                   outputs=[grown], device=device)
         core = grown
+        grown_count = int(np.count_nonzero(core.numpy()))
+        if grown_count == count:
+            break  # nothing grew: the patches fill their creases, and further steps would change nothing
+        count = grown_count
     return core.numpy() != 0
 
 
@@ -165,6 +170,24 @@ def _dilate(mask: wp.array, index: wp.array, voxels: VoxelCloud, origin, dense, 
     wp.launch(ks.dilate, dim=index.shape[0], inputs=[index, voxels.wp_grid, mask, origin, dense], outputs=[grown],
               device=device)
     return grown
+
+
+def _relabel_without(voxels: VoxelCloud, label: np.ndarray, drop: np.ndarray, tolerance: float, grid: tuple,
+                     device: str) -> np.ndarray:
+    """Component labels (as `link_components`) once the voxels in `drop` are removed from the components
+    `label`: only the components that lose a voxel are labelled again (the others, and their smallest members,
+    stay as they are; a voxel's neighbours within `tolerance` lie in its own component)."""
+    if not drop.any():
+        return label.copy()
+    hit = np.zeros(len(label) + 1, dtype=bool)
+    hit[label[drop]] = True
+    touched = hit[label] & (label >= 0)  # index -1 (not labelled) maps to hit[-1], always False
+    out = np.where(touched, -1, label).astype(np.int32)
+    touched &= ~drop
+    if touched.any():
+        relabelled = link_components(voxels, touched, tolerance, grid, device)
+        out[touched] = relabelled[touched]
+    return out
 
 
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
@@ -201,9 +224,13 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     if depth is not None and cfg.edge_jump > 0:
         edge = _behind_edges(voxels, wp_keep, depth, stride, cfg.edge_jump, device)
     for _ in range(cfg.crease_dilation):
-        crease = _dilate(crease, index, voxels, origin, dense, device)
-        if edge is not None:
-            edge = _dilate(edge, index, voxels, origin, dense, device)
+        if edge is None:
+            crease = _dilate(crease, index, voxels, origin, dense, device)
+            continue
+        grown = wp.zeros(n, dtype=wp.int32, device=device), wp.zeros(n, dtype=wp.int32, device=device)
+        wp.launch(ks.dilate_pair, dim=index.shape[0], inputs=[index, voxels.wp_grid, crease, edge, origin, dense],
+                  outputs=list(grown), device=device)
+        crease, edge = grown
     cut = keep & (crease.numpy() != 0)
     if not cut.any() and edge is None:
         return root
@@ -217,12 +244,17 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     before = None
     if edge is not None:
         before = link_components(voxels, keep & ~cut, tolerance, grid, device)
-        behind = keep & (edge.numpy() != 0)
-        cut |= behind if patches is None else behind & ~patches  # behind a bowl's rim: its own inside
-    label = link_components(voxels, keep & ~cut, tolerance, grid, device)
+        behind = keep & (edge.numpy() != 0) & ~cut
+        if patches is not None:
+            behind &= ~patches  # behind a bowl's rim: its own inside
+        label = _relabel_without(voxels, before, behind, tolerance, grid, device)
+        cut |= behind
+    else:
+        label = link_components(voxels, keep & ~cut, tolerance, grid, device)
     small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
     label[(label >= 0) & small[np.maximum(label, 0)]] = -1
-    label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
+    if (keep & (label < 0)).any():
+        label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
     lost = np.flatnonzero(keep & (label < 0))
     if len(lost):
         # voxels no piece reached join the largest piece of their cluster, or keep the cluster if none survived
