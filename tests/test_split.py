@@ -225,3 +225,79 @@ def test_the_edge_kernel_marks_what_the_numpy_definition_does(samples, name):
         got = _behind_edges(voxels, mask_to_warp(keep, "cpu"), frame.depth, 2, 0.04, "cpu")
         assert expected.sum() > 0
         np.testing.assert_array_equal(got.numpy() != 0, expected)
+
+
+def components_oracle(voxels, keep, tolerance):
+    """Component label (smallest member index, -1 not kept) over kept voxels whose centroids are within
+    `tolerance` metres and whose cells are within ceil(tolerance / leaf) cells of each other (scipy)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    index = np.flatnonzero(keep)
+    pairs = cKDTree(voxels.centroids[index].astype(np.float64)).query_pairs(tolerance, output_type="ndarray")
+    reach = int(np.ceil(tolerance / voxels.leaf - 1e-9))
+    near = np.abs(voxels.grid[index[pairs[:, 0]]] - voxels.grid[index[pairs[:, 1]]]).max(axis=1) <= reach
+    pairs = pairs[near]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(index), len(index)))
+    _, comp = connected_components(graph, directed=False)
+    smallest = np.full(comp.max() + 1, len(voxels))
+    np.minimum.at(smallest, comp, index)
+    label = np.full(len(voxels), -1)
+    label[index] = smallest[comp]
+    return label
+
+
+@pytest.mark.parametrize("name", ["learn0", "learn36"])
+def test_relabelling_only_the_pieces_that_lose_voxels_matches_a_full_labelling(samples, name):
+    """The split's second labelling (after the depth-edge cut) labels again only the pieces that lose voxels: on
+    bundled real frames, with 3 % of the voxels (or one piece's worth) dropped, it equals a labelling of
+    everything left from scratch (scipy connected components within the cluster tolerance)."""
+    from geomdet.proposals.cluster import dense_grid, link_components
+    from geomdet.proposals.split import _relabel_without
+    from geomdet.proposals.voxels import VoxelHasher, voxelize
+
+    frame, _ = labelled_frame(samples, name)
+    cfg = ProposalConfig()
+    voxels = voxelize(VoxelHasher(), frame.depth, frame.camera.depth, cfg.voxels)
+    rng = np.random.default_rng(0)
+    keep = rng.random(len(voxels)) < 0.5
+    grid = dense_grid(voxels, keep, 10 ** 9)
+    tol = cfg.cluster.tolerance
+    before = link_components(voxels, keep, tol, grid, "cpu")
+    np.testing.assert_array_equal(before, components_oracle(voxels, keep, tol))
+    for drop in (keep & (rng.random(len(voxels)) < 0.03), before == np.bincount(before[keep]).argmax()):
+        got = _relabel_without(voxels, before, drop, tol, grid, "cpu")
+        np.testing.assert_array_equal(got, components_oracle(voxels, keep & ~drop, tol))
+        assert len(np.unique(got[got >= 0])) != len(np.unique(before[before >= 0])) or not drop.any()
+
+
+def test_one_pass_dilates_both_masks_as_the_neighbourhood_definition_does(samples):
+    """`dilate_pair` grows two masks (creases, voxels behind depth edges) by one cell over the kept voxels,
+    each exactly as the 26-neighbourhood over grid cells says (numpy oracle), on a bundled real frame."""
+    import warp as wp
+    from scipy.spatial import cKDTree
+
+    from geomdet.kernels import split as ks
+    from geomdet.proposals.cluster import dense_grid
+    from geomdet.proposals.voxels import VoxelHasher, voxelize
+    from geomdet.warp_arrays import index_to_warp, mask_to_warp
+
+    frame, _ = labelled_frame(samples, "learn0")
+    voxels = voxelize(VoxelHasher(), frame.depth, frame.camera.depth, ProposalConfig().voxels)
+    rng = np.random.default_rng(1)
+    keep = rng.random(len(voxels)) < 0.7
+    a, b = keep & (rng.random(len(voxels)) < 0.02), keep & (rng.random(len(voxels)) < 0.1)
+    origin, dense = dense_grid(voxels, np.ones(len(voxels), bool), 10 ** 9)
+    out = [wp.zeros(len(voxels), dtype=wp.int32), wp.zeros(len(voxels), dtype=wp.int32)]
+    index = np.flatnonzero(keep)
+    wp.launch(ks.dilate_pair, dim=len(index), inputs=[index_to_warp(index, "cpu"), voxels.wp_grid,
+                                                      mask_to_warp(a, "cpu"), mask_to_warp(b, "cpu"), origin, dense],
+              outputs=out, device="cpu")
+    tree = cKDTree(voxels.grid.astype(np.float64))
+    for mask, got in zip((a, b), out):
+        expected = np.zeros(len(voxels), bool)
+        for i in index:
+            expected[i] = mask[tree.query_ball_point(voxels.grid[i].astype(np.float64), 1.0, p=np.inf)].any()
+        assert expected.sum() > mask.sum()
+        np.testing.assert_array_equal(got.numpy() != 0, expected)
