@@ -31,7 +31,8 @@ def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
         threshold = threshold_at_reference * (c[2] / reference_depth) * (c[2] / reference_depth)
     n = int(0)
     s = wp.vec3(0.0, 0.0, 0.0)
-    cov = wp.mat33(0.0)
+    diagonal = wp.vec3(0.0, 0.0, 0.0)  # the covariance's six distinct sums (it is symmetric)
+    off = wp.vec3(0.0, 0.0, 0.0)  # xy, xz, yz
     lo = window_lo(g, reach)
     hi = window_hi(dense, g, reach)
     for x in range(lo[0], hi[0] + 1):
@@ -41,8 +42,10 @@ def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
                 if j >= 0 and j != i and keep[j] != 0:
                     d = centroids[j] - c
                     s += d
-                    cov += wp.outer(d, d)
+                    diagonal += wp.cw_mul(d, d)
+                    off += wp.cw_mul(wp.vec3(d[0], d[0], d[1]), wp.vec3(d[1], d[2], d[2]))
                     n += 1
+    cov = wp.mat33(diagonal[0], off[0], off[1], off[0], diagonal[1], off[2], off[1], off[2], diagonal[2])
     if n < min_neighbours:
         return
     mean = s / float(n)
