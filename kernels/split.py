@@ -174,15 +174,18 @@ def _mark_edge(slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dtype=wp.i
 @wp.kernel
 def behind_depth_edges(slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dtype=wp.int32),
                        keep: wp.array(dtype=wp.int32), depth: wp.array2d(dtype=wp.float32), stride: int, run: int,
-                       jump: float, far: wp.array(dtype=wp.int32)):
+                       jump: float, first_row: int, first_column: int, last_column: int,
+                       far: wp.array(dtype=wp.int32)):
     """far[i] = 1 for each kept voxel i holding a pixel of the stride grid that lies behind a 4-neighbour of that
     grid (another kept voxel's) by more than `jump` times the neighbour's depth (far starts at 0). Each thread
     scans `run` grid pixels along a grid row, comparing each with its right and lower neighbours (launched over
-    rows x ceil(columns / run)): on the CPU one thread per row costs far less than one per pixel."""
+    rows x ceil(columns / run)): on the CPU one thread per row costs far less than one per pixel. The launch covers
+    grid rows from first_row and grid columns first_column..last_column: a window holding every kept voxel's pixels
+    (pixels of no kept voxel mark nothing)."""
     r, part = wp.tid()
-    v = r * stride
-    columns = (slot.shape[1] + stride - 1) // stride
-    for c in range(part * run, wp.min(part * run + run, columns)):
+    v = (first_row + r) * stride
+    start = first_column + part * run
+    for c in range(start, wp.min(start + run, last_column + 1)):
         u = c * stride
         s = slot[v, u]
         if s >= 0:

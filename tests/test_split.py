@@ -212,19 +212,26 @@ def test_an_object_seen_on_both_sides_of_a_nearer_one_stays_whole(samples):
 @pytest.mark.parametrize("name", ["learn0", "learn36", "learn42"])
 def test_the_edge_kernel_marks_what_the_numpy_definition_does(samples, name):
     """The Warp kernel behind the split's depth-edge cut marks exactly the far voxels of `depth_edge_pairs` (numpy),
-    on bundled real frames with every voxel kept and with every other voxel kept."""
-    from geomdet.proposals.split import _behind_edges, depth_edge_pairs
+    on bundled real frames with every voxel kept, every other voxel kept and the voxels of one image quarter kept,
+    searching the whole image and only `pixel_window` (which must then be smaller than the image)."""
+    from geomdet.proposals.split import _behind_edges, depth_edge_pairs, pixel_window
     from geomdet.proposals.voxels import VoxelHasher, voxelize
     from geomdet.warp_arrays import mask_to_warp
 
     frame, _ = labelled_frame(samples, name)
     voxels = voxelize(VoxelHasher(), frame.depth, frame.camera.depth, ProposalConfig().voxels)
-    for keep in (np.ones(len(voxels), bool), np.arange(len(voxels)) % 2 == 0):
+    c = voxels.centroids
+    quarter = (c[:, 0] < np.median(c[:, 0])) & (c[:, 1] < np.median(c[:, 1]))
+    for keep in (np.ones(len(voxels), bool), np.arange(len(voxels)) % 2 == 0, quarter):
         expected = np.zeros(len(voxels), bool)
         expected[depth_edge_pairs(voxels, keep, frame.depth, 2, 0.04)[:, 1]] = True
-        got = _behind_edges(voxels, mask_to_warp(keep, "cpu"), frame.depth, 2, 0.04, "cpu")
-        assert expected.sum() > 0
-        np.testing.assert_array_equal(got.numpy() != 0, expected)
+        assert expected.sum() > 0 or keep is quarter
+        window = pixel_window(voxels, keep, frame.camera.depth, 2)
+        for w in (None, window):
+            got = _behind_edges(voxels, mask_to_warp(keep, "cpu"), frame.depth, 2, 0.04, "cpu", w)
+            np.testing.assert_array_equal(got.numpy() != 0, expected)
+    r0, r1, c0, c1 = window
+    assert (r1 - r0 + 1) * (c1 - c0 + 1) < 0.5 * 240 * 320
 
 
 def components_oracle(voxels, keep, tolerance):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..camera import Intrinsics
 from ..config import ClusterConfig, SplitConfig
 from ..kernels import split as ks
 from ..warp_arrays import index_to_warp, mask_to_warp, to_warp
@@ -149,18 +150,41 @@ def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, ind
     return core.numpy() != 0
 
 
+def pixel_window(voxels: VoxelCloud, keep: np.ndarray, intrinsics: Intrinsics, stride: int,
+                 margin: int = 2) -> tuple[int, int, int, int] | None:
+    """(first row, last row, first column, last column) of the `stride` pixel grid holding every pixel of the
+    kept voxels: the image of their grid cells' corners (a pinhole camera sees a cell's points within the
+    projections of its corners), widened by `margin` grid pixels; None when a cell reaches behind the camera."""
+    cells = np.take(voxels.grid, np.flatnonzero(keep), axis=0).astype(np.float64) * voxels.leaf
+    lo, hi = cells.min(axis=0), cells.max(axis=0) + voxels.leaf
+    if lo[2] <= 0:
+        return None
+    z = np.array([lo[2], hi[2]])
+    u = intrinsics.fx * np.outer([lo[0], hi[0]], 1.0 / z) + intrinsics.cx
+    v = intrinsics.fy * np.outer([lo[1], hi[1]], 1.0 / z) + intrinsics.cy
+    h, w = voxels.pixel_slot.shape
+    rows, columns = -(-h // stride), -(-w // stride)
+    r0, r1 = int(np.floor(v.min() / stride)) - margin, int(np.ceil(v.max() / stride)) + margin
+    c0, c1 = int(np.floor(u.min() / stride)) - margin, int(np.ceil(u.max() / stride)) + margin
+    return max(r0, 0), min(r1, rows - 1), max(c0, 0), min(c1, columns - 1)
+
+
 def _behind_edges(voxels: VoxelCloud, wp_keep: wp.array, depth: np.ndarray, stride: int, jump: float,
-                  device: str) -> wp.array | None:
+                  device: str, window: tuple[int, int, int, int] | None = None) -> wp.array | None:
     """The voxels behind a depth edge (`depth_edge_pairs`' far side) as an int32 mask on the Warp device, by one
-    kernel over the hashed pixels; None when there are none."""
+    kernel over the hashed pixels (those in `window`, `pixel_window`'s grid rows and columns, when given); None
+    when there are none."""
     far = wp.zeros(len(voxels), dtype=wp.int32, device=device)
     h, w = voxels.pixel_slot.shape
-    columns = -(-w // stride)
+    r0, r1, c0, c1 = window or (0, -(-h // stride) - 1, 0, -(-w // stride) - 1)
+    if r1 < r0 or c1 < c0:
+        return None
+    columns = c1 - c0 + 1
     run = 16 if wp.get_device(device).is_cuda else columns  # grid pixels per thread along a row
-    wp.launch(ks.behind_depth_edges, dim=(-(-h // stride), -(-columns // run)),
+    wp.launch(ks.behind_depth_edges, dim=(r1 - r0 + 1, -(-columns // run)),
               inputs=[voxels.wp_pixel_slot, voxels.wp_slot_voxel, wp_keep,
                       to_warp(np.ascontiguousarray(depth, dtype=np.float32), wp.float32, device), int(stride),
-                      int(run), float(jump)], outputs=[far], device=device)
+                      int(run), float(jump), r0, c0, c1], outputs=[far], device=device)
     return far if far.numpy().any() else None
 
 
@@ -192,7 +216,8 @@ def _relabel_without(voxels: VoxelCloud, label: np.ndarray, drop: np.ndarray, to
 
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
                    max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None,
-                   depth: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
+                   depth: np.ndarray | None = None, stride: int = 1,
+                   intrinsics: Intrinsics | None = None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
     metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane,
@@ -203,7 +228,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     the pieces of one crease piece that no edge puts in front of each other are rejoined (`rejoin_unrelated`).
     Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
-    `dense_grid` holding at least the clusters' voxels (else one is built)."""
+    `dense_grid` holding at least the clusters' voxels (else one is built). The depth camera's `intrinsics`, when
+    given, let the edge search skip the pixels outside the clusters' image (`pixel_window`; same result)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -222,7 +248,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
               outputs=[crease], device=device)
     edge = None
     if depth is not None and cfg.edge_jump > 0:
-        edge = _behind_edges(voxels, wp_keep, depth, stride, cfg.edge_jump, device)
+        window = None if intrinsics is None else pixel_window(voxels, keep, intrinsics, stride)
+        edge = _behind_edges(voxels, wp_keep, depth, stride, cfg.edge_jump, device, window)
     for _ in range(cfg.crease_dilation):
         if edge is None:
             crease = _dilate(crease, index, voxels, origin, dense, device)
@@ -274,17 +301,19 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
 def split_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[np.ndarray], root: np.ndarray,
                   grid: tuple | None, tolerance: float, cfg: SplitConfig,
                   max_dense_cells: int = ClusterConfig.max_dense_cells, device: str = "cpu",
-                  depth: np.ndarray | None = None,
-                  stride: int = 1) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+                  depth: np.ndarray | None = None, stride: int = 1,
+                  intrinsics: Intrinsics | None = None) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """The stage: split the objects (voxel index arrays; `root`: their cluster label per voxel) of at least
     cfg.min_voxels voxels at creases (and, given the frame's `depth` image hashed every `stride` pixels, at depth
     edges). Returns the objects that stay whole with their extents, and the piece label per voxel (-1
-    elsewhere) of those that fell apart, whose pieces go through the filters again."""
+    elsewhere) of those that fell apart, whose pieces go through the filters again. `intrinsics`: the depth
+    camera's, to search for edges only where the objects are (same result, less time)."""
     candidates = np.full(len(voxels), -1, dtype=np.int32)
     for c in objects:
         if len(c) >= cfg.min_voxels:
             candidates[c] = root[c]
-    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride)
+    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride,
+                            intrinsics)
     kept, kept_extents, cut = [], [], np.full(len(voxels), -1, dtype=np.int32)
     for c, e in zip(objects, extents):
         if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:

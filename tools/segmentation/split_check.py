@@ -61,12 +61,14 @@ def capture(sets: dict) -> dict:
     """split_objects' arguments on every frame of each set, from the default pipeline."""
     calls, original = [], gp.split_objects
 
-    def record(voxels, objects, extents, root, grid, tolerance, cfg, max_cells, device, depth=None, stride=1):
+    def record(voxels, objects, extents, root, grid, tolerance, cfg, max_cells, device, depth=None, stride=1,
+               *intrinsics):
         g = None if grid is None else (grid[0], wp.clone(grid[1]))
         calls.append(((frozen(voxels), [o.copy() for o in objects], [e.copy() for e in extents], root.copy(), g,
                        tolerance, cfg, max_cells, device), dict(depth=None if depth is None else depth.copy(),
-                                                                stride=stride)))
-        return original(voxels, objects, extents, root, grid, tolerance, cfg, max_cells, device, depth, stride)
+                                                                stride=stride), intrinsics))
+        return original(voxels, objects, extents, root, grid, tolerance, cfg, max_cells, device, depth, stride,
+                        *intrinsics)
 
     gp.split_objects = record
     pipe = Pipeline()
@@ -82,6 +84,11 @@ def capture(sets: dict) -> dict:
     finally:
         gp.split_objects = original
     return out
+
+
+def new_only(extra: tuple) -> dict:
+    """The arguments the pipeline passes beyond BASE's signature (the depth intrinsics), for this tree's call."""
+    return {"intrinsics": extra[0]} if extra else {}
 
 
 def same(a, b) -> bool:
@@ -103,18 +110,19 @@ def main() -> int:
     inputs = capture(sets)
     ok = True
     for name, calls in inputs.items():
-        bad = [i for i, (a, k) in enumerate(calls) if not same(gp.split_objects(*a, **k), base.split_objects(*a, **k))]
+        bad = [i for i, (a, k, extra) in enumerate(calls)
+               if not same(gp.split_objects(*a, **k, **new_only(extra)), base.split_objects(*a, **k))]
         print(f"{name}: {len(calls)} frames, {len(calls) - len(bad)} identical" + (f", differ: {bad}" if bad else ""))
         ok &= not bad
     load_before = os.getloadavg()
     for name, calls in inputs.items():
         new_t, old_t = [], []
         for rep in range(int(os.environ.get("REPS", 5))):
-            for a, k in calls:
+            for a, k, extra in calls:
                 for which in ((gp.split_objects, base.split_objects) if rep % 2 else
                               (base.split_objects, gp.split_objects)):
                     t0 = time.perf_counter()
-                    which(*a, **k)
+                    which(*a, **k, **(new_only(extra) if which is gp.split_objects else {}))
                     (new_t if which is gp.split_objects else old_t).append(1e3 * (time.perf_counter() - t0))
         ratio = np.median(np.array(new_t) / np.array(old_t))
         print(f"{name:12s} split now {np.median(new_t):6.2f} ms, at {BASE} {np.median(old_t):6.2f} ms, "
