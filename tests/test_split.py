@@ -229,7 +229,7 @@ def test_the_edge_kernel_marks_what_the_numpy_definition_does(samples, name):
         window = pixel_window(voxels, keep, frame.camera.depth, 2)
         for w in (None, window):
             got = _behind_edges(voxels, mask_to_warp(keep, "cpu"), frame.depth, 2, 0.04, "cpu", w)
-            np.testing.assert_array_equal(got.numpy() != 0, expected)
+            np.testing.assert_array_equal(np.zeros(len(voxels), bool) if got is None else got.numpy() != 0, expected)
     r0, r1, c0, c1 = window
     assert (r1 - r0 + 1) * (c1 - c0 + 1) < 0.5 * 240 * 320
 
