@@ -226,7 +226,9 @@ def test_the_edge_kernel_marks_what_the_numpy_definition_does(samples, name):
         expected = np.zeros(len(voxels), bool)
         expected[depth_edge_pairs(voxels, keep, frame.depth, 2, 0.04)[:, 1]] = True
         assert expected.sum() > 0 or keep is quarter
-        window = pixel_window(voxels, keep, frame.camera.depth, 2)
+        cells = voxels.grid[keep]
+        window = pixel_window(cells.min(axis=0), cells.max(axis=0), voxels.leaf, frame.camera.depth, 2,
+                              frame.depth.shape)
         for w in (None, window):
             got = _behind_edges(voxels, mask_to_warp(keep, "cpu"), frame.depth, 2, 0.04, "cpu", w)
             np.testing.assert_array_equal(np.zeros(len(voxels), bool) if got is None else got.numpy() != 0, expected)

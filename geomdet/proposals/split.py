@@ -11,6 +11,8 @@ wide to cut. The parameters are geomdet.config.SplitConfig's fields.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import warp as wp
 
@@ -150,22 +152,21 @@ def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, ind
     return core.numpy() != 0
 
 
-def pixel_window(voxels: VoxelCloud, keep: np.ndarray, intrinsics: Intrinsics, stride: int,
+def pixel_window(lo_cell, hi_cell, leaf: float, intrinsics: Intrinsics, stride: int, image_shape: tuple,
                  margin: int = 2) -> tuple[int, int, int, int] | None:
-    """(first row, last row, first column, last column) of the `stride` pixel grid holding every pixel of the
-    kept voxels: the image of their grid cells' corners (a pinhole camera sees a cell's points within the
-    projections of its corners), widened by `margin` grid pixels; None when a cell reaches behind the camera."""
-    cells = np.take(voxels.grid, np.flatnonzero(keep), axis=0).astype(np.float64) * voxels.leaf
-    lo, hi = cells.min(axis=0), cells.max(axis=0) + voxels.leaf
-    if lo[2] <= 0:
+    """(first row, last row, first column, last column) of the `stride` pixel grid over an (H, W) image that holds
+    every pixel whose point lies in the box of voxel cells lo_cell..hi_cell (inclusive; `leaf` metres a cell): the
+    image of the box's corners (a pinhole camera sees the box's points within them), widened by `margin` grid
+    pixels; None when the box reaches behind the camera."""
+    x0, y0, z0 = (float(c) * leaf for c in lo_cell)
+    x1, y1, z1 = ((float(c) + 1.0) * leaf for c in hi_cell)
+    if z0 <= 0.0:
         return None
-    z = np.array([lo[2], hi[2]])
-    u = intrinsics.fx * np.outer([lo[0], hi[0]], 1.0 / z) + intrinsics.cx
-    v = intrinsics.fy * np.outer([lo[1], hi[1]], 1.0 / z) + intrinsics.cy
-    h, w = voxels.pixel_slot.shape
-    rows, columns = -(-h // stride), -(-w // stride)
-    r0, r1 = int(np.floor(v.min() / stride)) - margin, int(np.ceil(v.max() / stride)) + margin
-    c0, c1 = int(np.floor(u.min() / stride)) - margin, int(np.ceil(u.max() / stride)) + margin
+    u = [intrinsics.fx * x / z + intrinsics.cx for x in (x0, x1) for z in (z0, z1)]
+    v = [intrinsics.fy * y / z + intrinsics.cy for y in (y0, y1) for z in (z0, z1)]
+    rows, columns = -(-image_shape[0] // stride), -(-image_shape[1] // stride)
+    r0, r1 = math.floor(min(v) / stride) - margin, math.ceil(max(v) / stride) + margin
+    c0, c1 = math.floor(min(u) / stride) - margin, math.ceil(max(u) / stride) + margin
     return max(r0, 0), min(r1, rows - 1), max(c0, 0), min(c1, columns - 1)
 
 
@@ -229,7 +230,7 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
     `dense_grid` holding at least the clusters' voxels (else one is built). The depth camera's `intrinsics`, when
-    given, let the edge search skip the pixels outside the clusters' image (`pixel_window`; same result)."""
+    given, let the edge search skip the pixels outside the grid box's image (`pixel_window`; same result)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -248,7 +249,10 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
               outputs=[crease], device=device)
     edge = None
     if depth is not None and cfg.edge_jump > 0:
-        window = None if intrinsics is None else pixel_window(voxels, keep, intrinsics, stride)
+        shape = dense.shape
+        window = None if intrinsics is None else pixel_window(
+            origin, [origin[a] + shape[a] - 1 for a in range(3)], voxels.leaf, intrinsics, stride,
+            voxels.pixel_slot.shape)  # the grid's box holds every kept voxel
         edge = _behind_edges(voxels, wp_keep, depth, stride, cfg.edge_jump, device, window)
     for _ in range(cfg.crease_dilation):
         if edge is None:
