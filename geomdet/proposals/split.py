@@ -29,14 +29,21 @@ def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: fl
     a bowl's inside, not junctions between objects."""
     members = np.flatnonzero(crease_label >= 0)
     ids, label = np.unique(np.take(crease_label, members), return_inverse=True)
-    p = np.take(voxels.centroids, members, axis=0).astype(np.float64)
     n = np.bincount(label, minlength=len(ids)).astype(np.float64)
-    mean = np.stack([np.bincount(label, p[:, a], len(ids)) for a in range(3)], 1) / n[:, None]
-    second = np.stack([np.bincount(label, p[:, a] * p[:, b], len(ids)) for a in range(3) for b in range(3)], 1)
-    cov = second.reshape(-1, 3, 3) / n[:, None, None] - mean[:, :, None] * mean[:, None, :]
-    width = 4.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, 1], 0.0))
+    big = np.flatnonzero(n >= 8)  # components of fewer voxels never count as wide
     wide = np.zeros(len(voxels), dtype=bool)
-    wide[members] = ((n >= 8) & (width > max_width))[label]
+    if len(big) == 0:
+        return wide
+    p = np.take(voxels.centroids, members, axis=0).astype(np.float64)
+    mean = np.stack([np.bincount(label, p[:, a], len(ids)) for a in range(3)], 1)[big] / n[big, None]
+    second = np.zeros((len(big), 3, 3))
+    for a, b in ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)):  # the lower triangle, all eigvalsh reads
+        second[:, a, b] = np.bincount(label, p[:, a] * p[:, b], len(ids))[big]
+    cov = second / n[big, None, None] - mean[:, :, None] * mean[:, None, :]
+    width = 4.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, 1], 0.0))
+    flag = np.zeros(len(ids), dtype=bool)
+    flag[big] = width > max_width
+    wide[members] = flag[label]
     return wide
 
 
