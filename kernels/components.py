@@ -109,6 +109,26 @@ def link_neighbours_dense(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=
 
 
 @wp.kernel
+def link_all_neighbours_dense(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i),
+                              centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32), origin: wp.vec3i,
+                              dense: wp.array3d(dtype=wp.int32), reach: int, tolerance: float,
+                              parent: wp.array(dtype=wp.int32)):
+    """link_neighbours_dense over the whole neighbourhood (every cell within `reach`): for a few voxels listed in
+    index joined to components already in parent (each tree rooted at its smallest member)."""
+    i = index[wp.tid()]
+    g = grid[i] - origin
+    c = centroids[i]
+    lo = window_lo(g, reach)
+    hi = window_hi(dense, g, reach)
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                j = dense[x, y, z]
+                if j >= 0 and j != i and keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
+                    union(parent, i, j)
+
+
+@wp.kernel
 def grow_labels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
                 cluster: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32), reach: int,
                 label_in: wp.array(dtype=wp.int32), label_out: wp.array(dtype=wp.int32)):

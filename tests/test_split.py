@@ -258,12 +258,13 @@ def components_oracle(voxels, keep, tolerance):
 
 
 @pytest.mark.parametrize("name", ["learn0", "learn36"])
-def test_relabelling_only_the_pieces_that_lose_voxels_matches_a_full_labelling(samples, name):
-    """The split's second labelling (after the depth-edge cut) labels again only the pieces that lose voxels: on
-    bundled real frames, with 3 % of the voxels (or one piece's worth) dropped, it equals a labelling of
-    everything left from scratch (scipy connected components within the cluster tolerance)."""
+def test_joining_the_edge_voxels_to_the_pieces_matches_a_full_labelling(samples, name):
+    """The split labels the pieces without the voxels behind depth edges, then the pieces with them (the crease
+    pieces the rejoin compares with) by linking only those voxels to the pieces: on bundled real frames, with 3 %
+    of the voxels (or most of one piece) set aside, both labellings equal scipy's connected components within the
+    cluster tolerance, from scratch."""
     from geomdet.proposals.cluster import dense_grid, link_components
-    from geomdet.proposals.split import _relabel_without
+    from geomdet.proposals.split import _join_through
     from geomdet.proposals.voxels import VoxelHasher, voxelize
 
     frame, _ = labelled_frame(samples, name)
@@ -273,12 +274,14 @@ def test_relabelling_only_the_pieces_that_lose_voxels_matches_a_full_labelling(s
     keep = rng.random(len(voxels)) < 0.5
     grid = dense_grid(voxels, keep, 10 ** 9)
     tol = cfg.cluster.tolerance
-    before = link_components(voxels, keep, tol, grid, "cpu")
-    np.testing.assert_array_equal(before, components_oracle(voxels, keep, tol))
-    for drop in (keep & (rng.random(len(voxels)) < 0.03), before == np.bincount(before[keep]).argmax()):
-        got = _relabel_without(voxels, before, drop, tol, grid, "cpu")
-        np.testing.assert_array_equal(got, components_oracle(voxels, keep & ~drop, tol))
-        assert len(np.unique(got[got >= 0])) != len(np.unique(before[before >= 0])) or not drop.any()
+    whole = link_components(voxels, keep, tol, grid, "cpu")
+    np.testing.assert_array_equal(whole, components_oracle(voxels, keep, tol))
+    largest = whole == np.bincount(whole[keep]).argmax()
+    for extra in (keep & (rng.random(len(voxels)) < 0.03), largest & (rng.random(len(voxels)) < 0.8)):
+        label = link_components(voxels, keep & ~extra, tol, grid, "cpu")
+        np.testing.assert_array_equal(label, components_oracle(voxels, keep & ~extra, tol))
+        assert len(np.unique(label[label >= 0])) > len(np.unique(whole[whole >= 0]))
+        np.testing.assert_array_equal(_join_through(voxels, label, extra, keep, tol, grid, "cpu"), whole)
 
 
 def test_one_pass_dilates_both_masks_as_the_neighbourhood_definition_does(samples):

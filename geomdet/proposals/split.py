@@ -18,9 +18,10 @@ import warp as wp
 
 from ..camera import Intrinsics
 from ..config import ClusterConfig, SplitConfig
+from ..kernels import components as kc
 from ..kernels import split as ks
 from ..warp_arrays import index_to_warp, mask_to_warp, to_warp
-from .cluster import dense_grid, grow_labels, link_components
+from .cluster import cell_reach, dense_grid, grow_labels, link_components
 from .voxels import VoxelCloud
 
 
@@ -204,22 +205,24 @@ def _dilate(mask: wp.array, index: wp.array, voxels: VoxelCloud, origin, dense, 
     return grown
 
 
-def _relabel_without(voxels: VoxelCloud, label: np.ndarray, drop: np.ndarray, tolerance: float, grid: tuple,
-                     device: str) -> np.ndarray:
-    """Component labels (as `link_components`) once the voxels in `drop` are removed from the components
-    `label`: only the components that lose a voxel are labelled again (the others, and their smallest members,
-    stay as they are; a voxel's neighbours within `tolerance` lie in its own component)."""
-    if not drop.any():
+def _join_through(voxels: VoxelCloud, label: np.ndarray, extra: np.ndarray, keep: np.ndarray, tolerance: float,
+                  grid: tuple, device: str) -> np.ndarray:
+    """Component labels (as `link_components` over `keep`) from those of `label` (over `keep` less the voxels in
+    `extra`): the components that the `extra` voxels join, by linking only those voxels to their neighbours."""
+    if not extra.any():
         return label.copy()
-    hit = np.zeros(len(label) + 1, dtype=bool)
-    hit[label[drop]] = True
-    touched = hit[label] & (label >= 0)  # index -1 (not labelled) maps to hit[-1], always False
-    out = np.where(touched, -1, label).astype(np.int32)
-    touched &= ~drop
-    if touched.any():
-        relabelled = link_components(voxels, touched, tolerance, grid, device)
-        out[touched] = relabelled[touched]
-    return out
+    n = len(voxels)
+    parent = to_warp(np.where(label >= 0, label, np.arange(n)).astype(np.int32), wp.int32, device)
+    origin, dense = grid
+    wp.launch(kc.link_all_neighbours_dense, dim=int(extra.sum()),
+              inputs=[index_to_warp(np.flatnonzero(extra), device), voxels.wp_grid, voxels.wp_centroids,
+                      mask_to_warp(keep, device), origin, dense, cell_reach(tolerance, voxels.leaf), float(tolerance)],
+              outputs=[parent], device=device)
+    root = wp.full(n, -1, dtype=wp.int32, device=device)
+    index = np.flatnonzero(keep)
+    wp.launch(kc.flatten_roots, dim=len(index), inputs=[index_to_warp(index, device), parent], outputs=[root],
+              device=device)
+    return root.numpy()
 
 
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
@@ -281,11 +284,11 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
         cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
     before = None
     if edge is not None:
-        before = link_components(voxels, keep & ~cut, tolerance, grid, device)
         behind = keep & (edge.numpy() != 0) & ~cut
         if patches is not None:
             behind &= ~patches  # behind a bowl's rim: its own inside
-        label = _relabel_without(voxels, before, behind, tolerance, grid, device)
+        label = link_components(voxels, keep & ~cut & ~behind, tolerance, grid, device)
+        before = _join_through(voxels, label, behind, keep & ~cut, tolerance, grid, device)
         cut |= behind
     else:
         label = link_components(voxels, keep & ~cut, tolerance, grid, device)
