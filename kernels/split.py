@@ -31,7 +31,8 @@ def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
         threshold = threshold_at_reference * (c[2] / reference_depth) * (c[2] / reference_depth)
     n = int(0)
     s = wp.vec3(0.0, 0.0, 0.0)
-    cov = wp.mat33(0.0)
+    diagonal = wp.vec3(0.0, 0.0, 0.0)  # the covariance's six distinct sums (it is symmetric)
+    off = wp.vec3(0.0, 0.0, 0.0)  # xy, xz, yz
     lo = window_lo(g, reach)
     hi = window_hi(dense, g, reach)
     for x in range(lo[0], hi[0] + 1):
@@ -41,8 +42,10 @@ def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
                 if j >= 0 and j != i and keep[j] != 0:
                     d = centroids[j] - c
                     s += d
-                    cov += wp.outer(d, d)
+                    diagonal += wp.cw_mul(d, d)
+                    off += wp.cw_mul(wp.vec3(d[0], d[0], d[1]), wp.vec3(d[1], d[2], d[2]))
                     n += 1
+    cov = wp.mat33(diagonal[0], off[0], off[1], off[0], diagonal[1], off[2], off[1], off[2], diagonal[2])
     if n < min_neighbours:
         return
     mean = s / float(n)
@@ -81,6 +84,32 @@ def dilate(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask
         return
     if any_neighbour_set(mask_in, grid[i] - origin, dense):
         mask_out[i] = 1
+
+
+@wp.kernel
+def dilate_pair(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), a_in: wp.array(dtype=wp.int32),
+                b_in: wp.array(dtype=wp.int32), origin: wp.vec3i, dense: wp.array3d(dtype=wp.int32),
+                a_out: wp.array(dtype=wp.int32), b_out: wp.array(dtype=wp.int32)):
+    """`dilate` of two masks in one pass over the neighbourhoods (the creases and the voxels behind depth edges):
+    a_out and b_out (starting at 0) are a_in and b_in grown by one cell over the voxels listed in index."""
+    i = index[wp.tid()]
+    a = a_in[i]
+    b = b_in[i]
+    if a == 0 or b == 0:
+        g = grid[i] - origin
+        lo = window_lo(g, 1)
+        hi = window_hi(dense, g, 1)
+        for x in range(lo[0], hi[0] + 1):
+            for y in range(lo[1], hi[1] + 1):
+                for z in range(lo[2], hi[2] + 1):
+                    j = dense[x, y, z]
+                    if j >= 0:
+                        if a_in[j] != 0:
+                            a = 1
+                        if b_in[j] != 0:
+                            b = 1
+    a_out[i] = a
+    b_out[i] = b
 
 
 @wp.kernel
@@ -145,15 +174,18 @@ def _mark_edge(slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dtype=wp.i
 @wp.kernel
 def behind_depth_edges(slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dtype=wp.int32),
                        keep: wp.array(dtype=wp.int32), depth: wp.array2d(dtype=wp.float32), stride: int, run: int,
-                       jump: float, far: wp.array(dtype=wp.int32)):
+                       jump: float, first_row: int, first_column: int, last_column: int,
+                       far: wp.array(dtype=wp.int32)):
     """far[i] = 1 for each kept voxel i holding a pixel of the stride grid that lies behind a 4-neighbour of that
     grid (another kept voxel's) by more than `jump` times the neighbour's depth (far starts at 0). Each thread
     scans `run` grid pixels along a grid row, comparing each with its right and lower neighbours (launched over
-    rows x ceil(columns / run)): on the CPU one thread per row costs far less than one per pixel."""
+    rows x ceil(columns / run)): on the CPU one thread per row costs far less than one per pixel. The launch covers
+    grid rows from first_row and grid columns first_column..last_column: a window holding every kept voxel's pixels
+    (pixels of no kept voxel mark nothing)."""
     r, part = wp.tid()
-    v = r * stride
-    columns = (slot.shape[1] + stride - 1) // stride
-    for c in range(part * run, wp.min(part * run + run, columns)):
+    v = (first_row + r) * stride
+    start = first_column + part * run
+    for c in range(start, wp.min(start + run, last_column + 1)):
         u = c * stride
         s = slot[v, u]
         if s >= 0:

@@ -212,16 +212,104 @@ def test_an_object_seen_on_both_sides_of_a_nearer_one_stays_whole(samples):
 @pytest.mark.parametrize("name", ["learn0", "learn36", "learn42"])
 def test_the_edge_kernel_marks_what_the_numpy_definition_does(samples, name):
     """The Warp kernel behind the split's depth-edge cut marks exactly the far voxels of `depth_edge_pairs` (numpy),
-    on bundled real frames with every voxel kept and with every other voxel kept."""
-    from geomdet.proposals.split import _behind_edges, depth_edge_pairs
+    on bundled real frames with every voxel kept, every other voxel kept and the voxels of one image quarter kept,
+    searching the whole image and only `pixel_window` (which must then be smaller than the image)."""
+    from geomdet.proposals.split import _behind_edges, depth_edge_pairs, pixel_window
     from geomdet.proposals.voxels import VoxelHasher, voxelize
     from geomdet.warp_arrays import mask_to_warp
 
     frame, _ = labelled_frame(samples, name)
     voxels = voxelize(VoxelHasher(), frame.depth, frame.camera.depth, ProposalConfig().voxels)
-    for keep in (np.ones(len(voxels), bool), np.arange(len(voxels)) % 2 == 0):
+    c = voxels.centroids
+    quarter = (c[:, 0] < np.median(c[:, 0])) & (c[:, 1] < np.median(c[:, 1]))
+    for keep in (np.ones(len(voxels), bool), np.arange(len(voxels)) % 2 == 0, quarter):
         expected = np.zeros(len(voxels), bool)
         expected[depth_edge_pairs(voxels, keep, frame.depth, 2, 0.04)[:, 1]] = True
-        got = _behind_edges(voxels, mask_to_warp(keep, "cpu"), frame.depth, 2, 0.04, "cpu")
-        assert expected.sum() > 0
+        assert expected.sum() > 0 or keep is quarter
+        cells = voxels.grid[keep]
+        window = pixel_window(cells.min(axis=0), cells.max(axis=0), voxels.leaf, frame.camera.depth, 2,
+                              frame.depth.shape)
+        for w in (None, window):
+            got = _behind_edges(voxels, mask_to_warp(keep, "cpu"), frame.depth, 2, 0.04, "cpu", w)
+            np.testing.assert_array_equal(np.zeros(len(voxels), bool) if got is None else got.numpy() != 0, expected)
+    r0, r1, c0, c1 = window
+    assert (r1 - r0 + 1) * (c1 - c0 + 1) < 0.5 * 240 * 320
+
+
+def components_oracle(voxels, keep, tolerance):
+    """Component label (smallest member index, -1 not kept) over kept voxels whose centroids are within
+    `tolerance` metres and whose cells are within ceil(tolerance / leaf) cells of each other (scipy)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    index = np.flatnonzero(keep)
+    pairs = cKDTree(voxels.centroids[index].astype(np.float64)).query_pairs(tolerance, output_type="ndarray")
+    reach = int(np.ceil(tolerance / voxels.leaf - 1e-9))
+    near = np.abs(voxels.grid[index[pairs[:, 0]]] - voxels.grid[index[pairs[:, 1]]]).max(axis=1) <= reach
+    pairs = pairs[near]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(index), len(index)))
+    _, comp = connected_components(graph, directed=False)
+    smallest = np.full(comp.max() + 1, len(voxels))
+    np.minimum.at(smallest, comp, index)
+    label = np.full(len(voxels), -1)
+    label[index] = smallest[comp]
+    return label
+
+
+@pytest.mark.parametrize("name", ["learn0", "learn36"])
+def test_joining_the_edge_voxels_to_the_pieces_matches_a_full_labelling(samples, name):
+    """The split labels the pieces without the voxels behind depth edges, then the pieces with them (the crease
+    pieces the rejoin compares with) by linking only those voxels to the pieces: on bundled real frames, with 3 %
+    of the voxels (or most of one piece) set aside, both labellings equal scipy's connected components within the
+    cluster tolerance, from scratch."""
+    from geomdet.proposals.cluster import dense_grid, link_components
+    from geomdet.proposals.split import _join_through
+    from geomdet.proposals.voxels import VoxelHasher, voxelize
+
+    frame, _ = labelled_frame(samples, name)
+    cfg = ProposalConfig()
+    voxels = voxelize(VoxelHasher(), frame.depth, frame.camera.depth, cfg.voxels)
+    rng = np.random.default_rng(0)
+    keep = rng.random(len(voxels)) < 0.5
+    grid = dense_grid(voxels, keep, 10 ** 9)
+    tol = cfg.cluster.tolerance
+    whole = link_components(voxels, keep, tol, grid, "cpu")
+    np.testing.assert_array_equal(whole, components_oracle(voxels, keep, tol))
+    largest = whole == np.bincount(whole[keep]).argmax()
+    for extra in (keep & (rng.random(len(voxels)) < 0.03), largest & (rng.random(len(voxels)) < 0.8)):
+        label = link_components(voxels, keep & ~extra, tol, grid, "cpu")
+        np.testing.assert_array_equal(label, components_oracle(voxels, keep & ~extra, tol))
+        assert len(np.unique(label[label >= 0])) > len(np.unique(whole[whole >= 0]))
+        np.testing.assert_array_equal(_join_through(voxels, label, extra, keep, tol, grid, "cpu"), whole)
+
+
+def test_one_pass_dilates_both_masks_as_the_neighbourhood_definition_does(samples):
+    """`dilate_pair` grows two masks (creases, voxels behind depth edges) by one cell over the kept voxels,
+    each exactly as the 26-neighbourhood over grid cells says (numpy oracle), on a bundled real frame."""
+    import warp as wp
+    from scipy.spatial import cKDTree
+
+    from geomdet.kernels import split as ks
+    from geomdet.proposals.cluster import dense_grid
+    from geomdet.proposals.voxels import VoxelHasher, voxelize
+    from geomdet.warp_arrays import index_to_warp, mask_to_warp
+
+    frame, _ = labelled_frame(samples, "learn0")
+    voxels = voxelize(VoxelHasher(), frame.depth, frame.camera.depth, ProposalConfig().voxels)
+    rng = np.random.default_rng(1)
+    keep = rng.random(len(voxels)) < 0.7
+    a, b = keep & (rng.random(len(voxels)) < 0.02), keep & (rng.random(len(voxels)) < 0.1)
+    origin, dense = dense_grid(voxels, np.ones(len(voxels), bool), 10 ** 9)
+    out = [wp.zeros(len(voxels), dtype=wp.int32), wp.zeros(len(voxels), dtype=wp.int32)]
+    index = np.flatnonzero(keep)
+    wp.launch(ks.dilate_pair, dim=len(index), inputs=[index_to_warp(index, "cpu"), voxels.wp_grid,
+                                                      mask_to_warp(a, "cpu"), mask_to_warp(b, "cpu"), origin, dense],
+              outputs=out, device="cpu")
+    tree = cKDTree(voxels.grid.astype(np.float64))
+    for mask, got in zip((a, b), out):
+        expected = np.zeros(len(voxels), bool)
+        for i in index:
+            expected[i] = mask[tree.query_ball_point(voxels.grid[i].astype(np.float64), 1.0, p=np.inf)].any()
+        assert expected.sum() > mask.sum()
         np.testing.assert_array_equal(got.numpy() != 0, expected)

@@ -11,13 +11,17 @@ wide to cut. The parameters are geomdet.config.SplitConfig's fields.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import warp as wp
 
+from ..camera import Intrinsics
 from ..config import ClusterConfig, SplitConfig
+from ..kernels import components as kc
 from ..kernels import split as ks
 from ..warp_arrays import index_to_warp, mask_to_warp, to_warp
-from .cluster import dense_grid, grow_labels, link_components
+from .cluster import cell_reach, dense_grid, grow_labels, link_components
 from .voxels import VoxelCloud
 
 
@@ -26,14 +30,21 @@ def _surface_creases(voxels: VoxelCloud, crease_label: np.ndarray, max_width: fl
     a bowl's inside, not junctions between objects."""
     members = np.flatnonzero(crease_label >= 0)
     ids, label = np.unique(np.take(crease_label, members), return_inverse=True)
-    p = np.take(voxels.centroids, members, axis=0).astype(np.float64)
     n = np.bincount(label, minlength=len(ids)).astype(np.float64)
-    mean = np.stack([np.bincount(label, p[:, a], len(ids)) for a in range(3)], 1) / n[:, None]
-    second = np.stack([np.bincount(label, p[:, a] * p[:, b], len(ids)) for a in range(3) for b in range(3)], 1)
-    cov = second.reshape(-1, 3, 3) / n[:, None, None] - mean[:, :, None] * mean[:, None, :]
-    width = 4.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, 1], 0.0))
+    big = np.flatnonzero(n >= 8)  # components of fewer voxels never count as wide
     wide = np.zeros(len(voxels), dtype=bool)
-    wide[members] = ((n >= 8) & (width > max_width))[label]
+    if len(big) == 0:
+        return wide
+    p = np.take(voxels.centroids, members, axis=0).astype(np.float64)
+    mean = np.stack([np.bincount(label, p[:, a], len(ids)) for a in range(3)], 1)[big] / n[big, None]
+    second = np.zeros((len(big), 3, 3))
+    for a, b in ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)):  # the lower triangle, all eigvalsh reads
+        second[:, a, b] = np.bincount(label, p[:, a] * p[:, b], len(ids))[big]
+    cov = second / n[big, None, None] - mean[:, :, None] * mean[:, None, :]
+    width = 4.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, 1], 0.0))
+    flag = np.zeros(len(ids), dtype=bool)
+    flag[big] = width > max_width
+    wide[members] = flag[label]
     return wide
 
 
@@ -136,26 +147,53 @@ def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, ind
     if not inner.any():
         return inner
     core = mask_to_warp(inner, device)
+    count = int(inner.sum())
     for _ in range(reach + int(cfg.patch_grow)):
         grown = wp.zeros(n, dtype=wp.int32, device=device)
         wp.launch(ks.dilate_within, dim=index.shape[0], inputs=[index, voxels.wp_grid, core, crease, origin, dense],
                   outputs=[grown], device=device)
         core = grown
+        grown_count = int(np.count_nonzero(core.numpy()))
+        if grown_count == count:
+            break  # nothing grew: the patches fill their creases, and further steps would change nothing
+        count = grown_count
     return core.numpy() != 0
 
 
+def pixel_window(lo_cell, hi_cell, leaf: float, intrinsics: Intrinsics, stride: int, image_shape: tuple,
+                 margin: int = 2) -> tuple[int, int, int, int] | None:
+    """(first row, last row, first column, last column) of the `stride` pixel grid over an (H, W) image that holds
+    every pixel whose point lies in the box of voxel cells lo_cell..hi_cell (inclusive; `leaf` metres a cell): the
+    image of the box's corners (a pinhole camera sees the box's points within them), widened by `margin` grid
+    pixels; None when the box reaches behind the camera."""
+    x0, y0, z0 = (float(c) * leaf for c in lo_cell)
+    x1, y1, z1 = ((float(c) + 1.0) * leaf for c in hi_cell)
+    if z0 <= 0.0:
+        return None
+    u = [intrinsics.fx * x / z + intrinsics.cx for x in (x0, x1) for z in (z0, z1)]
+    v = [intrinsics.fy * y / z + intrinsics.cy for y in (y0, y1) for z in (z0, z1)]
+    rows, columns = -(-image_shape[0] // stride), -(-image_shape[1] // stride)
+    r0, r1 = math.floor(min(v) / stride) - margin, math.ceil(max(v) / stride) + margin
+    c0, c1 = math.floor(min(u) / stride) - margin, math.ceil(max(u) / stride) + margin
+    return max(r0, 0), min(r1, rows - 1), max(c0, 0), min(c1, columns - 1)
+
+
 def _behind_edges(voxels: VoxelCloud, wp_keep: wp.array, depth: np.ndarray, stride: int, jump: float,
-                  device: str) -> wp.array | None:
+                  device: str, window: tuple[int, int, int, int] | None = None) -> wp.array | None:
     """The voxels behind a depth edge (`depth_edge_pairs`' far side) as an int32 mask on the Warp device, by one
-    kernel over the hashed pixels; None when there are none."""
+    kernel over the hashed pixels (those in `window`, `pixel_window`'s grid rows and columns, when given); None
+    when there are none."""
     far = wp.zeros(len(voxels), dtype=wp.int32, device=device)
     h, w = voxels.pixel_slot.shape
-    columns = -(-w // stride)
+    r0, r1, c0, c1 = window or (0, -(-h // stride) - 1, 0, -(-w // stride) - 1)
+    if r1 < r0 or c1 < c0:
+        return None
+    columns = c1 - c0 + 1
     run = 16 if wp.get_device(device).is_cuda else columns  # grid pixels per thread along a row
-    wp.launch(ks.behind_depth_edges, dim=(-(-h // stride), -(-columns // run)),
+    wp.launch(ks.behind_depth_edges, dim=(r1 - r0 + 1, -(-columns // run)),
               inputs=[voxels.wp_pixel_slot, voxels.wp_slot_voxel, wp_keep,
                       to_warp(np.ascontiguousarray(depth, dtype=np.float32), wp.float32, device), int(stride),
-                      int(run), float(jump)], outputs=[far], device=device)
+                      int(run), float(jump), r0, c0, c1], outputs=[far], device=device)
     return far if far.numpy().any() else None
 
 
@@ -167,9 +205,30 @@ def _dilate(mask: wp.array, index: wp.array, voxels: VoxelCloud, origin, dense, 
     return grown
 
 
+def _join_through(voxels: VoxelCloud, label: np.ndarray, extra: np.ndarray, keep: np.ndarray, tolerance: float,
+                  grid: tuple, device: str) -> np.ndarray:
+    """Component labels (as `link_components` over `keep`) from those of `label` (over `keep` less the voxels in
+    `extra`): the components that the `extra` voxels join, by linking only those voxels to their neighbours."""
+    if not extra.any():
+        return label.copy()
+    n = len(voxels)
+    parent = to_warp(np.where(label >= 0, label, np.arange(n)).astype(np.int32), wp.int32, device)
+    origin, dense = grid
+    wp.launch(kc.link_all_neighbours_dense, dim=int(extra.sum()),
+              inputs=[index_to_warp(np.flatnonzero(extra), device), voxels.wp_grid, voxels.wp_centroids,
+                      mask_to_warp(keep, device), origin, dense, cell_reach(tolerance, voxels.leaf), float(tolerance)],
+              outputs=[parent], device=device)
+    root = wp.full(n, -1, dtype=wp.int32, device=device)
+    index = np.flatnonzero(keep)
+    wp.launch(kc.flatten_roots, dim=len(index), inputs=[index_to_warp(index, device), parent], outputs=[root],
+              device=device)
+    return root.numpy()
+
+
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
                    max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None,
-                   depth: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
+                   depth: np.ndarray | None = None, stride: int = 1,
+                   intrinsics: Intrinsics | None = None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
     metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane,
@@ -180,7 +239,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     the pieces of one crease piece that no edge puts in front of each other are rejoined (`rejoin_unrelated`).
     Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
-    `dense_grid` holding at least the clusters' voxels (else one is built)."""
+    `dense_grid` holding at least the clusters' voxels (else one is built). The depth camera's `intrinsics`, when
+    given, let the edge search skip the pixels outside the grid box's image (`pixel_window`; same result)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -199,11 +259,19 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
               outputs=[crease], device=device)
     edge = None
     if depth is not None and cfg.edge_jump > 0:
-        edge = _behind_edges(voxels, wp_keep, depth, stride, cfg.edge_jump, device)
+        shape = dense.shape
+        window = None if intrinsics is None else pixel_window(
+            origin, [origin[a] + shape[a] - 1 for a in range(3)], voxels.leaf, intrinsics, stride,
+            voxels.pixel_slot.shape)  # the grid's box holds every kept voxel
+        edge = _behind_edges(voxels, wp_keep, depth, stride, cfg.edge_jump, device, window)
     for _ in range(cfg.crease_dilation):
-        crease = _dilate(crease, index, voxels, origin, dense, device)
-        if edge is not None:
-            edge = _dilate(edge, index, voxels, origin, dense, device)
+        if edge is None:
+            crease = _dilate(crease, index, voxels, origin, dense, device)
+            continue
+        grown = wp.zeros(n, dtype=wp.int32, device=device), wp.zeros(n, dtype=wp.int32, device=device)
+        wp.launch(ks.dilate_pair, dim=index.shape[0], inputs=[index, voxels.wp_grid, crease, edge, origin, dense],
+                  outputs=list(grown), device=device)
+        crease, edge = grown
     cut = keep & (crease.numpy() != 0)
     if not cut.any() and edge is None:
         return root
@@ -216,13 +284,18 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
         cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
     before = None
     if edge is not None:
-        before = link_components(voxels, keep & ~cut, tolerance, grid, device)
-        behind = keep & (edge.numpy() != 0)
-        cut |= behind if patches is None else behind & ~patches  # behind a bowl's rim: its own inside
-    label = link_components(voxels, keep & ~cut, tolerance, grid, device)
+        behind = keep & (edge.numpy() != 0) & ~cut
+        if patches is not None:
+            behind &= ~patches  # behind a bowl's rim: its own inside
+        label = link_components(voxels, keep & ~cut & ~behind, tolerance, grid, device)
+        before = _join_through(voxels, label, behind, keep & ~cut, tolerance, grid, device)
+        cut |= behind
+    else:
+        label = link_components(voxels, keep & ~cut, tolerance, grid, device)
     small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
     label[(label >= 0) & small[np.maximum(label, 0)]] = -1
-    label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
+    if (keep & (label < 0)).any():
+        label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
     lost = np.flatnonzero(keep & (label < 0))
     if len(lost):
         # voxels no piece reached join the largest piece of their cluster, or keep the cluster if none survived
@@ -242,17 +315,19 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
 def split_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[np.ndarray], root: np.ndarray,
                   grid: tuple | None, tolerance: float, cfg: SplitConfig,
                   max_dense_cells: int = ClusterConfig.max_dense_cells, device: str = "cpu",
-                  depth: np.ndarray | None = None,
-                  stride: int = 1) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+                  depth: np.ndarray | None = None, stride: int = 1,
+                  intrinsics: Intrinsics | None = None) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """The stage: split the objects (voxel index arrays; `root`: their cluster label per voxel) of at least
     cfg.min_voxels voxels at creases (and, given the frame's `depth` image hashed every `stride` pixels, at depth
     edges). Returns the objects that stay whole with their extents, and the piece label per voxel (-1
-    elsewhere) of those that fell apart, whose pieces go through the filters again."""
+    elsewhere) of those that fell apart, whose pieces go through the filters again. `intrinsics`: the depth
+    camera's, to search for edges only where the objects are (same result, less time)."""
     candidates = np.full(len(voxels), -1, dtype=np.int32)
     for c in objects:
         if len(c) >= cfg.min_voxels:
             candidates[c] = root[c]
-    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride)
+    pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride,
+                            intrinsics)
     kept, kept_extents, cut = [], [], np.full(len(voxels), -1, dtype=np.int32)
     for c, e in zip(objects, extents):
         if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:
