@@ -326,6 +326,8 @@ def nearer(a: SupportCandidate, b: SupportCandidate, points: np.ndarray, tol: fl
     a_below_b = float(np.median(b.fit.height(select(points, a.fit.inliers)))) < -tol
     if b_below_a != a_below_b:
         return b_below_a
+    if b_below_a:  # each beyond the other's plane: planes tilted apart; the larger plane's extent is the truer
+        return int(a.fit.inliers.sum()) > int(b.fit.inliers.sum())
     return a.fit.d < b.fit.d
 
 
