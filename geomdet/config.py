@@ -78,13 +78,16 @@ class PlaneConfig:
     num_scored: int = 512
     """random voxels each hypothesis is scored on (the winner is then refined on all voxels)."""
     refine_iterations: int = 1
-    """least-squares refinements of the winning plane on its inliers."""
+    """least-squares refinements of each refined hypothesis on its inliers."""
+    num_refined: int = 16
+    """best-scoring hypotheses refined on all voxels and re-counted there; the most inliers wins (1: the sample's
+    best alone, as before)."""
     seed: int = 0
     """RANSAC seed; results are deterministic for a seed."""
 
     def __post_init__(self):
         _positive(self, "distance_threshold")
-        _at_least_one(self, "num_hypotheses", "num_scored")
+        _at_least_one(self, "num_hypotheses", "num_scored", "num_refined")
 
 
 @dataclass(frozen=True)

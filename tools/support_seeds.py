@@ -1,8 +1,7 @@
 """Support-plane stability over RANSAC seeds on real-dev (../shared/data, read in place): proposal recall per set
-and seed (eval-real's matching, classifier `default`), and with --planes the candidate planes of each frame
-(inliers, area, density, load, bases) and which one the support rule chose.
+and seed (eval-real's matching, classifier `default`), and their mean and minimum.
 
-Usage: python tools/support_seeds.py [--seeds 0-5] [--planes] [--sets m2t2,...] [DATA]
+Usage: python tools/support_seeds.py [--seeds 0-5] [--refined K] [--sets m2t2,...] [DATA]
 """
 import argparse
 import dataclasses
@@ -19,6 +18,7 @@ from geomdet.evaluation.real import evaluate, load_labels, shipped_labels
 ap = argparse.ArgumentParser()
 ap.add_argument("data", nargs="?", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
 ap.add_argument("--seeds", default="0-5")
+ap.add_argument("--refined", type=int, help="PlaneConfig.num_refined (default: the config's)")
 ap.add_argument("--sets", default="posecnn-nv,m2t2,graspnet,single")
 args = ap.parse_args()
 a, b = (int(x) for x in args.seeds.split("-"))
@@ -28,7 +28,8 @@ labels = load_labels([R / "posecnn-nv" / "gt.json", Path("geomdet/data/real-labe
 rows = []
 for seed in range(a, b + 1):
     base = ProposalConfig()
-    cfg = dataclasses.replace(base, plane=dataclasses.replace(base.plane, seed=seed))
+    cfg = dataclasses.replace(base, plane=dataclasses.replace(
+        base.plane, seed=seed, num_refined=args.refined or base.plane.num_refined))
     out = evaluate([R / s for s in sets], labels, sets, ["default"], cfg, progress=False)
     m = out["models"]["default"]
     tot = m["total"]

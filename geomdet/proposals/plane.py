@@ -23,10 +23,14 @@ by this rule (see `choose_support`):
    another candidate with a load shows bases (``dominant_without_bases``): bases choose between loaded
    surfaces, and their absence is no evidence against the only one (a steep view onto a table filling the
    image hides the bases of a lone ball, or of a few tall or wide objects whose load dwarfs them).
-4. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
+4. Of two qualifying candidates whose sides facing the camera face away from each other (normals over 90
+   degrees apart), the smaller is dropped: under one gravity, one of them is seen from below and cannot hold
+   the objects in view (the underside of a robot arm reaching over the table).
+5. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
    Nearest is judged where the surfaces are (`nearer`: the other's points lie beyond this plane), falling back
    to the smaller plane offset d; a small floor patch past a table's edge can fit a tilted plane with a smaller
-   d than the table's. With none, the largest plane is reported and nothing detected.
+   d than the table's; where each lies beyond the other's plane (planes tilted apart), the larger plane's
+   judgement holds. With none, the largest plane is reported and nothing detected.
 
 The thresholds are the fields of geomdet.config.SupportConfig. Without the rule (``SupportConfig.rule`` off,
 the paper), the dominant plane is the table.
@@ -77,12 +81,15 @@ def toward_camera(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
 def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.distance_threshold,
                   num_hypotheses: int = PlaneConfig.num_hypotheses, num_scored: int = PlaneConfig.num_scored,
                   refine_iterations: int = PlaneConfig.refine_iterations, seed: int = PlaneConfig.seed,
-                  device: str = "cpu") -> PlaneFit | None:
+                  device: str = "cpu", num_refined: int = PlaneConfig.num_refined) -> PlaneFit | None:
     """Dominant plane of (N, 3) points (metres) by RANSAC.
 
-    num_hypotheses planes through random triplets are scored in parallel against num_scored random points;
-    the best is refined by least squares on all its inliers (points within distance_threshold metres).
-    Deterministic for a given seed. Returns None when no plane can be formed (too few or degenerate points).
+    num_hypotheses planes through random triplets are scored in parallel against num_scored random points; the
+    num_refined best are each refined by least squares on all their inliers (points within distance_threshold
+    metres) and re-scored on all points, and the one with most inliers wins. A sample of a few hundred points
+    ranks a big plane and a slanted plane through several objects alike by chance; refining and counting on
+    every point does not, so the plane found hardly depends on the seed. Deterministic for a given seed.
+    Returns None when no plane can be formed (too few or degenerate points).
     """
     pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
     if len(pts) < 3:
@@ -96,19 +103,26 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
     wp.launch(kr.score_planes, dim=blocks, inputs=[wp_sample, int(seed), int(num_hypotheses),
                                                    float(distance_threshold)], outputs=[planes, scores], device=device)
     s = scores.numpy()[:num_hypotheses]
-    best = int(np.argmax(s))
-    if s[best] < 3:
-        return None
-    q = planes.numpy()[best].astype(np.float64)
-    normal, d = q[:3], float(q[3])
-    inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
-    for _ in range(refine_iterations):
-        if inliers.sum() < 3:
+    q = planes.numpy()[:num_hypotheses].astype(np.float64)
+    order = np.argsort(-s, kind="stable")[:max(1, num_refined)]
+    best: tuple[int, np.ndarray, float, np.ndarray] | None = None
+    for h in order:
+        if s[h] < 3:
             break
-        normal, d = fit_plane_lstsq(select(pts, inliers))
+        normal, d = q[h, :3], float(q[h, 3])
         inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
-    normal, d = toward_camera(normal, d)
-    return PlaneFit(normal=normal, d=d, inliers=inliers)
+        for _ in range(refine_iterations):
+            if inliers.sum() < 3:
+                break
+            normal, d = fit_plane_lstsq(select(pts, inliers))
+            inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+        count = int(inliers.sum())
+        if best is None or count > best[0]:
+            best = (count, normal, d, inliers)
+    if best is None:
+        return None
+    normal, d = toward_camera(best[1], best[2])
+    return PlaneFit(normal=normal, d=d, inliers=best[3])
 
 
 def plane_basis(normal: np.ndarray) -> np.ndarray:
@@ -235,7 +249,7 @@ def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height:
 def fit_plane(points: np.ndarray, cfg: PlaneConfig, seed: int, device: str) -> PlaneFit | None:
     """`segment_plane` with the parameters of `cfg` and the given seed."""
     return segment_plane(points, cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored, cfg.refine_iterations,
-                         seed, device)
+                         seed, device, cfg.num_refined)
 
 
 def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
@@ -311,6 +325,11 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: Suppo
         dominant = max(free, key=lambda c: c.pixels)
         if id(dominant) in counted and not any(c is not dominant and counted[id(c)] > 0 for c in candidates):
             supported = [dominant]
+    # objects rest on the side of a support that faces the camera: of two qualifying planes whose camera sides
+    # face away from each other (normals over 90 degrees apart), one is seen from below under any gravity, so
+    # it cannot hold what stands on it in view (the underside of a robot arm over the table); the smaller goes
+    supported = [c for c in supported if not any(o.fit.normal @ c.fit.normal < 0
+                                                 and o.fit.inliers.sum() > c.fit.inliers.sum() for o in supported)]
     if supported:
         return nearest(supported, points, cfg.base_band), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
