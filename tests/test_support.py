@@ -99,3 +99,56 @@ def test_what_stands_right_over_a_box_makes_it_no_object():
         assert len(objects) == 1
         assert np.linalg.norm((np.asarray(objects[0].position) @ R.T + c)[:2]) < 0.02
         assert objects[0].extent[2] == pytest.approx(0.1, abs=0.012)
+
+
+def _two_planes(rng):
+    """2000 points on z = -0.6 (a table) and 1900 on a plane tilted 40 degrees about y through it (metres)."""
+    table = np.c_[rng.uniform(-0.5, 0.5, (2000, 2)), np.full(2000, -0.6)]
+    u = rng.uniform(-0.5, 0.5, (1900, 2))
+    tilt = np.c_[u[:, 0] * np.cos(0.7), u[:, 1], -0.6 + 0.3 + u[:, 0] * np.sin(0.7)]
+    return np.r_[table, tilt].astype(np.float32)
+
+
+def test_dominant_plane_does_not_depend_on_the_seed():
+    """Two planes of 2000 and 1900 points: a 512-point sample ranks them by chance, so the sample's best alone
+    (num_refined=1) returns the smaller for some seeds; refining and counting the best hypotheses on every
+    point returns the larger (all its points, and those of the other within about 1 cm of it) for every seed."""
+    from geomdet.proposals.plane import segment_plane
+
+    pts = _two_planes(np.random.default_rng(3))
+    truth = np.abs(pts[:, 2] + 0.6) <= 0.01  # the table's points, and the tilted plane's within 1 cm of it
+    wins = [segment_plane(pts, 0.01, seed=s, num_refined=1).inliers[:2000].all() for s in range(30)]
+    assert not all(wins)  # the old choice is seed luck
+    for s in range(30):
+        fit = segment_plane(pts, 0.01, seed=s)
+        assert fit.inliers[:2000].all(), f"seed {s}"
+        assert (fit.inliers != truth).sum() <= 20, f"seed {s}"  # only near where the planes cross
+        assert abs(fit.normal @ [0, 0, 1]) > 0.9999 and fit.d == pytest.approx(0.6, abs=1e-3)
+
+
+def test_a_tilted_patch_past_the_table_edge_below_it_is_not_nearer():
+    """A small patch 3 cm below the table and past its edge fits a plane tilted 15 degrees whose offset d is
+    smaller than the table's, and the table's points lie beyond that plane as the patch's lie beyond the
+    table's: the larger plane (the table) judges, so the table is the nearer surface, as the points' heights
+    (every patch point below every table point) say."""
+    from geomdet.proposals.plane import PlaneFit, SupportCandidate, nearest
+
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(-0.5, 0.5, (5000, 2)), np.full(5000, -0.6)]
+    patch = np.c_[rng.uniform(0.6, 0.8, 300), rng.uniform(-0.2, 0.2, 300), np.zeros(300)]
+    th = np.radians(15)
+    n = np.array([np.sin(th), 0, np.cos(th)])
+    d = 0.63 * np.cos(th) - 0.7 * np.sin(th)  # through (0.7, y, -0.63)
+    patch[:, 2] = -(d + n[0] * patch[:, 0]) / n[2]
+    points = np.r_[table, patch].astype(np.float32)
+    assert patch[:, 2].max() < -0.6  # the oracle: the patch lies beyond the table, seen from the camera above
+    on_table = np.r_[np.ones(5000, bool), np.zeros(300, bool)]
+
+    def cand(normal, off, inl):
+        return SupportCandidate(PlaneFit(np.asarray(normal, float), float(off), inl), None, int(inl.sum()), 1.0,
+                                np.zeros(len(points), bool), 1.0, np.zeros(len(points), bool))
+
+    t, p = cand([0, 0, 1], 0.6, on_table), cand(n, d, ~on_table)
+    assert p.fit.d < t.fit.d
+    assert nearest([p, t], points, 0.02) is t
+    assert nearest([t, p], points, 0.02) is t

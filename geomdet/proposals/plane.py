@@ -85,8 +85,8 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
     """Dominant plane of (N, 3) points (metres) by RANSAC.
 
     num_hypotheses planes through random triplets are scored in parallel against num_scored random points; the
-    num_refined best are each refined by least squares on all their inliers (points within distance_threshold
-    metres) and re-scored on all points, and the one with most inliers wins. A sample of a few hundred points
+    num_refined best distinct ones (`distinct_best`) are each refined by least squares on all their inliers
+    (points within distance_threshold metres) and re-scored on all points, and the one with most inliers wins. A sample of a few hundred points
     ranks a big plane and a slanted plane through several objects alike by chance; refining and counting on
     every point does not, so the plane found hardly depends on the seed. Deterministic for a given seed.
     Returns None when no plane can be formed (too few or degenerate points).
@@ -104,11 +104,8 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
                                                    float(distance_threshold)], outputs=[planes, scores], device=device)
     s = scores.numpy()[:num_hypotheses]
     q = planes.numpy()[:num_hypotheses].astype(np.float64)
-    order = np.argsort(-s, kind="stable")[:max(1, num_refined)]
     best: tuple[int, np.ndarray, float, np.ndarray] | None = None
-    for h in order:
-        if s[h] < 3:
-            break
+    for h in distinct_best(sample, q, s, distance_threshold, num_refined):
         normal, d = q[h, :3], float(q[h, 3])
         inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
         for _ in range(refine_iterations):
@@ -123,6 +120,21 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
         return None
     normal, d = toward_camera(best[1], best[2])
     return PlaneFit(normal=normal, d=d, inliers=best[3])
+
+
+def distinct_best(sample: np.ndarray, planes: np.ndarray, scores: np.ndarray, distance_threshold: float,
+                  count: int) -> list[int]:
+    """Indices of up to `count` best-scoring hypotheses (planes (H, 4), sample scores (H,)) that are distinct
+    planes: each shares at most half its sample inliers with any better one kept. Without this, the best few
+    hypotheses are all the same plane, the one the sample happened to favour."""
+    inl = np.abs(sample.astype(np.float64) @ planes[:, :3].T + planes[:, 3]) <= distance_threshold  # (S, H)
+    kept: list[int] = []
+    for h in np.argsort(-scores, kind="stable"):
+        if len(kept) >= count or scores[h] < 3:
+            break
+        if all((inl[:, h] & inl[:, k]).sum() <= scores[h] / 2 for k in kept):
+            kept.append(int(h))
+    return kept
 
 
 def plane_basis(normal: np.ndarray) -> np.ndarray:
