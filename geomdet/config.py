@@ -77,8 +77,9 @@ class PlaneConfig:
     """plane hypotheses per plane, scored in parallel."""
     num_scored: int = 512
     """random voxels each hypothesis is scored on (the winner is then refined on all voxels)."""
-    refine_iterations: int = 1
-    """least-squares refinements of each refined hypothesis on its inliers."""
+    refine_iterations: int = 10
+    """least-squares refinements of the winning plane on its inliers, until they stop changing (at most this
+    many; each of the num_refined hypotheses is refined once to rank them)."""
     num_refined: int = 16
     """best-scoring hypotheses refined on all voxels and re-counted there; the most inliers wins (1: the sample's
     best alone, as before)."""

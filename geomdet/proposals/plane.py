@@ -107,19 +107,33 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
     best: tuple[int, np.ndarray, float, np.ndarray] | None = None
     for h in distinct_best(sample, q, s, distance_threshold, num_refined):
         normal, d = q[h, :3], float(q[h, 3])
-        inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
-        for _ in range(refine_iterations):
-            if inliers.sum() < 3:
-                break
-            normal, d = fit_plane_lstsq(select(pts, inliers))
-            inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+        normal, d, inliers = refine_plane(pts, normal, d, distance_threshold, 1)
         count = int(inliers.sum())
         if best is None or count > best[0]:
             best = (count, normal, d, inliers)
     if best is None:
         return None
-    normal, d = toward_camera(best[1], best[2])
-    return PlaneFit(normal=normal, d=d, inliers=best[3])
+    normal, d, inliers = refine_plane(pts, best[1], best[2], distance_threshold, refine_iterations - 1, best[3])
+    normal, d = toward_camera(normal, d)
+    return PlaneFit(normal=normal, d=d, inliers=inliers)
+
+
+def refine_plane(pts: np.ndarray, normal: np.ndarray, d: float, distance_threshold: float, iterations: int,
+                 inliers: np.ndarray | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Least-squares refinement of a plane on its inliers (points within distance_threshold metres), repeated
+    until the inliers stop changing, at most `iterations` times: the fixed point hardly depends on where the
+    hypothesis started, so neither do the plane and its inliers. Returns the normal, offset and inlier mask."""
+    if inliers is None:
+        inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+    for _ in range(iterations):
+        if inliers.sum() < 3:
+            break
+        normal, d = fit_plane_lstsq(select(pts, inliers))
+        new = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+    return normal, d, inliers
 
 
 def distinct_best(sample: np.ndarray, planes: np.ndarray, scores: np.ndarray, distance_threshold: float,
