@@ -79,10 +79,10 @@ class PlaneConfig:
     """random voxels each hypothesis is scored on (the winner is then refined on all voxels)."""
     refine_iterations: int = 10
     """least-squares refinements of the winning plane on its inliers, until they stop changing (at most this
-    many; each of the num_refined hypotheses is refined once to rank them)."""
+    many)."""
     num_refined: int = 16
-    """best-scoring hypotheses refined on all voxels and re-counted there; the most inliers wins (1: the sample's
-    best alone, as before)."""
+    """best-scoring distinct hypotheses counted again on all voxels; the most inliers wins (1: the sample's best
+    alone, as before)."""
     seed: int = 0
     """RANSAC seed; results are deterministic for a seed."""
 

@@ -85,10 +85,11 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
     """Dominant plane of (N, 3) points (metres) by RANSAC.
 
     num_hypotheses planes through random triplets are scored in parallel against num_scored random points; the
-    num_refined best distinct ones (`distinct_best`) are each refined by least squares on all their inliers
-    (points within distance_threshold metres) and re-scored on all points, and the one with most inliers wins. A sample of a few hundred points
-    ranks a big plane and a slanted plane through several objects alike by chance; refining and counting on
-    every point does not, so the plane found hardly depends on the seed. Deterministic for a given seed.
+    num_refined best distinct ones (`distinct_best`) are counted again on all points, and the one with most
+    inliers (points within distance_threshold metres) is refined by least squares until its inliers stop
+    changing (`refine_plane`). A sample of a few hundred points ranks two large planes by chance, and the best
+    few hypotheses of a sample are copies of its favourite; counting distinct ones on every point and refining
+    to the fixed point make the plane and its inliers hardly depend on the seed. Deterministic for a seed.
     Returns None when no plane can be formed (too few or degenerate points).
     """
     pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
@@ -107,7 +108,7 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
     best: tuple[int, np.ndarray, float, np.ndarray] | None = None
     for h in distinct_best(sample, q, s, distance_threshold, num_refined):
         normal, d = q[h, :3], float(q[h, 3])
-        normal, d, inliers = refine_plane(pts, normal, d, distance_threshold, 1)
+        inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
         count = int(inliers.sum())
         if best is None or count > best[0]:
             best = (count, normal, d, inliers)
