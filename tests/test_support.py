@@ -112,7 +112,8 @@ def _two_planes(rng):
 def test_dominant_plane_does_not_depend_on_the_seed():
     """Two planes of 2000 and 1900 points: a 512-point sample ranks them by chance, so the sample's best alone
     (num_refined=1) returns the smaller for some seeds; counting the best distinct hypotheses on every point
-    and refining the winner returns the larger (all its points, and those of the other within about 1 cm of it) for every seed."""
+    and refining the winner returns the larger (all its points, and those of the other within about 1 cm of it)
+    for every seed."""
     from geomdet.proposals.plane import segment_plane
 
     pts = _two_planes(np.random.default_rng(3))

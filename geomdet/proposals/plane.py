@@ -26,7 +26,10 @@ by this rule (see `choose_support`):
 4. Of two qualifying candidates whose sides facing the camera face away from each other (normals over 90
    degrees apart), the smaller is dropped: under one gravity, one of them is seen from below and cannot hold
    the objects in view (the underside of a robot arm reaching over the table).
-5. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
+5. Of two qualifying parallel candidates less than the height band apart, the smaller (fewer pixels) is
+   dropped: a surface and a raised part beside or on it (a robot's base plate next to the table, a board on
+   it), not a table above the floor.
+6. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
    Nearest is judged where the surfaces are (`nearer`: the other's points lie beyond this plane), falling back
    to the smaller plane offset d; a small floor patch past a table's edge can fit a tilted plane with a smaller
    d than the table's; where each lies beyond the other's plane (planes tilted apart), the larger plane's
@@ -357,6 +360,12 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: Suppo
     # it cannot hold what stands on it in view (the underside of a robot arm over the table); the smaller goes
     supported = [c for c in supported if not any(o.fit.normal @ c.fit.normal < 0
                                                  and o.fit.inliers.sum() > c.fit.inliers.sum() for o in supported)]
+    # a parallel plane nearer by more than the height band is a table above the floor; within the band, two
+    # loaded parallel surfaces are a surface and a raised part beside or on it (a robot's base plate next to
+    # the table, a board on it), and the larger is the support
+    supported = [c for c in supported if not any(abs(o.fit.normal @ c.fit.normal) > parallel
+                                                 and abs(o.fit.d - c.fit.d) <= max_height and o.pixels > c.pixels
+                                                 for o in supported)]
     if supported:
         return nearest(supported, points, cfg.base_band), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
