@@ -153,3 +153,44 @@ def test_a_tilted_patch_past_the_table_edge_below_it_is_not_nearer():
     assert p.fit.d < t.fit.d
     assert nearest([p, t], points, 0.02) is t
     assert nearest([t, p], points, 0.02) is t
+
+
+def _box_shell(x0, y0, z0, size, step=0.01):
+    """Voxel centres (metres) of the four sides and the top of a size-metre cube standing at (x0, y0, z0)."""
+    g = np.arange(0, size + 1e-9, step)
+    a, h = np.meshgrid(g, g[1:], indexing="ij")
+    a, h = a.ravel(), h.ravel()
+    sides = [np.c_[x0 + a, np.full_like(a, y0), z0 + h], np.c_[x0 + a, np.full_like(a, y0 + size), z0 + h],
+             np.c_[np.full_like(a, x0), y0 + a, z0 + h], np.c_[np.full_like(a, x0 + size), y0 + a, z0 + h]]
+    u, v = (m.ravel() for m in np.meshgrid(g, g, indexing="ij"))
+    return np.concatenate(sides + [np.c_[x0 + u, y0 + v, np.full_like(u, z0 + size)]])
+
+
+def test_a_raised_plate_beside_the_table_is_not_the_support():
+    """A table (0.8 x 0.8 m, 0.8 m below the camera) with two boxes, and beside it a robot's base plate 6 cm
+    higher (0.28 x 0.8 m) with a box on it: both carry loads with bases, and the plate is nearer the camera,
+    so nearest-wins took the plate and the boxes on the table were lost. The two are parallel and less than the
+    height band apart: a surface and a raised part beside it, and the larger (the table) is the support."""
+    from geomdet.config import SupportConfig
+    from geomdet.proposals.plane import PlaneFit, candidate, choose_support
+
+    g = np.arange(-0.4, 0.4 + 1e-9, 0.01)
+    tx, ty = (m.ravel() for m in np.meshgrid(np.arange(-0.5, 0.3 + 1e-9, 0.01), g, indexing="ij"))
+    px, py = (m.ravel() for m in np.meshgrid(np.arange(0.32, 0.6 + 1e-9, 0.01), g, indexing="ij"))
+    table, plate = np.c_[tx, ty, np.full_like(tx, -0.8)], np.c_[px, py, np.full_like(px, -0.74)]
+    boxes = np.concatenate([_box_shell(-0.3, -0.2, -0.8, 0.1), _box_shell(0.0, 0.1, -0.8, 0.12),
+                            _box_shell(0.4, -0.1, -0.74, 0.1)])
+    points = np.concatenate([table, plate, boxes]).astype(np.float32)
+    kind = np.r_[np.zeros(len(table)), np.ones(len(plate)), np.full(len(boxes), 2)]
+    pixels = np.ones(len(points), np.int64)
+    up = np.array([0.0, 0.0, 1.0])
+
+    def cand(d, mask):
+        return candidate(points, pixels, PlaneFit(up, d, mask), 0.015, 0.5, 0.02, 0.01, 0.02)
+
+    t, p = cand(0.8, kind == 0), cand(0.74, kind == 1)
+    assert t.support > 0 and p.support > 0 and t.base.sum() >= 10 and p.base.sum() >= 10  # both loaded, with bases
+    chosen, qualified = choose_support([t, p], points, SupportConfig(), 0.5)
+    assert qualified and chosen is t
+    chosen, qualified = choose_support([p, t], points, SupportConfig(), 0.5)
+    assert qualified and chosen is t
