@@ -194,3 +194,36 @@ def test_a_raised_plate_beside_the_table_is_not_the_support():
     assert qualified and chosen is t
     chosen, qualified = choose_support([p, t], points, SupportConfig(), 0.5)
     assert qualified and chosen is t
+
+
+def test_a_surface_seen_from_below_is_not_the_support():
+    """A loaded table 0.8 m below the camera and, over its far edge, a downward-facing slab (the underside of an
+    arm reaching over it: normal 127 degrees from the table's, 13-33 cm above it, a third of it over the table)
+    with points on its camera side: both qualify and the slab is nearer, so nearest-wins took it. Under one
+    gravity one of two surfaces facing away from each other is seen from below; the larger (the table) stays."""
+    from geomdet.config import SupportConfig
+    from geomdet.proposals.plane import PlaneFit, candidate, choose_support
+
+    tx, ty = (m.ravel() for m in np.meshgrid(np.arange(-0.5, 0.65 + 1e-9, 0.01), np.arange(-0.4, 0.4 + 1e-9, 0.01),
+                                             indexing="ij"))
+    table = np.c_[tx, ty, np.full_like(tx, -0.8)]
+    n = np.array([-0.8, 0.0, -0.6])  # toward the camera: the camera lies on its positive side (d > 0)
+    d = 0.2
+    sx, sy = (m.ravel() for m in np.meshgrid(np.arange(0.6, 0.75 + 1e-9, 0.005), np.arange(-0.3, 0.3 + 1e-9, 0.01),
+                                             indexing="ij"))
+    slab = np.c_[sx, sy, (d + n[0] * sx) / -n[2]]
+    assert (slab[:, 2] > -0.8 + 0.12).all() and (slab @ n + d == pytest.approx(0, abs=1e-9))
+    hx, hy, hh = (m.ravel() for m in np.meshgrid(np.arange(0.62, 0.7, 0.01), np.arange(-0.05, 0.05, 0.01),
+                                                 np.arange(0.02, 0.1, 0.01), indexing="ij"))
+    hanging = np.c_[hx, hy, (d + n[0] * hx) / -n[2]] + hh[:, None] * n  # on the slab's camera side
+    boxes = np.concatenate([_box_shell(-0.3, -0.2, -0.8, 0.1), _box_shell(0.0, 0.1, -0.8, 0.12)])
+    points = np.concatenate([table, slab, hanging, boxes]).astype(np.float32)
+    kind = np.r_[np.zeros(len(table)), np.ones(len(slab)), np.full(len(hanging) + len(boxes), 2)]
+    pixels = np.ones(len(points), np.int64)
+    t = candidate(points, pixels, PlaneFit(np.array([0.0, 0.0, 1.0]), 0.8, kind == 0), 0.015, 0.5, 0.02, 0.01, 0.02)
+    s = candidate(points, pixels, PlaneFit(n, d, kind == 1), 0.015, 0.5, 0.02, 0.01, 0.02)
+    assert t.base.sum() >= 10 and s.base.sum() >= 10 and t.fit.normal @ s.fit.normal < 0
+    assert np.compress(s.fit.inliers, t.on_top).mean() < 0.8  # not dropped as the face of an object on the table
+    for order in ([t, s], [s, t]):
+        chosen, qualified = choose_support(order, points, SupportConfig(), 0.5)
+        assert qualified and chosen is t
