@@ -108,16 +108,13 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
                                                    float(distance_threshold)], outputs=[planes, scores], device=device)
     s = scores.numpy()[:num_hypotheses]
     q = planes.numpy()[:num_hypotheses].astype(np.float64)
-    best: tuple[int, np.ndarray, float, np.ndarray] | None = None
-    for h in distinct_best(sample, q, s, distance_threshold, num_refined):
-        normal, d = q[h, :3], float(q[h, 3])
-        inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
-        count = int(inliers.sum())
-        if best is None or count > best[0]:
-            best = (count, normal, d, inliers)
-    if best is None:
+    kept = distinct_best(sample, q, s, distance_threshold, num_refined)
+    if not kept:
         return None
-    normal, d, inliers = refine_plane(pts, best[1], best[2], distance_threshold, refine_iterations - 1, best[3])
+    counts = (np.abs(pts @ q[kept, :3].T.astype(np.float32) + q[kept, 3].astype(np.float32))
+              <= distance_threshold).sum(axis=0)  # each distinct hypothesis counted on every point at once
+    normal, d = q[kept[int(np.argmax(counts))], :3], float(q[kept[int(np.argmax(counts))], 3])
+    normal, d, inliers = refine_plane(pts, normal, d, distance_threshold, refine_iterations - 1)
     normal, d = toward_camera(normal, d)
     return PlaneFit(normal=normal, d=d, inliers=inliers)
 
@@ -145,14 +142,19 @@ def distinct_best(sample: np.ndarray, planes: np.ndarray, scores: np.ndarray, di
     """Indices of up to `count` best-scoring hypotheses (planes (H, 4), sample scores (H,)) that are distinct
     planes: each shares at most half its sample inliers with any better one kept. Without this, the best few
     hypotheses are all the same plane, the one the sample happened to favour."""
-    inl = np.abs(sample.astype(np.float64) @ planes[:, :3].T + planes[:, 3]) <= distance_threshold  # (S, H)
+    order = np.argsort(-scores, kind="stable")
+    order = order[scores[order] >= 3]
+    inl = (np.abs(sample.astype(np.float64) @ planes[order, :3].T + planes[order, 3])
+           <= distance_threshold).astype(np.float32)  # (S, H) in score order
+    shared = inl.T @ inl  # sample inliers each pair of hypotheses shares (exact integers)
+    half = scores[order] / 2
     kept: list[int] = []
-    for h in np.argsort(-scores, kind="stable"):
-        if len(kept) >= count or scores[h] < 3:
+    for i in range(len(order)):
+        if len(kept) >= count:
             break
-        if all((inl[:, h] & inl[:, k]).sum() <= scores[h] / 2 for k in kept):
-            kept.append(int(h))
-    return kept
+        if not kept or shared[i, kept].max() <= half[i]:
+            kept.append(i)
+    return [int(order[i]) for i in kept]
 
 
 def plane_basis(normal: np.ndarray) -> np.ndarray:
