@@ -77,14 +77,18 @@ class PlaneConfig:
     """plane hypotheses per plane, scored in parallel."""
     num_scored: int = 512
     """random voxels each hypothesis is scored on (the winner is then refined on all voxels)."""
-    refine_iterations: int = 1
-    """least-squares refinements of the winning plane on its inliers."""
+    refine_iterations: int = 10
+    """least-squares refinements of the winning plane on its inliers, until they stop changing (at most this
+    many)."""
+    num_refined: int = 16
+    """best-scoring distinct hypotheses counted again on all voxels; the most inliers wins (1: the sample's best
+    alone, as before)."""
     seed: int = 0
     """RANSAC seed; results are deterministic for a seed."""
 
     def __post_init__(self):
         _positive(self, "distance_threshold")
-        _at_least_one(self, "num_hypotheses", "num_scored")
+        _at_least_one(self, "num_hypotheses", "num_scored", "num_refined")
 
 
 @dataclass(frozen=True)

@@ -23,10 +23,17 @@ by this rule (see `choose_support`):
    another candidate with a load shows bases (``dominant_without_bases``): bases choose between loaded
    surfaces, and their absence is no evidence against the only one (a steep view onto a table filling the
    image hides the bases of a lone ball, or of a few tall or wide objects whose load dwarfs them).
-4. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
+4. Of two qualifying candidates whose sides facing the camera face away from each other (normals over 90
+   degrees apart), the smaller is dropped: under one gravity, one of them is seen from below and cannot hold
+   the objects in view (the underside of a robot arm reaching over the table).
+5. Of two qualifying parallel candidates less than the height band apart, the smaller (fewer pixels) is
+   dropped: a surface and a raised part beside or on it (a robot's base plate next to the table, a board on
+   it), not a table above the floor.
+6. The nearest qualifying candidate to the camera wins: the table lies between the camera and the floor.
    Nearest is judged where the surfaces are (`nearer`: the other's points lie beyond this plane), falling back
    to the smaller plane offset d; a small floor patch past a table's edge can fit a tilted plane with a smaller
-   d than the table's. With none, the largest plane is reported and nothing detected.
+   d than the table's; where each lies beyond the other's plane (planes tilted apart), the larger plane's
+   judgement holds. With none, the largest plane is reported and nothing detected.
 
 The thresholds are the fields of geomdet.config.SupportConfig. Without the rule (``SupportConfig.rule`` off,
 the paper), the dominant plane is the table.
@@ -77,12 +84,16 @@ def toward_camera(normal: np.ndarray, d: float) -> tuple[np.ndarray, float]:
 def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.distance_threshold,
                   num_hypotheses: int = PlaneConfig.num_hypotheses, num_scored: int = PlaneConfig.num_scored,
                   refine_iterations: int = PlaneConfig.refine_iterations, seed: int = PlaneConfig.seed,
-                  device: str = "cpu") -> PlaneFit | None:
+                  device: str = "cpu", num_refined: int = PlaneConfig.num_refined) -> PlaneFit | None:
     """Dominant plane of (N, 3) points (metres) by RANSAC.
 
-    num_hypotheses planes through random triplets are scored in parallel against num_scored random points;
-    the best is refined by least squares on all its inliers (points within distance_threshold metres).
-    Deterministic for a given seed. Returns None when no plane can be formed (too few or degenerate points).
+    num_hypotheses planes through random triplets are scored in parallel against num_scored random points; the
+    num_refined best distinct ones (`distinct_best`) are counted again on all points, and the one with most
+    inliers (points within distance_threshold metres) is refined by least squares until its inliers stop
+    changing (`refine_plane`). A sample of a few hundred points ranks two large planes by chance, and the best
+    few hypotheses of a sample are copies of its favourite; counting distinct ones on every point and refining
+    to the fixed point make the plane and its inliers hardly depend on the seed. Deterministic for a seed.
+    Returns None when no plane can be formed (too few or degenerate points).
     """
     pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
     if len(pts) < 3:
@@ -96,19 +107,54 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
     wp.launch(kr.score_planes, dim=blocks, inputs=[wp_sample, int(seed), int(num_hypotheses),
                                                    float(distance_threshold)], outputs=[planes, scores], device=device)
     s = scores.numpy()[:num_hypotheses]
-    best = int(np.argmax(s))
-    if s[best] < 3:
+    q = planes.numpy()[:num_hypotheses].astype(np.float64)
+    kept = distinct_best(sample, q, s, distance_threshold, num_refined)
+    if not kept:
         return None
-    q = planes.numpy()[best].astype(np.float64)
-    normal, d = q[:3], float(q[3])
-    inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
-    for _ in range(refine_iterations):
+    counts = (np.abs(pts @ q[kept, :3].T.astype(np.float32) + q[kept, 3].astype(np.float32))
+              <= distance_threshold).sum(axis=0)  # each distinct hypothesis counted on every point at once
+    normal, d = q[kept[int(np.argmax(counts))], :3], float(q[kept[int(np.argmax(counts))], 3])
+    normal, d, inliers = refine_plane(pts, normal, d, distance_threshold, refine_iterations - 1)
+    normal, d = toward_camera(normal, d)
+    return PlaneFit(normal=normal, d=d, inliers=inliers)
+
+
+def refine_plane(pts: np.ndarray, normal: np.ndarray, d: float, distance_threshold: float, iterations: int,
+                 inliers: np.ndarray | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Least-squares refinement of a plane on its inliers (points within distance_threshold metres), repeated
+    until the inliers stop changing, at most `iterations` times: the fixed point hardly depends on where the
+    hypothesis started, so neither do the plane and its inliers. Returns the normal, offset and inlier mask."""
+    if inliers is None:
+        inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+    for _ in range(iterations):
         if inliers.sum() < 3:
             break
         normal, d = fit_plane_lstsq(select(pts, inliers))
-        inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
-    normal, d = toward_camera(normal, d)
-    return PlaneFit(normal=normal, d=d, inliers=inliers)
+        new = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+    return normal, d, inliers
+
+
+def distinct_best(sample: np.ndarray, planes: np.ndarray, scores: np.ndarray, distance_threshold: float,
+                  count: int) -> list[int]:
+    """Indices of up to `count` best-scoring hypotheses (planes (H, 4), sample scores (H,)) that are distinct
+    planes: each shares at most half its sample inliers with any better one kept. Without this, the best few
+    hypotheses are all the same plane, the one the sample happened to favour."""
+    order = np.argsort(-scores, kind="stable")
+    order = order[scores[order] >= 3]
+    inl = (np.abs(sample.astype(np.float64) @ planes[order, :3].T + planes[order, 3])
+           <= distance_threshold).astype(np.float32)  # (S, H) in score order
+    shared = inl.T @ inl  # sample inliers each pair of hypotheses shares (exact integers)
+    half = scores[order] / 2
+    kept: list[int] = []
+    for i in range(len(order)):
+        if len(kept) >= count:
+            break
+        if not kept or shared[i, kept].max() <= half[i]:
+            kept.append(i)
+    return [int(order[i]) for i in kept]
 
 
 def plane_basis(normal: np.ndarray) -> np.ndarray:
@@ -235,7 +281,7 @@ def candidate(points: np.ndarray, pixels: np.ndarray, fit: PlaneFit, min_height:
 def fit_plane(points: np.ndarray, cfg: PlaneConfig, seed: int, device: str) -> PlaneFit | None:
     """`segment_plane` with the parameters of `cfg` and the given seed."""
     return segment_plane(points, cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored, cfg.refine_iterations,
-                         seed, device)
+                         seed, device, cfg.num_refined)
 
 
 def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
@@ -311,6 +357,17 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: Suppo
         dominant = max(free, key=lambda c: c.pixels)
         if id(dominant) in counted and not any(c is not dominant and counted[id(c)] > 0 for c in candidates):
             supported = [dominant]
+    # objects rest on the side of a support that faces the camera: of two qualifying planes whose camera sides
+    # face away from each other (normals over 90 degrees apart), one is seen from below under any gravity, so
+    # it cannot hold what stands on it in view (the underside of a robot arm over the table); the smaller goes
+    supported = [c for c in supported if not any(o.fit.normal @ c.fit.normal < 0
+                                                 and o.fit.inliers.sum() > c.fit.inliers.sum() for o in supported)]
+    # a parallel plane nearer by more than the height band is a table above the floor; within the band, two
+    # loaded parallel surfaces are a surface and a raised part beside or on it (a robot's base plate next to
+    # the table, a board on it), and the larger is the support
+    supported = [c for c in supported if not any(abs(o.fit.normal @ c.fit.normal) > parallel
+                                                 and abs(o.fit.d - c.fit.d) <= max_height and o.pixels > c.pixels
+                                                 for o in supported)]
     if supported:
         return nearest(supported, points, cfg.base_band), True
     return (max(free or real, key=lambda c: c.pixels) if real else None), False
@@ -326,6 +383,8 @@ def nearer(a: SupportCandidate, b: SupportCandidate, points: np.ndarray, tol: fl
     a_below_b = float(np.median(b.fit.height(select(points, a.fit.inliers)))) < -tol
     if b_below_a != a_below_b:
         return b_below_a
+    if b_below_a:  # each beyond the other's plane: planes tilted apart; the larger plane's extent is the truer
+        return int(a.fit.inliers.sum()) > int(b.fit.inliers.sum())
     return a.fit.d < b.fit.d
 
 
