@@ -123,6 +123,9 @@ class SupportConfig:
     rival with a load shows bases: hidden bases (steep views, round objects) are no evidence against a plane."""
     parallel_cosine: float = 0.9
     """|cos| between normals above which two planes are parallel."""
+    opposed_cosine: float = -0.5
+    """cos between the camera-facing normals below which two planes face away from each other (over 120 degrees:
+    the underside of an arm over the table, 144; a wall and the table, 90 degrees apart, are not)."""
     face_share_parallel: float = 0.5
     """a plane stands on a parallel one (it is the face of an object on it) when more than this fraction of its
     inliers stands on the other ..."""

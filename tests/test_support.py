@@ -227,3 +227,33 @@ def test_a_surface_seen_from_below_is_not_the_support():
     for order in ([t, s], [s, t]):
         chosen, qualified = choose_support(order, points, SupportConfig(), 0.5)
         assert qualified and chosen is t
+
+
+def test_a_wall_behind_the_table_does_not_face_away_from_it():
+    """A loaded table and, behind it, a larger wall down to the floor with boxes against it: 90 degrees apart, not
+    facing away from each other (rule 4 is for surfaces seen from below, over 120 degrees apart), so the wall's
+    extra points must not drop the table. With rule 4 at 90 degrees the wall was taken on rendered suite scenes."""
+    from geomdet.config import SupportConfig
+    from geomdet.proposals.plane import PlaneFit, candidate, choose_support
+
+    tx, ty = (m.ravel() for m in np.meshgrid(np.arange(-0.5, 0.65 + 1e-9, 0.01), np.arange(-0.4, 0.45 + 1e-9, 0.01),
+                                             indexing="ij"))
+    table = np.c_[tx, ty, np.full_like(tx, -0.8)]
+    wx, wz = (m.ravel() for m in np.meshgrid(np.arange(-0.5, 0.65 + 1e-9, 0.01), np.arange(-1.6, -0.25 + 1e-9, 0.01),
+                                             indexing="ij"))
+    wall = np.c_[wx, np.full_like(wx, 0.46), wz]
+    boxes = np.concatenate([_box_shell(-0.3, 0.33, -0.8, 0.12), _box_shell(0.2, 0.33, -0.8, 0.12),
+                            _box_shell(0.0, -0.2, -0.8, 0.1)])
+    points = np.concatenate([table, wall, boxes]).astype(np.float32)
+    kind = np.r_[np.zeros(len(table)), np.ones(len(wall)), np.full(len(boxes), 2)]
+    pixels = np.ones(len(points), np.int64)
+    t = candidate(points, pixels, PlaneFit(np.array([0.0, 0.0, 1.0]), 0.8, kind == 0), 0.015, 0.5, 0.02, 0.01, 0.02)
+    w = candidate(points, pixels, PlaneFit(np.array([0.0, -1.0, 0.0]), 0.46, kind == 1), 0.015, 0.5, 0.02, 0.01,
+                  0.02)
+    assert w.fit.inliers.sum() > t.fit.inliers.sum() and abs(t.fit.normal @ w.fit.normal) < 1e-9
+    for order in ([t, w], [w, t]):
+        chosen, qualified = choose_support(order, points, SupportConfig(), 0.5)
+        assert qualified and chosen is t
+        # rule 4 at 90 degrees (a rendered wall's normal came out a hair over 90 from the table's) took the wall
+        chosen, _ = choose_support(order, points, SupportConfig(opposed_cosine=1e-6), 0.5)
+        assert chosen is w

@@ -23,9 +23,10 @@ by this rule (see `choose_support`):
    another candidate with a load shows bases (``dominant_without_bases``): bases choose between loaded
    surfaces, and their absence is no evidence against the only one (a steep view onto a table filling the
    image hides the bases of a lone ball, or of a few tall or wide objects whose load dwarfs them).
-4. Of two qualifying candidates whose sides facing the camera face away from each other (normals over 90
-   degrees apart), the smaller is dropped: under one gravity, one of them is seen from below and cannot hold
-   the objects in view (the underside of a robot arm reaching over the table).
+4. Of two qualifying candidates whose sides facing the camera face away from each other (normals over 120
+   degrees apart, ``opposed_cosine``; a wall and the table are 90 apart), the smaller is dropped: under one
+   gravity, one of them is seen from below and cannot hold the objects in view (the underside of a robot arm
+   reaching over the table).
 5. Of two qualifying parallel candidates less than the height band apart, the smaller (fewer pixels) is
    dropped: a surface and a raised part beside or on it (a robot's base plate next to the table, a board on
    it), not a table above the floor.
@@ -358,9 +359,9 @@ def choose_support(found: list[SupportCandidate], points: np.ndarray, cfg: Suppo
         if id(dominant) in counted and not any(c is not dominant and counted[id(c)] > 0 for c in candidates):
             supported = [dominant]
     # objects rest on the side of a support that faces the camera: of two qualifying planes whose camera sides
-    # face away from each other (normals over 90 degrees apart), one is seen from below under any gravity, so
+    # face away from each other (normals over 120 degrees apart), one is seen from below under any gravity, so
     # it cannot hold what stands on it in view (the underside of a robot arm over the table); the smaller goes
-    supported = [c for c in supported if not any(o.fit.normal @ c.fit.normal < 0
+    supported = [c for c in supported if not any(o.fit.normal @ c.fit.normal < cfg.opposed_cosine
                                                  and o.fit.inliers.sum() > c.fit.inliers.sum() for o in supported)]
     # a parallel plane nearer by more than the height band is a table above the floor; within the band, two
     # loaded parallel surfaces are a surface and a raised part beside or on it (a robot's base plate next to
