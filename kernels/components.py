@@ -38,14 +38,12 @@ def union(parent: wp.array(dtype=wp.int32), a: int, b: int):
             break
 
 
-@wp.kernel
-def link_neighbours(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i),
-                    centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
-                    keys: wp.array(dtype=wp.int64), slot_voxel: wp.array(dtype=wp.int32),
-                    offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
-    """Union each kept voxel (listed in index; parent starts as the identity) with its kept neighbours (half
-    neighbourhood: every pair is visited once)."""
-    i = index[wp.tid()]
+@wp.func
+def link_voxel(i: int, grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3),
+               keep: wp.array(dtype=wp.int32), keys: wp.array(dtype=wp.int64), slot_voxel: wp.array(dtype=wp.int32),
+               offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
+    """Union voxel i with its kept neighbours within `offsets` (a half neighbourhood: every pair is visited once)
+    and `tolerance` metres, found in the voxel hash table."""
     g = grid[i]
     c = centroids[i]
     for k in range(offsets.shape[0]):
@@ -55,6 +53,15 @@ def link_neighbours(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec
             j = slot_voxel[slot]
             if keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
                 union(parent, i, j)
+
+
+@wp.kernel
+def link_neighbours(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i),
+                    centroids: wp.array(dtype=wp.vec3), keep: wp.array(dtype=wp.int32),
+                    keys: wp.array(dtype=wp.int64), slot_voxel: wp.array(dtype=wp.int32),
+                    offsets: wp.array(dtype=wp.vec3i), tolerance: float, parent: wp.array(dtype=wp.int32)):
+    """Union each kept voxel (listed in index; parent starts as the identity) with its kept neighbours."""
+    link_voxel(index[wp.tid()], grid, centroids, keep, keys, slot_voxel, offsets, tolerance, parent)
 
 
 @wp.kernel

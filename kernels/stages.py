@@ -7,8 +7,8 @@ Sums are fixed point (as the voxel sums), so that records do not depend on the o
 """
 import warp as wp
 
-from .components import find_root, union
-from .voxel import find_slot, fixed_point, pack_key
+from .components import find_root, link_voxel
+from .voxel import fixed_point
 
 wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
@@ -61,17 +61,8 @@ def link_kept(grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype=wp.vec3)
     """Union each kept voxel with its kept neighbours within `offsets` (a half neighbourhood) and `tolerance`
     metres, found in the voxel hash table; launched over every voxel (parent starts as the identity)."""
     i = wp.tid()
-    if keep[i] == 0:
-        return
-    g = grid[i]
-    c = centroids[i]
-    for k in range(offsets.shape[0]):
-        o = offsets[k]
-        slot = find_slot(keys, pack_key(g[0] + o[0], g[1] + o[1], g[2] + o[2]))
-        if slot >= 0:
-            j = slot_voxel[slot]
-            if keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
-                union(parent, i, j)
+    if keep[i] != 0:
+        link_voxel(i, grid, centroids, keep, keys, slot_voxel, offsets, tolerance, parent)
 
 
 @wp.kernel
