@@ -436,9 +436,10 @@ def test_busy_says_when_to_come_back_and_the_client_waits_that_long():
         holders = [threading.Thread(target=client.detect_payload, args=(payload,)) for _ in range(2)]
         for h in holders:
             h.start()
-        deadline = time.monotonic() + WAIT
+        deadline = time.monotonic() + 3 * WAIT
         while srv.service.waiting < 1 and time.monotonic() < deadline:  # one held in the worker, one waiting: full
             time.sleep(0.005)
+        assert srv.service.waiting == 1, "the two holding queries did not reach the service"
         _, err = get(raw, "geomdet/cam0/detect", payload=payload)
         assert err["code"] == "busy" and 300 <= err["retry_after_ms"] < 1000 * (0.3 + WAIT)  # one worker: typical
         assert f"retry in {err['retry_after_ms']} ms" in err["message"]

@@ -100,7 +100,17 @@ def test_calibrate_cli_writes_a_loadable_rule_that_accepts_the_real_views(tmp_pa
     rule = clf.info.open_set
     assert set(rule.dims) == set(clf.classes)
     assert rule.size_tolerance[0] == (0.2, 0.5, 0.5) and rule.size_tolerance[1] == pytest.approx(report["grow"], abs=1e-4)
-    assert report["fit_views"] == report["known_views"] >= 10  # posecnn-nv's proposals are the objects alone
+    # the fit uses the known views whose proposal is the object alone (box IoU >= min_iou with its label) and
+    # whose mesh is its class's: counted here from the views themselves, by the documented criterion
+    from geomdet.evaluation.real import load_labels
+    from geomdet.recognition.calibrate import DEFAULT_YCB, class_meshes, real_views, ycb_number
+
+    by_number = {ycb_number(m): c for c, ms in class_meshes(Path(DEFAULT_YCB)).items() for m in ms}
+    views = real_views([REAL / "posecnn-nv"], load_labels([REAL / "posecnn-nv" / "gt.json", shipped_labels()]),
+                       ["posecnn-nv"], "default")
+    known = [v for v in views if v["class"] in clf.classes]
+    alone = [v for v in known if v["iou"] >= report["min_iou"] and by_number.get(ycb_number(v["ycb"])) == v["class"]]
+    assert report["known_views"] == len(known) and report["fit_views"] == len(alone) >= 10
     assert 1 - report["size_false_reject"] >= 0.9
 
 
