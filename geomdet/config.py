@@ -80,9 +80,9 @@ class PlaneConfig:
     refine_iterations: int = 10
     """least-squares refinements of the winning plane on its inliers, until they stop changing (at most this
     many)."""
-    num_refined: int = 16
+    num_refined: int = 4
     """best-scoring distinct hypotheses counted again on all voxels; the most inliers wins (1: the sample's best
-    alone, as before)."""
+    alone, as before; real-dev recall over seeds 0-5: 4 and 16 both mean 46.7 / min 45 of 64, 16 costs more)."""
     seed: int = 0
     """RANSAC seed; results are deterministic for a seed."""
 

@@ -8,6 +8,7 @@ its own interpreter, so two detects run on two cores at once and the service's c
 """
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import multiprocessing
@@ -110,6 +111,27 @@ class PipelineSpec:
     threads: int = 1
 
 
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def blas_threads(threads: int):
+    """Environment for a worker process started inside: numpy's BLAS limited to the worker's share of the cores.
+    Unbounded, each worker's BLAS spins a thread per core, and two workers on 2 cores ran a detect 2-3x slower
+    (closed-loop capacity 25 Hz instead of 58 Hz). Variables the user set are kept."""
+    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARS}
+    for k in BLAS_THREAD_VARS:
+        os.environ.setdefault(k, str(max(1, int(threads))))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 class ProcessWorker:
     """A pipeline in a worker process of its own (started with ``spawn``: zenoh's threads do not survive a fork).
 
@@ -141,7 +163,8 @@ class ProcessWorker:
         ours, theirs = ctx.Pipe()
         proc = ctx.Process(target=_child, args=(theirs, self.spec, self.calibration, self.limits),
                            name="geomdet-worker", daemon=True)
-        proc.start()
+        with blas_threads(self.spec.threads):
+            proc.start()
         theirs.close()
         try:
             if not ours.poll(self.start_timeout):

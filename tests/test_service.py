@@ -382,3 +382,31 @@ def test_a_worker_process_reads_frames_from_shared_memory_and_leaves_none_behind
         shared.close()
         piped.close()
     assert not os.path.exists(f"/dev/shm/{second}")
+
+
+def _report_env(conn):
+    import os
+    conn.send({k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")})
+
+
+def test_worker_processes_start_with_blas_limited_to_their_share(monkeypatch):
+    """A worker process sees numpy's BLAS limited to its threads (unbounded, two workers on 2 cores spun a thread
+    per core each), a variable the user set is kept, and the service's own environment is left as it was."""
+    import multiprocessing
+    import os
+
+    from geomdet.service.workers import blas_threads
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    ctx = multiprocessing.get_context("spawn")
+    ours, theirs = ctx.Pipe()
+    proc = ctx.Process(target=_report_env, args=(theirs,), daemon=True)
+    with blas_threads(1):
+        proc.start()
+    assert ours.poll(60)
+    seen = ours.recv()
+    proc.join(10)
+    assert seen == {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "3"}
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["MKL_NUM_THREADS"] == "3"

@@ -145,16 +145,19 @@ def distinct_best(sample: np.ndarray, planes: np.ndarray, scores: np.ndarray, di
     hypotheses are all the same plane, the one the sample happened to favour."""
     order = np.argsort(-scores, kind="stable")
     order = order[scores[order] >= 3]
-    inl = (np.abs(sample.astype(np.float64) @ planes[order, :3].T + planes[order, 3])
-           <= distance_threshold).astype(np.float32)  # (S, H) in score order
-    shared = inl.T @ inl  # sample inliers each pair of hypotheses shares (exact integers)
     half = scores[order] / 2
-    kept: list[int] = []
-    for i in range(len(order)):
-        if len(kept) >= count:
+    for head in (order[:16 * count], order):  # the greedy choice in score order: a prefix usually holds them all
+        inl = (np.abs(sample.astype(np.float64) @ planes[head, :3].T + planes[head, 3])
+               <= distance_threshold).astype(np.float32)  # (S, len(head)) in score order
+        shared = inl.T @ inl  # sample inliers each pair of hypotheses shares (exact integers)
+        kept: list[int] = []
+        for i in range(len(head)):
+            if len(kept) >= count:
+                break
+            if not kept or shared[i, kept].max() <= half[i]:
+                kept.append(i)
+        if len(kept) >= count or len(head) == len(order):
             break
-        if not kept or shared[i, kept].max() <= half[i]:
-            kept.append(i)
     return [int(order[i]) for i in kept]
 
 
