@@ -80,9 +80,11 @@ class PlaneConfig:
     refine_iterations: int = 10
     """least-squares refinements of the winning plane on its inliers, until they stop changing (at most this
     many)."""
-    num_refined: int = 4
-    """best-scoring distinct hypotheses counted again on all voxels; the most inliers wins (1: the sample's best
-    alone, as before; real-dev recall over seeds 0-5: 4 and 16 both mean 46.7 / min 45 of 64, 16 costs more)."""
+    num_refined: int = 1
+    """best-scoring distinct hypotheses counted again on all voxels; the most inliers wins. 1: the sample's best,
+    refined to convergence, which on real-dev is about as stable over seeds 0-5 (found mean 46.5, min 44 of 64;
+    4 or 16: 46.7, 45) at less than half the plane stage's cost (4.3 against 10.4 ms a frame with 4); raise it
+    where two large planes of about equal size compete (a 512-voxel sample ranks them by chance)."""
     seed: int = 0
     """RANSAC seed; results are deterministic for a seed."""
 

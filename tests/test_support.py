@@ -111,7 +111,7 @@ def _two_planes(rng):
 
 def test_dominant_plane_does_not_depend_on_the_seed():
     """Two planes of 2000 and 1900 points: a 512-point sample ranks them by chance, so the sample's best alone
-    (num_refined=1) returns the smaller for some seeds; counting the best distinct hypotheses on every point
+    (num_refined=1) returns the smaller for some seeds; counting the 4 best distinct hypotheses on every point
     and refining the winner returns the larger (all its points, and those of the other within about 1 cm of it)
     for every seed."""
     from geomdet.proposals.plane import segment_plane
@@ -121,7 +121,7 @@ def test_dominant_plane_does_not_depend_on_the_seed():
     wins = [segment_plane(pts, 0.01, seed=s, num_refined=1).inliers[:2000].all() for s in range(30)]
     assert not all(wins)  # the old choice is seed luck
     for s in range(30):
-        fit = segment_plane(pts, 0.01, seed=s)
+        fit = segment_plane(pts, 0.01, seed=s, num_refined=4)
         assert fit.inliers[:2000].all(), f"seed {s}"
         assert (fit.inliers != truth).sum() <= 20, f"seed {s}"  # only near where the planes cross
         assert abs(fit.normal @ [0, 0, 1]) > 0.9999 and fit.d == pytest.approx(0.6, abs=1e-3)
