@@ -112,9 +112,12 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
     kept = distinct_best(sample, q, s, distance_threshold, num_refined)
     if not kept:
         return None
-    counts = (np.abs(pts @ q[kept, :3].T.astype(np.float32) + q[kept, 3].astype(np.float32))
-              <= distance_threshold).sum(axis=0)  # each distinct hypothesis counted on every point at once
-    normal, d = q[kept[int(np.argmax(counts))], :3], float(q[kept[int(np.argmax(counts))], 3])
+    best = kept[0]
+    if len(kept) > 1:  # each distinct hypothesis counted on every point at once; one needs no count
+        counts = (np.abs(pts @ q[kept, :3].T.astype(np.float32) + q[kept, 3].astype(np.float32))
+                  <= distance_threshold).sum(axis=0)
+        best = kept[int(np.argmax(counts))]
+    normal, d = q[best, :3], float(q[best, 3])
     normal, d, inliers = refine_plane(pts, normal, d, distance_threshold, refine_iterations - 1)
     normal, d = toward_camera(normal, d)
     return PlaneFit(normal=normal, d=d, inliers=inliers)
