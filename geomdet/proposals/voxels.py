@@ -108,6 +108,12 @@ class VoxelTable:
             grow = max(4 * n, 2 * self.capacity)  # room for the next frames too, unless that is over the limit
             self.reserve(grow if self._largest is None or 2 * n > self._largest else min(grow, self._largest))
 
+    def _scan_occupied(self) -> None:
+        """Each slot's position among the occupied slots (self._offsets), for the compactions below."""
+        wp.launch(kv.mark_occupied, dim=self.capacity, inputs=[self.keys], outputs=[self._occupied],
+                  device=self.device)
+        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
+
     def by_key(self, n: int) -> tuple[wp.array, wp.array, wp.array]:
         """The n occupied slots compacted in slot order, the keys sorted, and for each sorted key its position
         in the compacted list (arrays of 2n, the radix sort's scratch)."""
@@ -116,8 +122,7 @@ class VoxelTable:
         keys = wp.empty(m, dtype=wp.int64, device=dev)
         slots = wp.empty(m, dtype=wp.int32, device=dev)
         order = wp.empty(m, dtype=wp.int32, device=dev)
-        wp.launch(kv.mark_occupied, dim=self.capacity, inputs=[self.keys], outputs=[self._occupied], device=dev)
-        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
+        self._scan_occupied()
         wp.launch(kv.gather_voxels, dim=self.capacity, inputs=[self.keys, self._offsets], outputs=[keys, slots],
                   device=dev)
         wp.launch(kv.iota, dim=m, outputs=[order], device=dev)
@@ -134,8 +139,7 @@ class VoxelTable:
         first = wp.empty(m, dtype=wp.int32, device=dev)
         slots = wp.empty(m, dtype=wp.int32, device=dev)
         order = wp.empty(m, dtype=wp.int32, device=dev)
-        wp.launch(kv.mark_occupied, dim=self.capacity, inputs=[self.keys], outputs=[self._occupied], device=dev)
-        wp.utils.array_scan(self._occupied, self._offsets, inclusive=False)
+        self._scan_occupied()
         wp.launch(kv.gather_first_pixels, dim=self.capacity, inputs=[self.keys, self.first_pixel, self._offsets],
                   outputs=[first, slots], device=dev)
         wp.launch(kv.iota, dim=m, outputs=[order], device=dev)
