@@ -2,16 +2,18 @@
 one batch, by the JAX layer tuple (geomdet.recognition.layers) of a geomdet ONNX classifier with the graph's own
 weights.
 
-The resize is OpenCV's, written as two weight matrices per crop (rows, columns) over the whole image: area
-averaging when the crop is at least the input size both ways, bilinear otherwise (geomdet.recognition.preprocess),
-rounded to integers as OpenCV's uint8 output is. So one compiled function serves every crop size, and the
-scores match onnxruntime's on the host path's crops (bilinear weights are OpenCV's up to its 11-bit fixed point).
+The resize is OpenCV's, written as two weight matrices per crop (rows, columns) over the whole image, built on
+the device from the frame's box table: area averaging when the crop is at least the input size both ways,
+bilinear otherwise (geomdet.recognition.preprocess), rounded to integers as OpenCV's uint8 output is. So one
+compiled function per image shape and padded crop count serves every crop size, and the scores match
+onnxruntime's on the host path's crops (bilinear weights are OpenCV's up to its 11-bit fixed point).
 The open-set rule and enrolled classes are the host classifier's (`Classifier.decide`).
 """
 from __future__ import annotations
 
 import logging
 import os
+import time
 
 import numpy as np
 
@@ -62,45 +64,62 @@ def model_layers(arch: str, n_classes: int) -> tuple:
     raise ValueError(f"unknown classifier architecture {arch!r}")
 
 
-def area_weights(start: int, stop: int, n: int, size: int) -> np.ndarray:
-    """(size, n) weights of OpenCV's INTER_AREA shrinking source pixels [start, stop) of n to `size` pixels:
-    each output pixel the mean of the source interval it covers, partial pixels by their covered fraction."""
-    scale = (stop - start) / size
-    lo = start + np.arange(size)[:, None] * scale
-    x = np.arange(n)[None, :]
-    return np.clip(np.minimum(x + 1, lo + scale) - np.maximum(x, lo), 0.0, None) / scale
+def resize_weights(starts, stops, n: int, size: int):
+    """(crops, size, n) float32 weights (JAX) resizing source pixels [start, stop) of n to `size` pixels per crop
+    as OpenCV does: INTER_AREA (each output pixel the mean of the source interval it covers, partial pixels by
+    their covered fraction) where the crop's ``area`` flag is set, INTER_LINEAR (half-pixel centres, clamped at
+    the edges) elsewhere. starts, stops: (crops,) int32; an empty interval gets zero weights. Positions are taken
+    relative to the crop's start, so float32 keeps them exact to ~1e-6 pixel."""
+    import jax.numpy as jnp
+
+    length = (stops - starts).astype(jnp.float32)[:, None, None]
+    empty = length <= 0
+    length = jnp.maximum(length, 1.0)
+    i = jnp.arange(size, dtype=jnp.float32)[None, :, None]  # output pixel
+    x = (jnp.arange(n, dtype=jnp.int32)[None, None, :] - starts[:, None, None]).astype(jnp.float32)  # source pixel
+    scale = length / size
+    lo = i * scale
+    area = jnp.clip(jnp.minimum(x + 1.0, lo + scale) - jnp.maximum(x, lo), 0.0, None) / scale
+    src = jnp.maximum((i + 0.5) * scale - 0.5, 0.0)
+    i0 = jnp.minimum(jnp.floor(src), length - 1.0)
+    frac = jnp.where(i0 >= length - 1.0, 0.0, src - i0)
+    i1 = jnp.minimum(i0 + 1.0, length - 1.0)
+    linear = jnp.where(x == i0, 1.0 - frac, 0.0) + jnp.where(x == i1, frac, 0.0)
+    return jnp.where(empty, 0.0, area), jnp.where(empty, 0.0, linear)
 
 
-def linear_weights(start: int, stop: int, n: int, size: int) -> np.ndarray:
-    """(size, n) weights of OpenCV's INTER_LINEAR resizing source pixels [start, stop) of n to `size` pixels
-    (half-pixel centres, clamped at the edges)."""
-    length = stop - start
-    src = (np.arange(size) + 0.5) * (length / size) - 0.5
-    src = np.clip(src, 0.0, None)
-    i0 = np.minimum(np.floor(src).astype(np.int64), length - 1)
-    frac = np.where(i0 >= length - 1, 0.0, src - i0)
-    i1 = np.minimum(i0 + 1, length - 1)
-    w = np.zeros((size, n))
-    rows = np.arange(size)
-    np.add.at(w, (rows, start + i0), 1.0 - frac)
-    np.add.at(w, (rows, start + i1), frac)
-    return w
+def crop_resize(image, boxes, size: int):
+    """(crops, size, size, 3) float32 crops of an HxWx3 image (JAX), each clamped box [u0, v0, u1, v1] (int32,
+    u1 and v1 exclusive) resized to size x size as geomdet.recognition.preprocess.resize does (area averaging
+    when the box is at least `size` both ways, bilinear otherwise) and rounded as OpenCV's uint8 output is; empty
+    boxes give zeros. Two weight contractions over the whole image, so one compiled function serves every box."""
+    import jax
+    import jax.numpy as jnp
+
+    h, w = image.shape[:2]
+    area = ((boxes[:, 3] - boxes[:, 1]) >= size) & ((boxes[:, 2] - boxes[:, 0]) >= size)
+    pick = lambda ws: jnp.where(area[:, None, None], ws[0], ws[1])
+    rows = pick(resize_weights(boxes[:, 1], boxes[:, 3], h, size))
+    cols = pick(resize_weights(boxes[:, 0], boxes[:, 2], w, size))
+    hi = jax.lax.Precision.HIGHEST  # no TF32: the rounding to integers must see exact sums
+    tmp = jnp.einsum("nsh,hwc->nswc", rows, image.astype(jnp.float32), precision=hi)
+    return jnp.clip(jnp.round(jnp.einsum("nswc,ntw->nstc", tmp, cols, precision=hi)), 0.0, 255.0)
 
 
-def crop_weights(box, height: int, width: int, size: int) -> tuple[np.ndarray, np.ndarray] | None:
-    """Row and column weights (size x height, size x width) resizing pixel box [u0, v0, u1, v1] of an image to
-    size x size as geomdet.recognition.preprocess.resize does; None for an empty box."""
-    u0, v0, u1, v1 = clamp_box(box, width, height)
-    if u1 <= u0 or v1 <= v0:
-        return None
-    weights = area_weights if (v1 - v0) >= size and (u1 - u0) >= size else linear_weights
-    return weights(v0, v1, height, size), weights(u0, u1, width, size)
+def slot_count(n: int) -> int:
+    """Crops per compiled batch: n padded to a power of two (at least MIN_SLOTS), so few shapes get compiled."""
+    return max(MIN_SLOTS, 1 << int(np.ceil(np.log2(max(n, 1)))))
 
 
 class DeviceClassifier:
     """A geomdet.recognition.Classifier whose crops are cut, resized and scored on a JAX device (the GPU where
     JAX has one). Same ``classify`` and ``border`` as the host classifier it wraps, which keeps the decision
-    rule. Raises ValueError for an architecture or graph it cannot rebuild."""
+    rule. Raises ValueError for an architecture or graph it cannot rebuild.
+
+    Per frame: the uint8 colour image and an int32 box table go up, one compiled function (per image shape and
+    padded crop count) cuts, resizes, normalises and scores every crop, and one packed array (probabilities,
+    features[, cosines]) comes back. ``last_ms`` holds the last call's host preparation, dispatch and wait times
+    (ms) and whether it compiled."""
 
     def __init__(self, classifier, device=None):
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # share the GPU with Warp (before JAX starts)
@@ -114,6 +133,7 @@ class DeviceClassifier:
         self.classes = classifier.classes
         self.input_size = classifier.input_size
         self.device = device or jax.devices()[0]
+        self.last_ms: dict = {}
         layers = model_layers(classifier.info.arch, len(classifier.classes))
         path = getattr(getattr(classifier, "session", None), "_model_path", None)  # onnxruntime keeps it
         if path is None:
@@ -122,37 +142,53 @@ class DeviceClassifier:
         put = lambda a: jax.device_put(jnp.asarray(a, jnp.float32), self.device)
         self._params = jax.tree_util.tree_map(put, params)
         self._protos = None if protos is None else put(protos)
-        hi = jax.lax.Precision.HIGHEST  # no TF32: the rounding to integers must see exact sums
+        size = self.input_size
 
-        def scores(image, rows, cols, params, protos):
-            img = image.astype(jnp.float32)
-            tmp = jnp.einsum("nsh,hwc->nswc", rows, img, precision=hi)
-            crops = jnp.round(jnp.einsum("nswc,ntw->nstc", tmp, cols, precision=hi))
-            logits, feats = apply(layers, params, jnp.clip(crops, 0.0, 255.0))
-            out = {"probs": jax.nn.softmax(logits, axis=-1), "features": feats}
+        def packed(image, boxes, params, protos):
+            logits, feats = apply(layers, params, crop_resize(image, boxes, size))
+            out = [jax.nn.softmax(logits, axis=-1), feats]
             if protos is not None:
                 unit = feats / jnp.maximum(jnp.linalg.norm(feats, axis=1, keepdims=True), 1e-6)
-                out["cosine"] = jnp.matmul(unit, protos.T, precision=hi)
-            return out
+                out.append(jnp.matmul(unit, protos.T, precision=jax.lax.Precision.HIGHEST))
+            return jnp.concatenate(out, axis=1)
 
-        self._scores = jax.jit(scores)
+        self._packed = jax.jit(packed)
+        self._shapes: set = set()
         self._jax = jax
+
+    def warmup(self, image_shape: tuple, max_crops: int = 16) -> None:
+        """Compile the batch shapes up to `max_crops` crops for HxWx3 images of `image_shape`, so no frame waits
+        for a compilation."""
+        n = MIN_SLOTS
+        while n <= slot_count(max_crops):
+            self.scores(np.zeros(tuple(image_shape[:2]) + (3,), np.uint8), [[0, 0, 1, 1]] * n)
+            n *= 2
 
     def scores(self, color: np.ndarray, crops) -> tuple[dict, np.ndarray]:
         """Scores of the non-empty crops of an HxWx3 uint8 RGB image ({"probs", "features"[, "cosine"]}, numpy)
         and which crops were non-empty."""
+        t0 = time.perf_counter()
         h, w = color.shape[:2]
-        weights = [crop_weights(b, h, w, self.input_size) for b in crops]
-        valid = np.array([x is not None for x in weights], bool)
+        boxes = np.array([clamp_box(b, w, h) for b in crops], np.int32).reshape(-1, 4)
+        valid = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
         n = int(valid.sum())
-        slots = max(MIN_SLOTS, 1 << int(np.ceil(np.log2(max(n, 1)))))
-        rows = np.zeros((slots, self.input_size, h), np.float32)
-        cols = np.zeros((slots, self.input_size, w), np.float32)
-        for k, (r, c) in enumerate(x for x in weights if x is not None):
-            rows[k], cols[k] = r, c
+        table = np.zeros((slot_count(n), 4), np.int32)
+        table[:n] = boxes[valid]
+        key = (color.shape, len(table))
+        compiled = key not in self._shapes
+        self._shapes.add(key)
         put = lambda a: self._jax.device_put(a, self.device)
-        out = self._scores(put(np.ascontiguousarray(color)), put(rows), put(cols), self._params, self._protos)
-        res = {k: np.asarray(v)[:n] for k, v in out.items()}
+        t1 = time.perf_counter()
+        out = self._packed(put(np.ascontiguousarray(color)), put(table), self._params, self._protos)
+        t2 = time.perf_counter()
+        out = np.asarray(out)[:n]  # the one download (and the one wait)
+        t3 = time.perf_counter()
+        k, f = len(self.classes), out.shape[1] - len(self.classes) * (1 + (self._protos is not None))
+        res = {"probs": out[:, :k], "features": out[:, k:k + f]}
+        if self._protos is not None:
+            res["cosine"] = out[:, k + f:]
+        self.last_ms = {"prepare": (t1 - t0) * 1e3, "dispatch": (t2 - t1) * 1e3, "wait": (t3 - t2) * 1e3,
+                        "crops": n, "slots": len(table), "compiled": compiled}
         return (self.base.with_prototypes(res) if hasattr(self.base, "with_prototypes") else res), valid
 
     def classify(self, color: np.ndarray, crops, extents=None) -> list[tuple[str, float, bool]]:
@@ -167,7 +203,6 @@ class DeviceClassifier:
             out = self.base._enrolled(out, res, ext)
         decided = iter(out)
         return [next(decided) if v else (UNKNOWN, 0.0, False) for v in valid]
-
 
 
 def on_gpu(classifier, ordinal: int = 0):

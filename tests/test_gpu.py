@@ -506,20 +506,23 @@ BOXES = [[10, 20, 200, 300], [100, 100, 130, 140], [300, 200, 364, 264], [0, 0, 
          [600, 400, 700, 500]]
 
 
-def test_crop_weights_resize_like_opencv(frame):
-    """Crops resized by weight matrices equal OpenCV's resize of the cut crop: area averaging exact up to the
-    rounding of a sum at .5, bilinear within OpenCV's 11-bit fixed point (1 level)."""
-    from geomdet.device_recognition import crop_weights
-    from geomdet.recognition.preprocess import cut, resize
+def test_crop_resize_like_opencv(frame):
+    """Crops cut and resized on the JAX device from a box table equal OpenCV's resize of the cut crop: area
+    averaging exact up to the rounding of a sum at .5, bilinear within OpenCV's 11-bit fixed point (1 level);
+    an empty box gives zeros."""
+    import jax.numpy as jnp
+
+    from geomdet.device_recognition import crop_resize
+    from geomdet.recognition.preprocess import clamp_box, cut, resize
 
     h, w = frame.color.shape[:2]
-    for box in BOXES:
+    boxes = np.array([clamp_box(b, w, h) for b in BOXES + [[5, 5, 5, 9]]], np.int32)
+    ours = np.asarray(crop_resize(jnp.asarray(frame.color), jnp.asarray(boxes), 64))
+    for box, crop in zip(BOXES, ours):
         ref = resize(cut(frame.color, box), 64).astype(np.float64)
-        rows, cols = crop_weights(box, h, w, 64)
-        ours = np.round(np.einsum("th,hwc,sw->tsc", rows, frame.color.astype(np.float64), cols))
-        assert np.abs(ours - ref).max() <= 1
-        assert (ours != ref).mean() < 0.15
-    assert crop_weights([5, 5, 5, 9], h, w, 64) is None
+        assert np.abs(crop - ref).max() <= 1
+        assert (crop != ref).mean() < 0.15
+    assert not ours[-1].any()
 
 
 def test_device_classifier_scores_like_onnxruntime(frame):
