@@ -9,6 +9,7 @@ import warp as wp
 
 from .config import ProposalConfig
 from .device_path import DeviceVoxelCloud, FrameVoxels
+from .device_plane import DevicePlanes, device_support_plane
 from .device_stages import BandStage, device_object_pixels, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
@@ -79,6 +80,7 @@ class Pipeline:
         self._hasher = voxels
         self._cluster_device_ms: float | None = None
         self._band = BandStage(self.device)  # used where the voxel stage keeps the voxels on the device
+        self._planes = DevicePlanes(self.device)  # likewise
 
     @property
     def voxel_device_ms(self) -> float | None:
@@ -118,7 +120,11 @@ class Pipeline:
             return timer.empty(frame, None, "no valid depth in range")
         points = voxels.centroids
         in_ws = workspace_mask(points, cfg.workspace)
-        support = support_plane(points, voxels.counts, in_ws, floor, top, leaf, cfg.plane, cfg.support, device)
+        if isinstance(voxels, DeviceVoxelCloud):  # each plane fitted on the voxels the device holds
+            support = device_support_plane(self._planes, points, voxels.wp_centroids, voxels.counts, in_ws, floor,
+                                           top, leaf, cfg.plane, cfg.support)
+        else:
+            support = support_plane(points, voxels.counts, in_ws, floor, top, leaf, cfg.plane, cfg.support, device)
         timer.lap("plane")
         if support is None:
             return timer.empty(frame, None, "no supporting plane found")

@@ -566,3 +566,82 @@ def test_device_classifier_uses_the_models_prototypes(frame):
     want = class_cosine(ours["features"], *host.prototypes, len(host.classes))
     np.testing.assert_allclose(ours["cosine"], want, atol=1e-5)
     assert not np.allclose(ours["cosine"], ours["cosine_mean"], atol=1e-3)
+
+
+def assert_same_support(ours, ref):
+    """The same support exactly: plane, inliers, footprint and verdict."""
+    assert (ours is None) == (ref is None)
+    if ref is None:
+        return
+    np.testing.assert_array_equal(ours.fit.inliers, ref.fit.inliers)
+    np.testing.assert_array_equal(ours.fit.normal, ref.fit.normal)
+    assert ours.fit.d == ref.fit.d and ours.qualified == ref.qualified
+    np.testing.assert_array_equal(ours.footprint.grid, ref.footprint.grid)
+    np.testing.assert_array_equal(ours.footprint.origin, ref.footprint.origin)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("variant", ["default", "workspace", "num_refined", "paper"])
+def test_device_support_plane_equals_host(check_frame, device, variant):
+    """The support plane with each plane's RANSAC winner refined on the device (geomdet.device_plane) is the host
+    stage's (geomdet.proposals.plane.support_plane) on the same voxels: on the bundled frames and the synthetic
+    check set, with a workspace box, with several distinct hypotheses refined, and without the support rule."""
+    from dataclasses import replace
+
+    from geomdet.config import WorkspaceConfig
+    from geomdet.device_plane import DevicePlanes, device_support_plane
+
+    cfg = {"paper": ProposalConfig.paper(), "num_refined": ProposalConfig.from_dict({"plane": {"num_refined": 4}})
+           }.get(variant, ProposalConfig())
+    floor, top, leaf = cfg.cut_height, cfg.band.max_height, cfg.voxels.leaf_size
+    v = voxelize(FrameVoxels(device), check_frame.depth, check_frame.camera.depth, cfg.voxels)
+    if variant == "workspace":  # the middle of the view across, everything along it
+        lo, hi = v.centroids.min(axis=0) - 1, v.centroids.max(axis=0) + 1
+        lo[0], hi[0] = np.percentile(v.centroids[:, 0], [15, 85])
+        cfg = replace(cfg, workspace=WorkspaceConfig(box=(tuple(lo), tuple(hi))))
+    ws = workspace_mask(v.centroids, cfg.workspace)
+    assert variant != "workspace" or 0 < ws.sum() < len(ws)
+    planes = DevicePlanes(device)
+    for seed in (0, 3):
+        ransac = replace(cfg.plane, seed=seed)
+        ref = support_plane(v.centroids, v.counts, ws, floor, top, leaf, ransac, cfg.support, "cpu")
+        ours = device_support_plane(planes, v.centroids, v.wp_centroids, v.counts, ws, floor, top, leaf, ransac,
+                                    cfg.support)
+        assert ref is not None
+        assert_same_support(ours, ref)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_plane_fit_equals_segment_plane(device):
+    """One plane among the active rows of a synthetic cloud (a noisy tilted table, boxes on it, scattered
+    points), refined on the device to convergence, is segment_plane's on those rows: the same inliers and plane
+    (the host's least squares on the converged inliers); the device ran the refinement steps (more than one in
+    some case); no plane from fewer than three active points."""
+    from geomdet.config import PlaneConfig
+    from geomdet.device_plane import DevicePlanes
+
+    rng = np.random.default_rng(7)
+    n = 6000
+    uv = rng.uniform(-0.6, 0.6, (n, 2))
+    pts = np.c_[uv, 1.2 + 0.3 * uv[:, 0] - 0.2 * uv[:, 1] + rng.normal(0, 0.004, n)]
+    pts[:1500, 2] -= rng.uniform(0.02, 0.25, 1500)  # objects toward the camera
+    pts[1500:2000] = rng.uniform([-1, -1, 0.5], [1, 1, 2.5], (500, 3))
+    pts = pts.astype(np.float32)
+    planes = DevicePlanes(device)
+    wp_pts = wp.array(pts, dtype=wp.vec3, device=device)
+    runs = []
+    for seed, active in [(0, np.ones(n, bool)), (1, rng.random(n) < 0.5), (2, np.arange(n) >= 1000)]:
+        cfg = PlaneConfig(seed=seed)
+        ref = segment_plane(pts[active], cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored,
+                            cfg.refine_iterations, seed, "cpu", cfg.num_refined)
+        ours = planes.fit(pts, wp_pts, active, cfg, seed)
+        full = np.zeros(n, bool)
+        full[np.flatnonzero(active)[ref.inliers]] = True
+        np.testing.assert_array_equal(ours.inliers, full)
+        np.testing.assert_array_equal(ours.normal, ref.normal)
+        assert ours.d == ref.d and planes.refinements >= 1 and not planes.host_refined
+        runs.append(planes.refinements)
+    assert max(runs) >= 2
+    few = np.zeros(n, bool)
+    few[:2] = True
+    assert planes.fit(pts, wp_pts, few, PlaneConfig(), 0) is None

@@ -1,0 +1,183 @@
+"""The support plane stage on the device buffers of the single-frame path: each plane's RANSAC hypotheses scored
+and its winner refined to convergence on the device (kernels geomdet.kernels.ransac and .plane_fit: inlier
+tests, float64 sums and a float64 eigensolve per step, in one launch), the host waiting once per plane for the
+inliers; the support rule's patches, footprints and choice are geomdet.proposals.plane's own host functions
+(`candidate`, `largest_patch`, `choose_support`) on those inliers.
+
+The same planes and inliers as `geomdet.proposals.plane.support_plane`, to the bit: the same random sample and
+hypotheses, the same float32 inlier test and stopping rule on the device, and the final plane computed on the
+host from the converged inliers by the host's own least squares (one pass over the inliers, and one inlier test
+confirming the fixed point; the host goes on refining in the rare case where it does not hold).
+"""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .config import PlaneConfig, SupportConfig
+from .kernels import plane_fit as kp
+from .kernels import ransac as kr
+from .proposals.plane import (PlaneFit, Support, candidate, choose_support, distinct_best, fit_plane_lstsq,
+                              largest_patch, refine_plane, toward_camera)
+from .rows import select, take
+from .warp_arrays import to_warp
+
+RESULT_SIZE = 12  # refine_plane's result: normal, offset, found, inlier count, refinements, converged, hypothesis
+
+
+class DevicePlanes:
+    """RANSAC plus least-squares refinement of planes among points that stay on `device`, with buffers reused
+    across frames (grown to a power of two of the point count). After each `fit`, `refinements` holds the
+    number of least-squares steps the device ran and `host_refined` whether the host had to refine further
+    (no fixed point within the device's steps, or a point on the threshold)."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self._cuda = wp.get_device(device).is_cuda
+        self._capacity = 0
+        self.refinements = 0
+        self.host_refined = False
+
+    def _reserve(self, n: int) -> None:
+        if n <= self._capacity:
+            return
+        cap = 1 << int(np.ceil(np.log2(max(n, 2))))
+        self._capacity = cap
+        self._active = wp.empty(cap, dtype=wp.int32, device=self.device)
+        self._inliers = wp.empty(cap, dtype=wp.int32, device=self.device)
+        self._staging = wp.empty(cap, dtype=wp.int32, device="cpu", pinned=self._cuda)
+        self._result = wp.empty(RESULT_SIZE, dtype=wp.float64, device=self.device)
+
+    def fit(self, points: np.ndarray, wp_points: wp.array, active: np.ndarray, cfg: PlaneConfig,
+            seed: int) -> PlaneFit | None:
+        """The dominant plane among the `active` (N,) rows of (N, 3) float32 points (metres; `wp_points` the same
+        points on the device), as geomdet.proposals.plane.segment_plane finds it among those rows: the inlier
+        mask over all N points (only active ones set); None when no plane can be formed."""
+        n = len(points)
+        idx = np.flatnonzero(active)
+        if len(idx) < 3:
+            return None
+        self._reserve(n)
+        pts = take(points, idx) if len(idx) < n else points
+        rng = np.random.default_rng(seed)
+        sample = take(pts, rng.integers(0, len(pts), size=cfg.num_scored)) if len(pts) > cfg.num_scored else pts
+        sample = np.ascontiguousarray(sample, dtype=np.float32)
+        dev = self.device
+        wp_sample = to_warp(sample, wp.vec3, dev)
+        blocks = -(-cfg.num_hypotheses // kr.PLANES_PER_THREAD)
+        planes = wp.zeros(blocks * kr.PLANES_PER_THREAD, dtype=wp.vec4, device=dev)  # padding: degenerate
+        scores = wp.empty(blocks * kr.PLANES_PER_THREAD, dtype=wp.int32, device=dev)
+        wp.launch(kr.score_planes, dim=blocks, inputs=[wp_sample, int(seed), int(cfg.num_hypotheses),
+                                                       float(cfg.distance_threshold)], outputs=[planes, scores],
+                  device=dev)
+        num = int(cfg.num_hypotheses)
+        if cfg.num_refined > 1:  # distinct hypotheses counted on every active point (host), the best refined
+            planes, scores, num = self._best_of_distinct(pts, sample, planes, scores, cfg)
+            if planes is None:
+                return None
+        np.copyto(self._staging.numpy()[:n], active, casting="unsafe")
+        wp.copy(self._active, self._staging, count=n)
+        ref = wp.vec3d(*(float(x) for x in sample.astype(np.float64).mean(axis=0)))
+        wp.launch_tiled(kp.refine_plane, dim=[1], block_dim=kp.BLOCK if self._cuda else 1,
+                        inputs=[wp_points, self._active[:n], planes, scores, num, float(cfg.distance_threshold),
+                                int(cfg.refine_iterations) - 1, ref, self._inliers[:n], self._result], device=dev)
+        result = self._result.numpy()  # the plane's one wait
+        if result[4] == 0:
+            return None
+        inliers = self._inliers[:n].numpy().astype(bool)
+        self.refinements = int(result[6])
+        normal, d, inliers = self._host_plane(pts, idx, inliers, result, cfg)
+        normal, d = toward_camera(normal, d)
+        return PlaneFit(normal=normal, d=d, inliers=inliers)
+
+    def _host_plane(self, pts: np.ndarray, idx: np.ndarray, inliers: np.ndarray, result: np.ndarray,
+                    cfg: PlaneConfig) -> tuple[np.ndarray, float, np.ndarray]:
+        """The plane of the device's converged inliers as the host computes it (fit_plane_lstsq on the same
+        rows: the host path's normal to the bit) and its inlier test over the active rows `pts` confirming the
+        fixed point; where the device stopped without one (the iteration cap, too few inliers) or the host's
+        test disagrees, refine_plane on the host from there. Returns the normal, offset and inliers over all
+        rows."""
+        n, thr = len(inliers), cfg.distance_threshold
+        sub = inliers[idx] if len(idx) < n else inliers
+        left = int(cfg.refine_iterations) - 1 - int(result[6])
+        self.host_refined = True
+        if result[7] == 0:  # no fixed point on the device: the host's refinement from the hypothesis
+            normal, d, sub = refine_plane(pts, result[8:11].copy(), float(result[11]), thr,
+                                          int(cfg.refine_iterations) - 1)
+        else:
+            normal, d = fit_plane_lstsq(select(pts, sub))
+            new = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= thr
+            if not np.array_equal(new, sub):  # a point on the threshold in float32: the host goes on
+                normal, d, sub = refine_plane(pts, normal, d, thr, left, inliers=new)
+            else:
+                self.host_refined = False
+        if len(idx) == n:
+            return normal, d, sub
+        full = np.zeros(n, dtype=bool)
+        full[np.compress(sub, idx)] = True
+        return normal, d, full
+
+    def _best_of_distinct(self, pts: np.ndarray, sample: np.ndarray, planes: wp.array, scores: wp.array,
+                          cfg: PlaneConfig):
+        """segment_plane's choice among its num_refined distinct best hypotheses (counted on every point, on
+        the host), as a one-hypothesis table for refine_plane; (None, None, 0) when there is none."""
+        s = scores.numpy()[:cfg.num_hypotheses]
+        q = planes.numpy()[:cfg.num_hypotheses].astype(np.float64)
+        kept = distinct_best(sample, q, s, cfg.distance_threshold, cfg.num_refined)
+        if not kept:
+            return None, None, 0
+        best = kept[0]
+        if len(kept) > 1:
+            counts = (np.abs(pts @ q[kept, :3].T.astype(np.float32) + q[kept, 3].astype(np.float32))
+                      <= cfg.distance_threshold).sum(axis=0)
+            best = kept[int(np.argmax(counts))]
+        one = wp.array(q[best:best + 1].astype(np.float32), dtype=wp.vec4, device=self.device)
+        return one, wp.array(np.array([max(int(s[best]), 3)], np.int32), device=self.device), 1
+
+
+def device_support_plane(planes: DevicePlanes, points: np.ndarray, wp_points: wp.array, pixels: np.ndarray,
+                         in_workspace: np.ndarray, min_height: float, max_height: float, leaf: float,
+                         ransac: PlaneConfig, cfg: SupportConfig) -> Support | None:
+    """geomdet.proposals.plane.support_plane with each plane fitted on the device (`planes`): (N, 3) voxel
+    centroids `points` (metres; `wp_points` the same on the device), `pixels` per voxel, the workspace mask;
+    the same Support."""
+    ws = np.flatnonzero(in_workspace)
+    everywhere = len(ws) == len(points)
+    pts = points if everywhere else take(points, ws)
+    wp_pts = wp_points if everywhere else to_warp(np.ascontiguousarray(pts, dtype=np.float32), wp.vec3,
+                                                  planes.device)
+    px = pixels if everywhere else np.take(pixels, ws)
+    if cfg.rule:
+        found, qualified = find_support(planes, pts, wp_pts, px, min_height, max_height, leaf, cfg, ransac)
+        if found is None:
+            return None
+        fit, footprint = found.fit, found.footprint
+    else:
+        fit = planes.fit(pts, wp_pts, np.ones(len(pts), bool), ransac, ransac.seed)
+        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
+            return None
+        footprint = largest_patch(pts, fit, cfg.footprint_cell, max_cells=cfg.max_footprint_cells)[1]
+        qualified = True
+    inliers = np.zeros(len(points), dtype=bool)
+    inliers[np.compress(fit.inliers, ws)] = True
+    return Support(PlaneFit(fit.normal, fit.d, inliers), footprint, qualified)
+
+
+def find_support(planes: DevicePlanes, points: np.ndarray, wp_points: wp.array, pixels: np.ndarray,
+                 min_height: float, max_height: float, leaf: float, cfg: SupportConfig, ransac: PlaneConfig):
+    """geomdet.proposals.plane.find_support with each plane fitted on the device among the points no earlier
+    plane claimed: (the support candidate or None, whether it qualified)."""
+    remaining = np.ones(len(points), dtype=bool)
+    found = []
+    for k in range(cfg.max_planes):
+        if int(remaining.sum()) < cfg.min_plane_points:
+            break
+        fit = planes.fit(points, wp_points, remaining, ransac, ransac.seed + k)
+        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
+            break
+        bridge = ~remaining & (np.abs(fit.height(points)) <= ransac.distance_threshold) if found else None
+        c = candidate(points, pixels, fit, min_height, max_height, cfg.footprint_cell, leaf, cfg.base_band, bridge,
+                      cfg.max_footprint_cells)
+        found.append(c)
+        remaining &= ~fit.inliers
+    return choose_support(found, points, cfg, max_height)
