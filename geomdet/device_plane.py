@@ -45,6 +45,7 @@ class DevicePlanes:
         self._capacity = cap
         self._active = wp.empty(cap, dtype=wp.int32, device=self.device)
         self._inliers = wp.empty(cap, dtype=wp.int32, device=self.device)
+        self._previous = wp.empty(cap, dtype=wp.int32, device=self.device)
         self._staging = wp.empty(cap, dtype=wp.int32, device="cpu", pinned=self._cuda)
         self._result = wp.empty(RESULT_SIZE, dtype=wp.float64, device=self.device)
 
@@ -80,37 +81,38 @@ class DevicePlanes:
         ref = wp.vec3d(*(float(x) for x in sample.astype(np.float64).mean(axis=0)))
         wp.launch_tiled(kp.refine_plane, dim=[1], block_dim=kp.BLOCK if self._cuda else 1,
                         inputs=[wp_points, self._active[:n], planes, scores, num, float(cfg.distance_threshold),
-                                int(cfg.refine_iterations) - 1, ref, self._inliers[:n], self._result], device=dev)
+                                int(cfg.refine_iterations) - 1, ref, self._inliers[:n], self._previous[:n], self._result],
+                        device=dev)
         result = self._result.numpy()  # the plane's one wait
         if result[4] == 0:
             return None
-        inliers = self._inliers[:n].numpy().astype(bool)
+        fitted = self._previous[:n].numpy().astype(bool)  # what the last step fitted (its inliers, when converged)
         self.refinements = int(result[6])
-        normal, d, inliers = self._host_plane(pts, idx, inliers, result, cfg)
+        normal, d, inliers = self._host_plane(pts, idx, fitted, result, cfg)
         normal, d = toward_camera(normal, d)
         return PlaneFit(normal=normal, d=d, inliers=inliers)
 
-    def _host_plane(self, pts: np.ndarray, idx: np.ndarray, inliers: np.ndarray, result: np.ndarray,
+    def _host_plane(self, pts: np.ndarray, idx: np.ndarray, fitted: np.ndarray, result: np.ndarray,
                     cfg: PlaneConfig) -> tuple[np.ndarray, float, np.ndarray]:
-        """The plane of the device's converged inliers as the host computes it (fit_plane_lstsq on the same
-        rows: the host path's normal to the bit) and its inlier test over the active rows `pts` confirming the
-        fixed point; where the device stopped without one (the iteration cap, too few inliers) or the host's
-        test disagrees, refine_plane on the host from there. Returns the normal, offset and inliers over all
-        rows."""
-        n, thr = len(inliers), cfg.distance_threshold
-        sub = inliers[idx] if len(idx) < n else inliers
-        left = int(cfg.refine_iterations) - 1 - int(result[6])
+        """The host's plane from the device's steps: the least squares of the inliers the device's last step
+        fitted (fit_plane_lstsq on the same rows: the host path's normal to the bit) and its inlier test over
+        the active rows `pts`, which, when the device converged, must confirm the fixed point (else, a point on
+        the threshold in float32, and where the device stopped for too few inliers, refine_plane on the host
+        goes on from there). Returns the normal, offset and inliers over all rows."""
+        n, thr = len(fitted), cfg.distance_threshold
+        runs, left = int(result[6]), int(cfg.refine_iterations) - 1 - int(result[6])
         self.host_refined = True
-        if result[7] == 0:  # no fixed point on the device: the host's refinement from the hypothesis
+        if runs == 0 or (result[7] == 0 and left > 0):  # no step, or stopped for too few inliers
             normal, d, sub = refine_plane(pts, result[8:11].copy(), float(result[11]), thr,
                                           int(cfg.refine_iterations) - 1)
         else:
+            sub = fitted[idx] if len(idx) < n else fitted
             normal, d = fit_plane_lstsq(select(pts, sub))
             new = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= thr
-            if not np.array_equal(new, sub):  # a point on the threshold in float32: the host goes on
-                normal, d, sub = refine_plane(pts, normal, d, thr, left, inliers=new)
+            if result[7] == 0 or np.array_equal(new, sub):  # the iteration cap (host: the last test's inliers)
+                self.host_refined, sub = False, new
             else:
-                self.host_refined = False
+                normal, d, sub = refine_plane(pts, normal, d, thr, left, inliers=new)
         if len(idx) == n:
             return normal, d, sub
         full = np.zeros(n, dtype=bool)

@@ -71,10 +71,10 @@ def is_inlier(p: wp.vec3, normal: wp.vec3d, d: wp.float64, threshold: float):
 
 @wp.func
 def mark_inliers(points: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int32),
-                 inliers: wp.array(dtype=wp.int32), lane: int, lanes: int, normal: wp.vec3d, d: wp.float64,
-                 threshold: float, ref: wp.vec3d):
-    """This lane's points: inliers (active points within threshold of the plane) written, and the lane's sums
-    over them and its count of changed flags (the last component of the returned pair)."""
+                 inliers: wp.array(dtype=wp.int32), previous: wp.array(dtype=wp.int32), lane: int, lanes: int,
+                 normal: wp.vec3d, d: wp.float64, threshold: float, ref: wp.vec3d):
+    """This lane's points: inliers (active points within threshold of the plane) written, their earlier flags
+    kept in previous, and the lane's sums over them and its count of changed flags (the returned pair)."""
     acc = sums10()
     changed = int(0)
     i = lane
@@ -83,8 +83,10 @@ def mark_inliers(points: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int3
         if active[i] != 0 and is_inlier(points[i], normal, d, threshold):
             now = 1
             acc = acc + point_sums(points[i], ref)
-        if now != inliers[i]:
+        was = inliers[i]
+        if now != was:
             changed += 1
+        previous[i] = was
         inliers[i] = now
         i += lanes
     return acc, changed
@@ -109,10 +111,11 @@ def lstsq_plane(s: sums10, ref: wp.vec3d):
 def refine_plane(points: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int32),
                  planes: wp.array(dtype=wp.vec4), scores: wp.array(dtype=wp.int32), num_hypotheses: int,
                  threshold: float, iterations: int, ref: wp.vec3d, inliers: wp.array(dtype=wp.int32),
-                 result: wp.array(dtype=wp.float64)):
+                 previous: wp.array(dtype=wp.int32), result: wp.array(dtype=wp.float64)):
     """The best hypothesis (highest score, the first of equals; none below 3: result[4] = 0) refined by least
     squares on its inliers among the active points until they stop changing, at most `iterations` times.
-    inliers: the final inlier flags (any values on entry); result: normal (3), offset, then 1 if a plane was
+    inliers: the final inlier flags (any values on entry), previous: the flags the last plane was fitted to
+    (after at least one step); result: normal (3), offset, then 1 if a plane was
     found, the inlier count, the refinements run, 1 if the inliers stopped changing, and the hypothesis (4). ref (metres): a point near the data (sums are taken
     relative to it)."""
     _block, lane = wp.tid()
@@ -130,7 +133,7 @@ def refine_plane(points: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int3
     q = planes[best]
     normal = wp.vec3d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]))
     d = wp.float64(q[3])
-    acc, changed = mark_inliers(points, active, inliers, lane, lanes, normal, d, threshold, ref)
+    acc, changed = mark_inliers(points, active, inliers, previous, lane, lanes, normal, d, threshold, ref)
     total = wp.tile_extract(wp.tile_sum(wp.tile(acc, preserve_type=True)), 0)
     runs = int(0)
     converged = int(0)
@@ -139,7 +142,7 @@ def refine_plane(points: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int3
             break
         normal, d = lstsq_plane(total, ref)
         runs += 1
-        acc, changed = mark_inliers(points, active, inliers, lane, lanes, normal, d, threshold, ref)
+        acc, changed = mark_inliers(points, active, inliers, previous, lane, lanes, normal, d, threshold, ref)
         total = wp.tile_extract(wp.tile_sum(wp.tile(acc, preserve_type=True)), 0)
         if wp.tile_extract(wp.tile_sum(wp.tile(changed)), 0) == 0:
             converged = 1

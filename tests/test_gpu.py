@@ -642,6 +642,14 @@ def test_device_plane_fit_equals_segment_plane(device):
         assert ours.d == ref.d and planes.refinements >= 1 and not planes.host_refined
         runs.append(planes.refinements)
     assert max(runs) >= 2
+    for steps in (1, 2):  # stopped by the step limit (the host's inliers: those of the last test)
+        cfg = PlaneConfig(refine_iterations=steps + 1)
+        ref = segment_plane(pts, cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored, cfg.refine_iterations,
+                            cfg.seed, "cpu", cfg.num_refined)
+        ours = planes.fit(pts, wp_pts, np.ones(n, bool), cfg, cfg.seed)
+        np.testing.assert_array_equal(ours.inliers, ref.inliers)
+        np.testing.assert_array_equal(ours.normal, ref.normal)
+        assert ours.d == ref.d and planes.refinements == steps and not planes.host_refined
     few = np.zeros(n, bool)
     few[:2] = True
     assert planes.fit(pts, wp_pts, few, PlaneConfig(), 0) is None
