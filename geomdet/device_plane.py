@@ -27,7 +27,9 @@ RESULT_SIZE = 12  # refine_plane's result: normal, offset, found, inlier count, 
 
 class DevicePlanes:
     """RANSAC plus least-squares refinement of planes among points that stay on `device`, with buffers reused
-    across frames (grown to a power of two of the point count). After each `fit`, `refinements` holds the
+    across frames (grown to a power of two of the point count). `device_ms` adds up the device time of the
+    fits' launches (CUDA events; None on the CPU) since the last `reset_timing`. After each `fit`, `refinements`
+    holds the
     number of least-squares steps the device ran and `host_refined` whether the host had to refine further
     (no fixed point within the device's steps, or a point on the threshold)."""
 
@@ -37,6 +39,7 @@ class DevicePlanes:
         self._capacity = 0
         self.refinements = 0
         self.host_refined = False
+        self.device_ms: float | None = None
 
     def _reserve(self, n: int) -> None:
         if n <= self._capacity:
@@ -64,6 +67,10 @@ class DevicePlanes:
         sample = take(pts, rng.integers(0, len(pts), size=cfg.num_scored)) if len(pts) > cfg.num_scored else pts
         sample = np.ascontiguousarray(sample, dtype=np.float32)
         dev = self.device
+        start = end = None
+        if self._cuda:
+            start, end = wp.Event(dev, enable_timing=True), wp.Event(dev, enable_timing=True)
+            wp.record_event(start)
         wp_sample = to_warp(sample, wp.vec3, dev)
         blocks = -(-cfg.num_hypotheses // kr.PLANES_PER_THREAD)
         planes = wp.zeros(blocks * kr.PLANES_PER_THREAD, dtype=wp.vec4, device=dev)  # padding: degenerate
@@ -83,7 +90,11 @@ class DevicePlanes:
                         inputs=[wp_points, self._active[:n], planes, scores, num, float(cfg.distance_threshold),
                                 int(cfg.refine_iterations) - 1, ref, self._inliers[:n], self._previous[:n], self._result],
                         device=dev)
+        if end is not None:
+            wp.record_event(end)
         result = self._result.numpy()  # the plane's one wait
+        if end is not None:
+            self.device_ms = (self.device_ms or 0.0) + wp.get_event_elapsed_time(start, end)
         if result[4] == 0:
             return None
         fitted = self._previous[:n].numpy().astype(bool)  # what the last step fitted (its inliers, when converged)
@@ -91,6 +102,10 @@ class DevicePlanes:
         normal, d, inliers = self._host_plane(pts, idx, fitted, result, cfg)
         normal, d = toward_camera(normal, d)
         return PlaneFit(normal=normal, d=d, inliers=inliers)
+
+    def reset_timing(self) -> None:
+        """Start a new frame's `device_ms`."""
+        self.device_ms = None
 
     def _host_plane(self, pts: np.ndarray, idx: np.ndarray, fitted: np.ndarray, result: np.ndarray,
                     cfg: PlaneConfig) -> tuple[np.ndarray, float, np.ndarray]:
@@ -143,6 +158,7 @@ def device_support_plane(planes: DevicePlanes, points: np.ndarray, wp_points: wp
     """geomdet.proposals.plane.support_plane with each plane fitted on the device (`planes`): (N, 3) voxel
     centroids `points` (metres; `wp_points` the same on the device), `pixels` per voxel, the workspace mask;
     the same Support."""
+    planes.reset_timing()
     ws = np.flatnonzero(in_workspace)
     everywhere = len(ws) == len(points)
     pts = points if everywhere else take(points, ws)

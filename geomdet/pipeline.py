@@ -89,9 +89,10 @@ class Pipeline:
 
     @property
     def device_ms(self) -> dict[str, float | None]:
-        """Device time (ms, CUDA events) of the last frame's device-resident stages: the voxels and the band /
-        clusters / records (geomdet.device_stages); None where not measured (the CPU, a frame that ended early)."""
-        return {"voxels": self.voxel_device_ms, "cluster": self._cluster_device_ms}
+        """Device time (ms, CUDA events) of the last frame's device-resident stages: the voxels, the planes'
+        RANSAC and refinement (geomdet.device_plane) and the band / clusters / records (geomdet.device_stages);
+        None where not measured (the CPU, a frame that ended early)."""
+        return {"voxels": self.voxel_device_ms, "plane": self._planes.device_ms, "cluster": self._cluster_device_ms}
 
     def warmup(self) -> None:
         """Preload the kernels for this pipeline's device."""
@@ -111,7 +112,7 @@ class Pipeline:
     def _detect(self, frame: Frame) -> Detection:
         """The stages of `detect`, in order."""
         cfg, device, timer = self.config, self.device, StageTimer()
-        self._cluster_device_ms = None
+        self._cluster_device_ms = self._planes.device_ms = None
         leaf, floor, top = cfg.voxels.leaf_size, cfg.cut_height, cfg.band.max_height
 
         voxels = voxelize(self._hasher, frame.depth, frame.camera.depth, cfg.voxels)

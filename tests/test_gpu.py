@@ -490,16 +490,20 @@ def test_bench_device_path_times_host_path_beside_it():
     import sys
 
     device = "cuda:0" if CUDA else "cpu"
+    model = ["--model", "default"] if CUDA else []  # on a GPU the classifier runs there too (JAX)
     p = subprocess.run([sys.executable, "-m", "geomdet.cli", "bench", "--device", device, "--device-path",
-                        "--repeat", "1", "--no-open3d", "--json"], capture_output=True, text=True, timeout=300)
+                        "--repeat", "1", "--no-open3d", "--json"] + model, capture_output=True, text=True,
+                       timeout=300)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert r["device"] == device and r["host_cpu_ms"]["total"] > 0 and r["geomdet_ms"]["cluster"] > 0
     assert r["host_cpu_ratio"]["total"] == pytest.approx(r["host_cpu_ms"]["total"] / r["geomdet_ms"]["total"])
     if CUDA:
         assert r["device_voxels_ms"] > 0 and r["device_cluster_ms"] > 0 and r["voxel_graph"]
+        assert r["device_plane_ms"] > 0 and r["classifier"] == "DeviceClassifier"
+        assert r["classify_parts_ms"]["wait"] > 0 and r["host_cpu_ms"]["classify"] > 0
     else:
-        assert r["device_voxels_ms"] is None and r["device_cluster_ms"] is None
+        assert r["device_voxels_ms"] is None and r["device_cluster_ms"] is None and r["device_plane_ms"] is None
 
 
 BOXES = [[10, 20, 200, 300], [100, 100, 130, 140], [300, 200, 364, 264], [0, 0, 640, 480], [50, 60, 51, 61],

@@ -116,7 +116,8 @@ def run(args) -> int:
     counts_ours, counts_o3d, matched = [], [], []
     host = host_baseline(pipe, cfg, frames, args.device_path)
     host_ms = {s: [] for s in STAGES}
-    device_voxels_ms, device_cluster_ms = [], []
+    device_voxels_ms, device_cluster_ms, device_plane_ms = [], [], []
+    classify_parts = {"prepare": [], "dispatch": [], "wait": []}
     for _ in tqdm(range(args.repeat), desc="bench", unit="pass", file=sys.stderr, disable=args.json):
         for f in frames:
             det = pipe.detect(f)
@@ -127,6 +128,12 @@ def run(args) -> int:
                 device_voxels_ms.append(dev["voxels"])
             if dev["cluster"] is not None:
                 device_cluster_ms.append(dev["cluster"])
+            if dev.get("plane") is not None:
+                device_plane_ms.append(dev["plane"])
+            parts = getattr(pipe.classifier, "last_ms", None)
+            if parts and det.objects:
+                for k in classify_parts:
+                    classify_parts[k].append(parts[k])
             if host is not None:
                 h = host.detect(f)
                 for s in STAGES:
@@ -154,6 +161,9 @@ def run(args) -> int:
                                         if result["geomdet_ms"][s] else None) for s in STAGES}
         result["device_voxels_ms"] = med(device_voxels_ms)
         result["device_cluster_ms"] = med(device_cluster_ms)
+        result["device_plane_ms"] = med(device_plane_ms)
+        result["classify_parts_ms"] = ({k: med(v) for k, v in classify_parts.items()}
+                                       if classify_parts["wait"] else None)
         result["voxel_graph"] = getattr(pipe._hasher, "graphs", None)
         result["voxel_graph_error"] = getattr(pipe._hasher, "graph_error", None)
         result["classifier"] = type(pipe.classifier).__name__ if pipe.classifier is not None else None
@@ -199,10 +209,15 @@ def run(args) -> int:
                 print(f"{s:10s} {d:11.2f} {c:12.2f} {c / d if d else float('nan'):7.2f}x")
         graph = ("replayed from a graph" if result["voxel_graph"]
                  else f"launched one by one ({result['voxel_graph_error']})")
-        dv, dc = result["device_voxels_ms"], result["device_cluster_ms"]
-        print(f"voxel stage on {pipe.device}: {dv if dv is None else round(dv, 3)} ms device time (CUDA events), "
-              f"{graph}; band + clusters + records: {dc if dc is None else round(dc, 3)} ms device time; "
+        ms = lambda x: None if x is None else round(x, 3)
+        print(f"voxel stage on {pipe.device}: {ms(result['device_voxels_ms'])} ms device time (CUDA events), "
+              f"{graph}; planes (RANSAC + refinement): {ms(result['device_plane_ms'])} ms device time; "
+              f"band + clusters + records: {ms(result['device_cluster_ms'])} ms device time; "
               f"classifier: {result['classifier']}")
+        if result["classify_parts_ms"]:
+            c = result["classify_parts_ms"]
+            print(f"device classifier per frame: host preparation {c['prepare']:.3f} ms, dispatch (uploads, "
+                  f"launch) {c['dispatch']:.3f} ms, wait for the scores {c['wait']:.3f} ms (medians)")
     print(f"geomdet {result['geomdet_fps']:.0f} frames/s, {result['objects_per_frame']:.0f} objects/frame median"
           + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
     if args.batch:
