@@ -88,7 +88,8 @@ class DevicePlanes:
         ref = wp.vec3d(*(float(x) for x in sample.astype(np.float64).mean(axis=0)))
         wp.launch_tiled(kp.refine_plane, dim=[1], block_dim=kp.BLOCK if self._cuda else 1,
                         inputs=[wp_points, self._active[:n], planes, scores, num, float(cfg.distance_threshold),
-                                int(cfg.refine_iterations) - 1, ref, self._inliers[:n], self._previous[:n], self._result],
+                                int(cfg.refine_iterations) - 1, ref, self._inliers[:n], self._previous[:n],
+                                self._result],
                         device=dev)
         if end is not None:
             wp.record_event(end)

@@ -16,13 +16,15 @@ import numpy as np
 import warp as wp
 
 from .camera import CameraModel
-from .config import BaseConfig, ClusterConfig, FilterConfig
+from .config import BaseConfig, ClusterConfig, FilterConfig, MaskConfig
 from .device_path import DeviceVoxelCloud
+from .kernels import holes as kh
 from .kernels import objects as ko
 from .kernels import stages as ks
 from .kernels import voxel as kv
 from .proposals.cluster import cell_reach, cluster_labels, half_neighbourhood
 from .proposals.filters import TableRegion, object_verdict
+from .proposals.masks import add_pixels
 from .proposals.objects import ObjectPixels, _pixel_regions
 from .proposals.plane import Footprint, PlaneFit, plane_basis
 from .warp_arrays import mask_to_warp, to_warp
@@ -235,12 +237,62 @@ def filter_records(band: BandClusters, fit: PlaneFit, region: TableRegion | None
     return objects, extents
 
 
+class DeviceHoles:
+    """geomdet.proposals.masks.hole_pixels on a label image and depth image on `device` (kernels
+    geomdet.kernels.holes), with per-pixel buffers reused across frames of one shape: the same pixels, in the
+    same row-major order, with the same labels; the host receives their count and then the list."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self._shape = None
+
+    def _reserve(self, shape: tuple) -> None:
+        if shape == self._shape:
+            return
+        n, dev = shape[0] * shape[1], self.device
+        self._shape = shape
+        for name in ("parent", "size", "edge", "label_min", "label_max", "fill", "offset"):
+            setattr(self, name, wp.empty(n, dtype=wp.int32, device=dev))
+        self.farthest = wp.empty(n, dtype=float, device=dev)
+        self.window = wp.empty(4, dtype=wp.int32, device=dev)
+        self.out = wp.empty((n + 1, 3), dtype=wp.int32, device=dev)
+        self.scan_temp = wp.empty(max(wp.utils.array_scan_temp_storage_size(n, wp.int32, dev), 1), dtype=wp.uint8,
+                                  device=dev)
+
+    def __call__(self, labels: wp.array, depth: wp.array, min_depth: float, max_depth: float,
+                 max_hole_fraction: float, max_behind: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows, columns and labels (1-based) of the pixels that fill the pinholes of a (H, W) uint16 label image
+        (0 = none), `depth` the frame's (H, W) metres on the device."""
+        h, w = labels.shape
+        self._reserve((h, w))
+        dev = self.device
+        self.window.assign(np.array([h, -1, w, -1], np.int32))
+        wp.launch(kh.label_window, dim=(h, w), inputs=[labels], outputs=[self.window], device=dev)
+        records = [self.parent, self.size, self.edge, self.label_min, self.label_max, self.farthest]
+        wp.launch(kh.start_holes, dim=(h, w), inputs=[labels, self.window], outputs=records, device=dev)
+        wp.launch(kh.link_holes, dim=(h, w), inputs=[labels, self.parent], device=dev)
+        wp.launch(kh.measure_holes, dim=(h, w), inputs=[labels, depth, self.window] + records, device=dev)
+        wp.launch(kh.mark_fill, dim=(h, w),
+                  inputs=[labels, depth] + records + [float(max_hole_fraction) * h * w, float(min_depth),
+                                                      float(max_depth), float(max_behind)],
+                  outputs=[self.fill], device=dev)
+        wp.utils.array_scan(self.fill, self.offset, inclusive=False, temp_storage=self.scan_temp)
+        wp.launch(kh.list_fill, dim=h * w, inputs=[self.fill, self.offset, self.parent, self.label_min, w],
+                  outputs=[self.out], device=dev)
+        n = int(self.out[h * w:].numpy()[0, 0])  # the wait
+        listed = self.out[:n].numpy().astype(np.int64)
+        return listed[:, 0], listed[:, 1], listed[:, 2]
+
+
 def device_object_pixels(voxels: DeviceVoxelCloud, camera: CameraModel, clusters: list[np.ndarray],
-                         min_depth: float, max_depth: float, device: str) -> ObjectPixels:
+                         min_depth: float, max_depth: float, device: str, holes: DeviceHoles | None = None,
+                         masks: MaskConfig | None = None, depth: np.ndarray | None = None) -> ObjectPixels:
     """geomdet.proposals.objects.object_pixels on the frame's depth image already on the device (no second
     upload): the pixel regions painted there from the clusters' boxes, the label image and the per-object
     accumulators initialised there; uploads the voxel -> object map and the boxes, downloads the label image
-    and K records."""
+    and K records. With `holes` and `masks` (fill_holes on), also fill_object_holes: the hole pixels found on
+    the device (DeviceHoles), measured with their objects on the host (masks.add_pixels; `depth`: the frame's
+    depth image, metres)."""
     k = len(clusters)
     kk = max(k, 1)
     h, w = voxels.wp_depth.shape
@@ -266,10 +318,14 @@ def device_object_pixels(voxels: DeviceVoxelCloud, camera: CameraModel, clusters
                       wp.mat33(t[:3, :3].astype(np.float32)), wp.vec3(*t[:3, 3].astype(np.float32)),
                       ci.fx, ci.fy, ci.cx, ci.cy, region, u0, u1, v0],
               outputs=[labels, counts, sums, bmin, bmax, box2d], device=device)
+    fill = holes is not None and masks is not None and masks.fill_holes and k > 0
+    if fill:
+        hole = holes(labels, voxels.wp_depth, min_depth, max_depth, masks.max_hole_fraction, masks.max_behind)
     n = np.array(counts.numpy()[:k])
     ext = np.array(box2d.numpy()[:k], dtype=np.float64)
     ext[~np.isfinite(ext)] = np.nan
-    return ObjectPixels(labels=np.array(labels.numpy()), counts=n,
-                        centroids=np.array(sums.numpy()[:k]) / (np.maximum(n, 1)[:, None] * kv.FIXED_POINT),
-                        box_min=np.array(bmin.numpy()[:k], dtype=np.float64).reshape(-1, 3),
-                        box_max=np.array(bmax.numpy()[:k], dtype=np.float64).reshape(-1, 3), image_extent=ext)
+    stats = ObjectPixels(labels=np.array(labels.numpy()), counts=n,
+                         centroids=np.array(sums.numpy()[:k]) / (np.maximum(n, 1)[:, None] * kv.FIXED_POINT),
+                         box_min=np.array(bmin.numpy()[:k], dtype=np.float64).reshape(-1, 3),
+                         box_max=np.array(bmax.numpy()[:k], dtype=np.float64).reshape(-1, 3), image_extent=ext)
+    return add_pixels(stats, *hole, depth, camera) if fill else stats

@@ -10,7 +10,7 @@ import warp as wp
 from .config import ProposalConfig
 from .device_path import DeviceVoxelCloud, FrameVoxels
 from .device_plane import DevicePlanes, device_support_plane
-from .device_stages import BandStage, device_object_pixels, filter_records
+from .device_stages import BandStage, DeviceHoles, device_object_pixels, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
@@ -81,6 +81,7 @@ class Pipeline:
         self._cluster_device_ms: float | None = None
         self._band = BandStage(self.device)  # used where the voxel stage keeps the voxels on the device
         self._planes = DevicePlanes(self.device)  # likewise
+        self._holes = DeviceHoles(self.device)
 
     @property
     def voxel_device_ms(self) -> float | None:
@@ -171,15 +172,16 @@ class Pipeline:
             return timer.empty(frame, plane)
         if base is not None:
             objects = grow_objects(voxels, objects, base, cfg.bases.steps, device, grid)
-        if isinstance(voxels, DeviceVoxelCloud):  # the depth image is already on the device
+        if isinstance(voxels, DeviceVoxelCloud):  # the depth image is already on the device; holes found there
             stats = device_object_pixels(voxels, frame.camera, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
-                                         device)
+                                         device, self._holes, cfg.masks, frame.depth)
         else:
             stats = object_pixels(frame.depth, frame.camera, voxels, objects, cfg.voxels.min_depth,
                                   cfg.voxels.max_depth, device)
-        if cfg.masks.fill_holes:
-            stats = fill_object_holes(stats, frame.depth, frame.camera, cfg.voxels.min_depth, cfg.voxels.max_depth,
-                                      max_hole_fraction=cfg.masks.max_hole_fraction, max_behind=cfg.masks.max_behind)
+            if cfg.masks.fill_holes:
+                stats = fill_object_holes(stats, frame.depth, frame.camera, cfg.voxels.min_depth,
+                                          cfg.voxels.max_depth, max_hole_fraction=cfg.masks.max_hole_fraction,
+                                          max_behind=cfg.masks.max_behind)
         border = cfg.crops.border if self.classifier is None else getattr(self.classifier, "border", cfg.crops.border)
         found = detected_objects(stats, extents, [len(c) for c in objects], frame.camera, border)
         timer.lap("objects")

@@ -114,10 +114,10 @@ def refine_plane(points: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int3
                  previous: wp.array(dtype=wp.int32), result: wp.array(dtype=wp.float64)):
     """The best hypothesis (highest score, the first of equals; none below 3: result[4] = 0) refined by least
     squares on its inliers among the active points until they stop changing, at most `iterations` times.
-    inliers: the final inlier flags (any values on entry), previous: the flags the last plane was fitted to
-    (after at least one step); result: normal (3), offset, then 1 if a plane was
-    found, the inlier count, the refinements run, 1 if the inliers stopped changing, and the hypothesis (4). ref (metres): a point near the data (sums are taken
-    relative to it)."""
+    inliers: the final inlier flags (any values on entry); previous: the flags the last plane was fitted to
+    (after at least one step); result: normal (3), offset, 1 if a plane was found, the inlier count, the
+    refinements run, 1 if the inliers stopped changing, and the hypothesis (4). ref (metres): a point near the
+    data (the sums are taken relative to it)."""
     _block, lane = wp.tid()
     lanes = wp.block_dim()
     best = int(-1)

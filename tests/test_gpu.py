@@ -657,3 +657,54 @@ def test_device_plane_fit_equals_segment_plane(device):
     few = np.zeros(n, bool)
     few[:2] = True
     assert planes.fit(pts, wp_pts, few, PlaneConfig(), 0) is None
+
+
+def hole_scene(rng):
+    """A label image of three objects with pinholes of every kind (surface pinholes, a see-through eye, pixels
+    without depth, a crack between two labels, an opening to the outside, a large hole, random specks), its
+    depth (metres) and the image size."""
+    labels = np.zeros((240, 320), np.uint16)
+    depth = np.full(labels.shape, 1.2, np.float32)
+    v, u = np.mgrid[0:240, 0:320]
+    depth += (0.0005 * u).astype(np.float32)
+    for k, (r0, r1, c0, c1, z) in enumerate([(20, 90, 20, 110, 0.9), (20, 90, 110, 200, 0.95),
+                                             (120, 220, 150, 300, 1.0)], start=1):
+        labels[r0:r1, c0:c1], depth[r0:r1, c0:c1] = k, z + 0.0005 * u[r0:r1, c0:c1]
+    labels[30:32, 30:33] = 0
+    labels[50, 150] = 0
+    depth[50, 150] += 0.015  # behind, within max_behind
+    labels[60:65, 40:45], depth[60:65, 40:45] = 0, 1.25  # an eye onto the table
+    labels[35, 35], depth[35, 35] = 0, 0.0  # no depth
+    labels[25:35, 109:111] = 0  # a crack between labels 1 and 2
+    labels[20:25, 180:190] = 0  # open to the outside
+    labels[140:170, 170:200] = 0  # 900 pixels: above 1e-3 of the image
+    specks = rng.random(labels.shape) < 0.01
+    labels[specks] = 0
+    return labels, depth
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_holes_equal_hole_pixels(frame, device):
+    """The pinholes found on the device (DeviceHoles) are geomdet.proposals.masks.hole_pixels': the same pixels
+    in the same order with the same labels, on the host path's unfilled label images of the bundled frames and on a
+    hand-built label image with holes of every kind (also with other limits), one instance over all of them."""
+    from geomdet.device_stages import DeviceHoles
+    from geomdet.proposals.masks import hole_pixels
+
+    det = Pipeline(ProposalConfig.from_dict({"masks": {"fill_holes": False}}), device="cpu").detect(frame)
+    holes = DeviceHoles(device)
+    cases = [(det.labels, frame.depth, {})]
+    labels, depth = hole_scene(np.random.default_rng(len(det.objects)))
+    cases += [(labels, depth, {}), (labels, depth, {"max_hole_fraction": 0.02, "max_behind": 0.1}),
+              (labels, depth, {"min_depth": 0.95, "max_depth": 1.1}), (np.zeros_like(labels), depth, {})]
+    found = 0
+    for lab, z, rule in cases:
+        limits = {"min_depth": 0.0, "max_depth": np.inf, "max_hole_fraction": 1e-3, "max_behind": 0.02, **rule}
+        ref = hole_pixels(lab, z, **limits)
+        ours = holes(wp.array(lab, dtype=wp.uint16, device=device), wp.array(z, dtype=float, device=device),
+                     limits["min_depth"], min(limits["max_depth"], 1e30), limits["max_hole_fraction"],
+                     limits["max_behind"])
+        for a, b in zip(ours, ref):
+            np.testing.assert_array_equal(a, b)
+        found += len(ref[0])
+    assert found > 100

@@ -66,7 +66,13 @@ def fill_object_holes(stats: ObjectPixels, depth: np.ndarray, camera: CameraMode
     """`stats` (geomdet.proposals.objects.object_pixels) with the pinhole pixels (hole_pixels; `rule`: its limits) added to
     their objects: label image, pixel counts, centroids, 3D boxes and colour-image extents (metres, depth
     frame; pixels)."""
-    r, q, k = hole_pixels(stats.labels, depth, min_depth, max_depth, **rule)
+    return add_pixels(stats, *hole_pixels(stats.labels, depth, min_depth, max_depth, **rule), depth, camera)
+
+
+def add_pixels(stats: ObjectPixels, r: np.ndarray, q: np.ndarray, k: np.ndarray, depth: np.ndarray,
+               camera: CameraModel) -> ObjectPixels:
+    """`stats` with the pixels at rows r, columns q added to objects k (labels, 1-based) and measured with them
+    (`fill_object_holes`' second half; the device path finds the hole pixels on the device)."""
     if len(r) == 0:
         return stats
     labels = stats.labels.copy()
