@@ -116,7 +116,8 @@ class DeviceClassifier:
     JAX has one). Same ``classify`` and ``border`` as the host classifier it wraps, which keeps the decision
     rule. Raises ValueError for an architecture or graph it cannot rebuild.
 
-    Per frame: the uint8 colour image and an int32 box table go up, one compiled function (per image shape and
+    Per frame: the uint8 colour image (from `prefetch` where the pipeline started it early) and an int32 box
+    table go up, one compiled function (per image shape and
     padded crop count) cuts, resizes, normalises and scores every crop, and one packed array (probabilities,
     features[, cosines]) comes back. ``last_ms`` holds the last call's host preparation, dispatch and wait times
     (ms) and whether it compiled."""
@@ -154,7 +155,15 @@ class DeviceClassifier:
 
         self._packed = jax.jit(packed)
         self._shapes: set = set()
+        self._staged: tuple = (None, None)
         self._jax = jax
+
+    def prefetch(self, color: np.ndarray) -> None:
+        """Start the upload of a frame's HxWx3 uint8 colour image now (the pipeline calls this when the frame
+        arrives), so that it overlaps the proposal stages; `scores` on the same array then uses it."""
+        color = np.asarray(color)
+        if color.ndim == 3 and color.shape[2] == 3 and color.dtype == np.uint8:
+            self._staged = (color, self._jax.device_put(np.ascontiguousarray(color), self.device))
 
     def warmup(self, image_shape: tuple, max_crops: int = 16) -> None:
         """Compile the batch shapes up to `max_crops` crops for HxWx3 images of `image_shape`, so no frame waits
@@ -178,8 +187,11 @@ class DeviceClassifier:
         compiled = key not in self._shapes
         self._shapes.add(key)
         put = lambda a: self._jax.device_put(a, self.device)
+        staged, image = self._staged
+        self._staged = (None, None)
         t1 = time.perf_counter()
-        out = self._packed(put(np.ascontiguousarray(color)), put(table), self._params, self._protos)
+        image = image if staged is color else put(np.ascontiguousarray(color))
+        out = self._packed(image, put(table), self._params, self._protos)
         t2 = time.perf_counter()
         out = np.asarray(out)[:n]  # the one download (and the one wait)
         t3 = time.perf_counter()

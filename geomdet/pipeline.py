@@ -113,6 +113,8 @@ class Pipeline:
     def _detect(self, frame: Frame) -> Detection:
         """The stages of `detect`, in order."""
         cfg, device, timer = self.config, self.device, StageTimer()
+        if frame.color is not None and hasattr(self.classifier, "prefetch"):  # the upload overlaps the proposals
+            self.classifier.prefetch(frame.color)
         self._cluster_device_ms = self._planes.device_ms = None
         leaf, floor, top = cfg.voxels.leaf_size, cfg.cut_height, cfg.band.max_height
 

@@ -553,6 +553,10 @@ def test_device_classifier_scores_like_onnxruntime(frame):
     np.testing.assert_allclose(ours["cosine"], ref["cosine"], atol=5e-3)
     labels = lambda c: [x[0] for x in c.classify(frame.color, crops, ext)]
     assert labels(dev) == labels(host)
+    dev.prefetch(frame.color)  # the image uploaded early is the one scored; another image's upload is not used
+    np.testing.assert_array_equal(dev.scores(frame.color, crops)[0]["probs"], ours["probs"])
+    dev.prefetch(frame.color[::-1].copy())
+    np.testing.assert_array_equal(dev.scores(frame.color, crops)[0]["probs"], ours["probs"])
 
 
 def test_device_classifier_uses_the_models_prototypes(frame):
