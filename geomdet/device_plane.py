@@ -40,6 +40,7 @@ class DevicePlanes:
         self.refinements = 0
         self.host_refined = False
         self.device_ms: float | None = None
+        self._hypotheses: dict[int, tuple[wp.array, wp.array]] = {}
 
     def _reserve(self, n: int) -> None:
         if n <= self._capacity:
@@ -73,8 +74,7 @@ class DevicePlanes:
             wp.record_event(start)
         wp_sample = to_warp(sample, wp.vec3, dev)
         blocks = -(-cfg.num_hypotheses // kr.PLANES_PER_THREAD)
-        planes = wp.zeros(blocks * kr.PLANES_PER_THREAD, dtype=wp.vec4, device=dev)  # padding: degenerate
-        scores = wp.empty(blocks * kr.PLANES_PER_THREAD, dtype=wp.int32, device=dev)
+        planes, scores = self._hypothesis_buffers(int(cfg.num_hypotheses))
         wp.launch(kr.score_planes, dim=blocks, inputs=[wp_sample, int(seed), int(cfg.num_hypotheses),
                                                        float(cfg.distance_threshold)], outputs=[planes, scores],
                   device=dev)
@@ -103,6 +103,15 @@ class DevicePlanes:
         normal, d, inliers = self._host_plane(pts, idx, fitted, result, cfg)
         normal, d = toward_camera(normal, d)
         return PlaneFit(normal=normal, d=d, inliers=inliers)
+
+    def _hypothesis_buffers(self, count: int) -> tuple[wp.array, wp.array]:
+        """Planes and scores of `count` hypotheses padded to whole threads, kept for the next fit: the planes
+        zeroed once (the padding is never written, so it stays degenerate)."""
+        if count not in self._hypotheses:
+            size = -(-count // kr.PLANES_PER_THREAD) * kr.PLANES_PER_THREAD
+            self._hypotheses[count] = (wp.zeros(size, dtype=wp.vec4, device=self.device),
+                                       wp.empty(size, dtype=wp.int32, device=self.device))
+        return self._hypotheses[count]
 
     def reset_timing(self) -> None:
         """Start a new frame's `device_ms`."""

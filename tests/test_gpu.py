@@ -650,8 +650,8 @@ def test_device_plane_fit_equals_segment_plane(device):
         assert ours.d == ref.d and planes.refinements >= 1 and not planes.host_refined
         runs.append(planes.refinements)
     assert max(runs) >= 2
-    for steps in (1, 2):  # stopped by the step limit (the host's inliers: those of the last test)
-        cfg = PlaneConfig(refine_iterations=steps + 1)
+    for steps, hypotheses in ((1, 32), (2, 30)):  # the step limit (the host's inliers: the last test's); padding
+        cfg = PlaneConfig(refine_iterations=steps + 1, num_hypotheses=hypotheses)
         ref = segment_plane(pts, cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored, cfg.refine_iterations,
                             cfg.seed, "cpu", cfg.num_refined)
         ours = planes.fit(pts, wp_pts, np.ones(n, bool), cfg, cfg.seed)
