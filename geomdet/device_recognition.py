@@ -106,6 +106,23 @@ def crop_resize(image, boxes, size: int):
     return jnp.clip(jnp.round(jnp.einsum("nswc,ntw->nstc", tmp, cols, precision=hi)), 0.0, 255.0)
 
 
+def packed_scores(layers: tuple, size: int, image, boxes, params: dict, protos):
+    """Per box of the (slots, 4) int32 table: the crop of the HxWx3 uint8 image resized to size x size
+    (`crop_resize`), scored by the layer tuple: (slots, classes + features [+ classes]) float32, the softmax
+    probabilities, the features and, with class prototypes (classes, features), the features' cosines to them."""
+    import jax
+    import jax.numpy as jnp
+
+    from .recognition.layers import apply
+
+    logits, feats = apply(layers, params, crop_resize(image, boxes, size))
+    out = [jax.nn.softmax(logits, axis=-1), feats]
+    if protos is not None:
+        unit = feats / jnp.maximum(jnp.linalg.norm(feats, axis=1, keepdims=True), 1e-6)
+        out.append(jnp.matmul(unit, protos.T, precision=jax.lax.Precision.HIGHEST))
+    return jnp.concatenate(out, axis=1)
+
+
 def slot_count(n: int) -> int:
     """Crops per compiled batch: n padded to a power of two (at least MIN_SLOTS), so few shapes get compiled."""
     return max(MIN_SLOTS, 1 << int(np.ceil(np.log2(max(n, 1)))))
@@ -117,17 +134,15 @@ class DeviceClassifier:
     rule. Raises ValueError for an architecture or graph it cannot rebuild.
 
     Per frame: the uint8 colour image (from `prefetch` where the pipeline started it early) and an int32 box
-    table go up, one compiled function (per image shape and
-    padded crop count) cuts, resizes, normalises and scores every crop, and one packed array (probabilities,
-    features[, cosines]) comes back. ``last_ms`` holds the last call's host preparation, dispatch and wait times
-    (ms) and whether it compiled."""
+    table go up, one compiled function (`packed_scores`, per image shape and padded crop count) cuts, resizes,
+    normalises and scores every crop, and one packed array (probabilities,
+    features[, cosines]) comes back. The compiled functions are shared by every instance (the service's workers
+    compile each shape once). ``last_ms`` holds the last call's host preparation, dispatch and wait times (ms)."""
 
     def __init__(self, classifier, device=None):
         os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # share the GPU with Warp (before JAX starts)
         import jax
         import jax.numpy as jnp
-
-        from .recognition.layers import apply
 
         self.base = classifier
         self.border = classifier.border
@@ -143,18 +158,8 @@ class DeviceClassifier:
         put = lambda a: jax.device_put(jnp.asarray(a, jnp.float32), self.device)
         self._params = jax.tree_util.tree_map(put, params)
         self._protos = None if protos is None else put(protos)
-        size = self.input_size
-
-        def packed(image, boxes, params, protos):
-            logits, feats = apply(layers, params, crop_resize(image, boxes, size))
-            out = [jax.nn.softmax(logits, axis=-1), feats]
-            if protos is not None:
-                unit = feats / jnp.maximum(jnp.linalg.norm(feats, axis=1, keepdims=True), 1e-6)
-                out.append(jnp.matmul(unit, protos.T, precision=jax.lax.Precision.HIGHEST))
-            return jnp.concatenate(out, axis=1)
-
-        self._packed = jax.jit(packed)
-        self._shapes: set = set()
+        self._layers = layers
+        self._packed = jax.jit(packed_scores, static_argnums=(0, 1))  # compilations shared by every instance
         self._staged: tuple = (None, None)
         self._jax = jax
 
@@ -183,15 +188,12 @@ class DeviceClassifier:
         n = int(valid.sum())
         table = np.zeros((slot_count(n), 4), np.int32)
         table[:n] = boxes[valid]
-        key = (color.shape, len(table))
-        compiled = key not in self._shapes
-        self._shapes.add(key)
         put = lambda a: self._jax.device_put(a, self.device)
         staged, image = self._staged
         self._staged = (None, None)
         t1 = time.perf_counter()
         image = image if staged is color else put(np.ascontiguousarray(color))
-        out = self._packed(image, put(table), self._params, self._protos)
+        out = self._packed(self._layers, self.input_size, image, put(table), self._params, self._protos)
         t2 = time.perf_counter()
         out = np.asarray(out)[:n]  # the one download (and the one wait)
         t3 = time.perf_counter()
@@ -200,7 +202,7 @@ class DeviceClassifier:
         if self._protos is not None:
             res["cosine"] = out[:, k + f:]
         self.last_ms = {"prepare": (t1 - t0) * 1e3, "dispatch": (t2 - t1) * 1e3, "wait": (t3 - t2) * 1e3,
-                        "crops": n, "slots": len(table), "compiled": compiled}
+                        "crops": n, "slots": len(table)}
         return (self.base.with_prototypes(res) if hasattr(self.base, "with_prototypes") else res), valid
 
     def classify(self, color: np.ndarray, crops, extents=None) -> list[tuple[str, float, bool]]:
