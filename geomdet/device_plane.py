@@ -71,7 +71,7 @@ class DevicePlanes:
         start = end = None
         if self._cuda:
             start, end = wp.Event(dev, enable_timing=True), wp.Event(dev, enable_timing=True)
-            wp.record_event(start)
+            wp.get_stream(dev).record_event(start)
         wp_sample = to_warp(sample, wp.vec3, dev)
         blocks = -(-cfg.num_hypotheses // kr.PLANES_PER_THREAD)
         planes, scores = self._hypothesis_buffers(int(cfg.num_hypotheses))
@@ -92,7 +92,7 @@ class DevicePlanes:
                                 self._result],
                         device=dev)
         if end is not None:
-            wp.record_event(end)
+            wp.get_stream(dev).record_event(end)
         result = self._result.numpy()  # the plane's one wait
         if end is not None:
             self.device_ms = (self.device_ms or 0.0) + wp.get_event_elapsed_time(start, end)
