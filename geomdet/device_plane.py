@@ -29,9 +29,8 @@ class DevicePlanes:
     """RANSAC plus least-squares refinement of planes among points that stay on `device`, with buffers reused
     across frames (grown to a power of two of the point count). `device_ms` adds up the device time of the
     fits' launches (CUDA events; None on the CPU) since the last `reset_timing`. After each `fit`, `refinements`
-    holds the
-    number of least-squares steps the device ran and `host_refined` whether the host had to refine further
-    (no fixed point within the device's steps, or a point on the threshold)."""
+    holds the number of least-squares steps the device ran and `host_refined` whether the host had to refine
+    (the device stopped for too few inliers, or the host's test moved a point on the threshold)."""
 
     def __init__(self, device: str):
         self.device = device
