@@ -39,6 +39,7 @@ class DevicePlanes:
         self.refinements = 0
         self.host_refined = False
         self.device_ms: float | None = None
+        self.frame_host_refined = 0
         self._hypotheses: dict[int, tuple[wp.array, wp.array]] = {}
 
     def _reserve(self, n: int) -> None:
@@ -100,6 +101,7 @@ class DevicePlanes:
         fitted = self._previous[:n].numpy().astype(bool)  # what the last step fitted (its inliers, when converged)
         self.refinements = int(result[6])
         normal, d, inliers = self._host_plane(pts, idx, fitted, result, cfg)
+        self.frame_host_refined += int(self.host_refined)
         normal, d = toward_camera(normal, d)
         return PlaneFit(normal=normal, d=d, inliers=inliers)
 
@@ -113,8 +115,9 @@ class DevicePlanes:
         return self._hypotheses[count]
 
     def reset_timing(self) -> None:
-        """Start a new frame's `device_ms`."""
+        """Start a new frame's `device_ms` and `frame_host_refined` (the fits the host refined further)."""
         self.device_ms = None
+        self.frame_host_refined = 0
 
     def _host_plane(self, pts: np.ndarray, idx: np.ndarray, fitted: np.ndarray, result: np.ndarray,
                     cfg: PlaneConfig) -> tuple[np.ndarray, float, np.ndarray]:

@@ -504,6 +504,7 @@ def test_bench_device_path_times_host_path_beside_it():
         assert r["classify_parts_ms"]["wait"] > 0 and r["host_cpu_ms"]["classify"] > 0
     else:
         assert r["device_voxels_ms"] is None and r["device_cluster_ms"] is None and r["device_plane_ms"] is None
+        assert r["planes_host_refined"] == 0  # every plane's refinement ended on the device
 
 
 BOXES = [[10, 20, 200, 300], [100, 100, 130, 140], [300, 200, 364, 264], [0, 0, 640, 480], [50, 60, 51, 61],

@@ -116,7 +116,7 @@ def run(args) -> int:
     counts_ours, counts_o3d, matched = [], [], []
     host = host_baseline(pipe, cfg, frames, args.device_path)
     host_ms = {s: [] for s in STAGES}
-    device_voxels_ms, device_cluster_ms, device_plane_ms = [], [], []
+    device_voxels_ms, device_cluster_ms, device_plane_ms, host_refined = [], [], [], 0
     classify_parts = {"prepare": [], "dispatch": [], "wait": []}
     for _ in tqdm(range(args.repeat), desc="bench", unit="pass", file=sys.stderr, disable=args.json):
         for f in frames:
@@ -130,6 +130,7 @@ def run(args) -> int:
                 device_cluster_ms.append(dev["cluster"])
             if dev.get("plane") is not None:
                 device_plane_ms.append(dev["plane"])
+            host_refined += getattr(getattr(pipe, "_planes", None), "frame_host_refined", 0)
             parts = getattr(pipe.classifier, "last_ms", None)
             if parts and det.objects:
                 for k in classify_parts:
@@ -162,6 +163,7 @@ def run(args) -> int:
         result["device_voxels_ms"] = med(device_voxels_ms)
         result["device_cluster_ms"] = med(device_cluster_ms)
         result["device_plane_ms"] = med(device_plane_ms)
+        result["planes_host_refined"] = host_refined
         result["classify_parts_ms"] = ({k: med(v) for k, v in classify_parts.items()}
                                        if classify_parts["wait"] else None)
         result["voxel_graph"] = getattr(pipe._hasher, "graphs", None)
@@ -211,7 +213,8 @@ def run(args) -> int:
                  else f"launched one by one ({result['voxel_graph_error']})")
         ms = lambda x: None if x is None else round(x, 3)
         print(f"voxel stage on {pipe.device}: {ms(result['device_voxels_ms'])} ms device time (CUDA events), "
-              f"{graph}; planes (RANSAC + refinement): {ms(result['device_plane_ms'])} ms device time; "
+              f"{graph}; planes (RANSAC + refinement): {ms(result['device_plane_ms'])} ms device time "
+              f"({result['planes_host_refined']} refined further on the host); "
               f"band + clusters + records: {ms(result['device_cluster_ms'])} ms device time; "
               f"classifier: {result['classifier']}")
         if result["classify_parts_ms"]:
