@@ -9,7 +9,8 @@ import warp as wp
 
 from .config import ProposalConfig
 from .device_path import DeviceVoxelCloud, FrameVoxels
-from .device_stages import BandStage, device_object_pixels, filter_records
+from .device_plane import DevicePlanes, device_support_plane
+from .device_stages import BandStage, DeviceHoles, device_object_pixels, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
@@ -79,6 +80,8 @@ class Pipeline:
         self._hasher = voxels
         self._cluster_device_ms: float | None = None
         self._band = BandStage(self.device)  # used where the voxel stage keeps the voxels on the device
+        self._planes = DevicePlanes(self.device)  # likewise
+        self._holes = DeviceHoles(self.device)
 
     @property
     def voxel_device_ms(self) -> float | None:
@@ -87,9 +90,10 @@ class Pipeline:
 
     @property
     def device_ms(self) -> dict[str, float | None]:
-        """Device time (ms, CUDA events) of the last frame's device-resident stages: the voxels and the band /
-        clusters / records (geomdet.device_stages); None where not measured (the CPU, a frame that ended early)."""
-        return {"voxels": self.voxel_device_ms, "cluster": self._cluster_device_ms}
+        """Device time (ms, CUDA events) of the last frame's device-resident stages: the voxels, the planes'
+        RANSAC and refinement (geomdet.device_plane) and the band / clusters / records (geomdet.device_stages);
+        None where not measured (the CPU, a frame that ended early)."""
+        return {"voxels": self.voxel_device_ms, "plane": self._planes.device_ms, "cluster": self._cluster_device_ms}
 
     def warmup(self) -> None:
         """Preload the kernels for this pipeline's device."""
@@ -109,7 +113,9 @@ class Pipeline:
     def _detect(self, frame: Frame) -> Detection:
         """The stages of `detect`, in order."""
         cfg, device, timer = self.config, self.device, StageTimer()
-        self._cluster_device_ms = None
+        if frame.color is not None and hasattr(self.classifier, "prefetch"):  # the upload overlaps the proposals
+            self.classifier.prefetch(frame.color)
+        self._cluster_device_ms = self._planes.device_ms = None
         leaf, floor, top = cfg.voxels.leaf_size, cfg.cut_height, cfg.band.max_height
 
         voxels = voxelize(self._hasher, frame.depth, frame.camera.depth, cfg.voxels)
@@ -118,7 +124,11 @@ class Pipeline:
             return timer.empty(frame, None, "no valid depth in range")
         points = voxels.centroids
         in_ws = workspace_mask(points, cfg.workspace)
-        support = support_plane(points, voxels.counts, in_ws, floor, top, leaf, cfg.plane, cfg.support, device)
+        if isinstance(voxels, DeviceVoxelCloud):  # each plane fitted on the voxels the device holds
+            support = device_support_plane(self._planes, points, voxels.wp_centroids, voxels.counts, in_ws, floor,
+                                           top, leaf, cfg.plane, cfg.support)
+        else:
+            support = support_plane(points, voxels.counts, in_ws, floor, top, leaf, cfg.plane, cfg.support, device)
         timer.lap("plane")
         if support is None:
             return timer.empty(frame, None, "no supporting plane found")
@@ -164,15 +174,16 @@ class Pipeline:
             return timer.empty(frame, plane)
         if base is not None:
             objects = grow_objects(voxels, objects, base, cfg.bases.steps, device, grid)
-        if isinstance(voxels, DeviceVoxelCloud):  # the depth image is already on the device
+        if isinstance(voxels, DeviceVoxelCloud):  # the depth image is already on the device; holes found there
             stats = device_object_pixels(voxels, frame.camera, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
-                                         device)
+                                         device, self._holes, cfg.masks, frame.depth)
         else:
             stats = object_pixels(frame.depth, frame.camera, voxels, objects, cfg.voxels.min_depth,
                                   cfg.voxels.max_depth, device)
-        if cfg.masks.fill_holes:
-            stats = fill_object_holes(stats, frame.depth, frame.camera, cfg.voxels.min_depth, cfg.voxels.max_depth,
-                                      max_hole_fraction=cfg.masks.max_hole_fraction, max_behind=cfg.masks.max_behind)
+            if cfg.masks.fill_holes:
+                stats = fill_object_holes(stats, frame.depth, frame.camera, cfg.voxels.min_depth,
+                                          cfg.voxels.max_depth, max_hole_fraction=cfg.masks.max_hole_fraction,
+                                          max_behind=cfg.masks.max_behind)
         border = cfg.crops.border if self.classifier is None else getattr(self.classifier, "border", cfg.crops.border)
         found = detected_objects(stats, extents, [len(c) for c in objects], frame.camera, border)
         timer.lap("objects")

@@ -490,36 +490,44 @@ def test_bench_device_path_times_host_path_beside_it():
     import sys
 
     device = "cuda:0" if CUDA else "cpu"
+    model = ["--model", "default"] if CUDA else []  # on a GPU the classifier runs there too (JAX)
     p = subprocess.run([sys.executable, "-m", "geomdet.cli", "bench", "--device", device, "--device-path",
-                        "--repeat", "1", "--no-open3d", "--json"], capture_output=True, text=True, timeout=300)
+                        "--repeat", "1", "--no-open3d", "--json"] + model, capture_output=True, text=True,
+                       timeout=300)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert r["device"] == device and r["host_cpu_ms"]["total"] > 0 and r["geomdet_ms"]["cluster"] > 0
     assert r["host_cpu_ratio"]["total"] == pytest.approx(r["host_cpu_ms"]["total"] / r["geomdet_ms"]["total"])
     if CUDA:
         assert r["device_voxels_ms"] > 0 and r["device_cluster_ms"] > 0 and r["voxel_graph"]
+        assert r["device_plane_ms"] > 0 and r["classifier"] == "DeviceClassifier"
+        assert r["classify_parts_ms"]["wait"] > 0 and r["host_cpu_ms"]["classify"] > 0
     else:
-        assert r["device_voxels_ms"] is None and r["device_cluster_ms"] is None
+        assert r["device_voxels_ms"] is None and r["device_cluster_ms"] is None and r["device_plane_ms"] is None
+        assert r["planes_host_refined"] == 0  # every plane's refinement ended on the device
 
 
 BOXES = [[10, 20, 200, 300], [100, 100, 130, 140], [300, 200, 364, 264], [0, 0, 640, 480], [50, 60, 51, 61],
          [600, 400, 700, 500]]
 
 
-def test_crop_weights_resize_like_opencv(frame):
-    """Crops resized by weight matrices equal OpenCV's resize of the cut crop: area averaging exact up to the
-    rounding of a sum at .5, bilinear within OpenCV's 11-bit fixed point (1 level)."""
-    from geomdet.device_recognition import crop_weights
-    from geomdet.recognition.preprocess import cut, resize
+def test_crop_resize_like_opencv(frame):
+    """Crops cut and resized on the JAX device from a box table equal OpenCV's resize of the cut crop: area
+    averaging exact up to the rounding of a sum at .5, bilinear within OpenCV's 11-bit fixed point (1 level);
+    an empty box gives zeros."""
+    import jax.numpy as jnp
+
+    from geomdet.device_recognition import crop_resize
+    from geomdet.recognition.preprocess import clamp_box, cut, resize
 
     h, w = frame.color.shape[:2]
-    for box in BOXES:
+    boxes = np.array([clamp_box(b, w, h) for b in BOXES + [[5, 5, 5, 9]]], np.int32)
+    ours = np.asarray(crop_resize(jnp.asarray(frame.color), jnp.asarray(boxes), 64))
+    for box, crop in zip(BOXES, ours):
         ref = resize(cut(frame.color, box), 64).astype(np.float64)
-        rows, cols = crop_weights(box, h, w, 64)
-        ours = np.round(np.einsum("th,hwc,sw->tsc", rows, frame.color.astype(np.float64), cols))
-        assert np.abs(ours - ref).max() <= 1
-        assert (ours != ref).mean() < 0.15
-    assert crop_weights([5, 5, 5, 9], h, w, 64) is None
+        assert np.abs(crop - ref).max() <= 1
+        assert (crop != ref).mean() < 0.15
+    assert not ours[-1].any()
 
 
 def test_device_classifier_scores_like_onnxruntime(frame):
@@ -546,6 +554,10 @@ def test_device_classifier_scores_like_onnxruntime(frame):
     np.testing.assert_allclose(ours["cosine"], ref["cosine"], atol=5e-3)
     labels = lambda c: [x[0] for x in c.classify(frame.color, crops, ext)]
     assert labels(dev) == labels(host)
+    dev.prefetch(frame.color)  # the image uploaded early is the one scored; another image's upload is not used
+    np.testing.assert_array_equal(dev.scores(frame.color, crops)[0]["probs"], ours["probs"])
+    dev.prefetch(frame.color[::-1].copy())
+    np.testing.assert_array_equal(dev.scores(frame.color, crops)[0]["probs"], ours["probs"])
 
 
 def test_device_classifier_uses_the_models_prototypes(frame):
@@ -563,3 +575,143 @@ def test_device_classifier_uses_the_models_prototypes(frame):
     want = class_cosine(ours["features"], *host.prototypes, len(host.classes))
     np.testing.assert_allclose(ours["cosine"], want, atol=1e-5)
     assert not np.allclose(ours["cosine"], ours["cosine_mean"], atol=1e-3)
+
+
+def assert_same_support(ours, ref):
+    """The same support exactly: plane, inliers, footprint and verdict."""
+    assert (ours is None) == (ref is None)
+    if ref is None:
+        return
+    np.testing.assert_array_equal(ours.fit.inliers, ref.fit.inliers)
+    np.testing.assert_array_equal(ours.fit.normal, ref.fit.normal)
+    assert ours.fit.d == ref.fit.d and ours.qualified == ref.qualified
+    np.testing.assert_array_equal(ours.footprint.grid, ref.footprint.grid)
+    np.testing.assert_array_equal(ours.footprint.origin, ref.footprint.origin)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("variant", ["default", "workspace", "num_refined", "paper"])
+def test_device_support_plane_equals_host(check_frame, device, variant):
+    """The support plane with each plane's RANSAC winner refined on the device (geomdet.device_plane) is the host
+    stage's (geomdet.proposals.plane.support_plane) on the same voxels: on the bundled frames and the synthetic
+    check set, with a workspace box, with several distinct hypotheses refined, and without the support rule."""
+    from dataclasses import replace
+
+    from geomdet.config import WorkspaceConfig
+    from geomdet.device_plane import DevicePlanes, device_support_plane
+
+    cfg = {"paper": ProposalConfig.paper(), "num_refined": ProposalConfig.from_dict({"plane": {"num_refined": 4}})
+           }.get(variant, ProposalConfig())
+    floor, top, leaf = cfg.cut_height, cfg.band.max_height, cfg.voxels.leaf_size
+    v = voxelize(FrameVoxels(device), check_frame.depth, check_frame.camera.depth, cfg.voxels)
+    if variant == "workspace":  # the middle of the view across, everything along it
+        lo, hi = v.centroids.min(axis=0) - 1, v.centroids.max(axis=0) + 1
+        lo[0], hi[0] = np.percentile(v.centroids[:, 0], [15, 85])
+        cfg = replace(cfg, workspace=WorkspaceConfig(box=(tuple(lo), tuple(hi))))
+    ws = workspace_mask(v.centroids, cfg.workspace)
+    assert variant != "workspace" or 0 < ws.sum() < len(ws)
+    planes = DevicePlanes(device)
+    for seed in (0, 3):
+        ransac = replace(cfg.plane, seed=seed)
+        ref = support_plane(v.centroids, v.counts, ws, floor, top, leaf, ransac, cfg.support, "cpu")
+        ours = device_support_plane(planes, v.centroids, v.wp_centroids, v.counts, ws, floor, top, leaf, ransac,
+                                    cfg.support)
+        assert ref is not None
+        assert_same_support(ours, ref)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_plane_fit_equals_segment_plane(device):
+    """One plane among the active rows of a synthetic cloud (a noisy tilted table, boxes on it, scattered
+    points), refined on the device to convergence, is segment_plane's on those rows: the same inliers and plane
+    (the host's least squares on the converged inliers); the device ran the refinement steps (more than one in
+    some case; on the CPU device the host never needs to refine further); no plane from fewer than three active
+    points."""
+    from geomdet.config import PlaneConfig
+    from geomdet.device_plane import DevicePlanes
+
+    rng = np.random.default_rng(7)
+    n = 6000
+    uv = rng.uniform(-0.6, 0.6, (n, 2))
+    pts = np.c_[uv, 1.2 + 0.3 * uv[:, 0] - 0.2 * uv[:, 1] + rng.normal(0, 0.004, n)]
+    pts[:1500, 2] -= rng.uniform(0.02, 0.25, 1500)  # objects toward the camera
+    pts[1500:2000] = rng.uniform([-1, -1, 0.5], [1, 1, 2.5], (500, 3))
+    pts = pts.astype(np.float32)
+    planes = DevicePlanes(device)
+    wp_pts = wp.array(pts, dtype=wp.vec3, device=device)
+    runs = []
+    for seed, active in [(0, np.ones(n, bool)), (1, rng.random(n) < 0.5), (2, np.arange(n) >= 1000)]:
+        cfg = PlaneConfig(seed=seed)
+        ref = segment_plane(pts[active], cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored,
+                            cfg.refine_iterations, seed, "cpu", cfg.num_refined)
+        ours = planes.fit(pts, wp_pts, active, cfg, seed)
+        full = np.zeros(n, bool)
+        full[np.flatnonzero(active)[ref.inliers]] = True
+        np.testing.assert_array_equal(ours.inliers, full)
+        np.testing.assert_array_equal(ours.normal, ref.normal)
+        assert ours.d == ref.d and planes.refinements >= 1
+        assert device != "cpu" or not planes.host_refined  # a GPU's float32 sums may round a threshold point apart
+        runs.append(planes.refinements)
+    assert max(runs) >= 2
+    for steps, hypotheses in ((1, 32), (2, 30)):  # the step limit (the host's inliers: the last test's); padding
+        cfg = PlaneConfig(refine_iterations=steps + 1, num_hypotheses=hypotheses)
+        ref = segment_plane(pts, cfg.distance_threshold, cfg.num_hypotheses, cfg.num_scored, cfg.refine_iterations,
+                            cfg.seed, "cpu", cfg.num_refined)
+        ours = planes.fit(pts, wp_pts, np.ones(n, bool), cfg, cfg.seed)
+        np.testing.assert_array_equal(ours.inliers, ref.inliers)
+        np.testing.assert_array_equal(ours.normal, ref.normal)
+        assert ours.d == ref.d and planes.refinements == steps and (device != "cpu" or not planes.host_refined)
+    few = np.zeros(n, bool)
+    few[:2] = True
+    assert planes.fit(pts, wp_pts, few, PlaneConfig(), 0) is None
+
+
+def hole_scene(rng):
+    """A label image of three objects with pinholes of every kind (surface pinholes, a see-through eye, pixels
+    without depth, a crack between two labels, an opening to the outside, a large hole, random specks), its
+    depth (metres) and the image size."""
+    labels = np.zeros((240, 320), np.uint16)
+    depth = np.full(labels.shape, 1.2, np.float32)
+    v, u = np.mgrid[0:240, 0:320]
+    depth += (0.0005 * u).astype(np.float32)
+    for k, (r0, r1, c0, c1, z) in enumerate([(20, 90, 20, 110, 0.9), (20, 90, 110, 200, 0.95),
+                                             (120, 220, 150, 300, 1.0)], start=1):
+        labels[r0:r1, c0:c1], depth[r0:r1, c0:c1] = k, z + 0.0005 * u[r0:r1, c0:c1]
+    labels[30:32, 30:33] = 0
+    labels[50, 150] = 0
+    depth[50, 150] += 0.015  # behind, within max_behind
+    labels[60:65, 40:45], depth[60:65, 40:45] = 0, 1.25  # an eye onto the table
+    labels[35, 35], depth[35, 35] = 0, 0.0  # no depth
+    labels[25:35, 109:111] = 0  # a crack between labels 1 and 2
+    labels[20:25, 180:190] = 0  # open to the outside
+    labels[140:170, 170:200] = 0  # 900 pixels: above 1e-3 of the image
+    specks = rng.random(labels.shape) < 0.01
+    labels[specks] = 0
+    return labels, depth
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_holes_equal_hole_pixels(frame, device):
+    """The pinholes found on the device (DeviceHoles) are geomdet.proposals.masks.hole_pixels': the same pixels
+    in the same order with the same labels, on the host path's unfilled label images of the bundled frames and on a
+    hand-built label image with holes of every kind (also with other limits), one instance over all of them."""
+    from geomdet.device_stages import DeviceHoles
+    from geomdet.proposals.masks import hole_pixels
+
+    det = Pipeline(ProposalConfig.from_dict({"masks": {"fill_holes": False}}), device="cpu").detect(frame)
+    holes = DeviceHoles(device)
+    cases = [(det.labels, frame.depth, {})]
+    labels, depth = hole_scene(np.random.default_rng(len(det.objects)))
+    cases += [(labels, depth, {}), (labels, depth, {"max_hole_fraction": 0.02, "max_behind": 0.1}),
+              (labels, depth, {"min_depth": 0.95, "max_depth": 1.1}), (np.zeros_like(labels), depth, {})]
+    found = 0
+    for lab, z, rule in cases:
+        limits = {"min_depth": 0.0, "max_depth": np.inf, "max_hole_fraction": 1e-3, "max_behind": 0.02, **rule}
+        ref = hole_pixels(lab, z, **limits)
+        ours = holes(wp.array(lab, dtype=wp.uint16, device=device), wp.array(z, dtype=float, device=device),
+                     limits["min_depth"], min(limits["max_depth"], 1e30), limits["max_hole_fraction"],
+                     limits["max_behind"])
+        for a, b in zip(ours, ref):
+            np.testing.assert_array_equal(a, b)
+        found += len(ref[0])
+    assert found > 100
