@@ -10,12 +10,14 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import random
 import threading
 import time
 import weakref
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import zenoh
@@ -31,6 +33,14 @@ BACKOFF_S = (0.005, 0.25)
 """First and largest pause (seconds) before asking again when every instance answered ``busy``; each pause is
 drawn uniformly below min(largest, first * 2**attempt) ("full jitter"), so clients that were refused together
 do not come back together."""
+
+
+SEND_THREADS = 2
+"""Threads that hand an `AsyncDetectClient`'s frame messages to zenoh. Sending a 1.5 MB frame blocks its caller
+until zenoh has queued all of it (milliseconds, more while the service's process waits for a core); on the event
+loop, that wait would hold back every reply that arrives meanwhile and every other task."""
+SEND_OFF_LOOP_BYTES = 64 * 1024
+"""Payloads at least this large (bytes: one zenoh batch) are sent from those threads; smaller ones at once."""
 
 
 class _Instances:
@@ -277,6 +287,16 @@ class AsyncDetectClient(_Base):
     """asyncio client: the same methods as `DetectClient`, as coroutines; many queries may be in flight at once.
     Replies are delivered by zenoh callbacks, so no thread is blocked per query."""
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._sender = ThreadPoolExecutor(SEND_THREADS, thread_name_prefix="geomdet-send")
+        self._stop_sender = weakref.finalize(self, self._sender.shutdown, wait=False)  # before the session's
+
+    def close(self) -> None:
+        """Stop the send threads, then as `DetectClient.close`."""
+        self._stop_sender()
+        super().close()
+
     async def __aenter__(self) -> "AsyncDetectClient":
         return self
 
@@ -373,7 +393,15 @@ class AsyncDetectClient(_Base):
         def on_end() -> None:
             _resolve_threadsafe(loop, done, None)
 
-        self.session.get(sel, _direct(on_reply, on_end), payload=payload, timeout=timeout)
+        get = functools.partial(self.session.get, sel, _direct(on_reply, on_end), payload=payload, timeout=timeout)
+        try:
+            sent = loop.run_in_executor(self._sender, get) if len(payload) >= SEND_OFF_LOOP_BYTES else None
+        except RuntimeError:  # the client is closed: get() raises zenoh's own error for its closed session
+            sent = None
+        if sent is None:
+            get()
+        else:
+            await sent
         return await done
 
 

@@ -125,7 +125,25 @@ async def measure(client: AsyncDetectClient, payloads: list[bytes], cfg: LoadCon
     report["client_cpu_pct"] = round(100 * ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system))
                                      / max(1e-9, wall1 - wall0), 1)
     report["cpu_count"] = os.cpu_count()
+    report["cpu_ms_per_reply"] = cpu_per_reply(before, after, (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
+                                               report["replies"])
     return report, samples
+
+
+def cpu_per_reply(before: dict, after: dict, client_cpu_s: float, replies: int) -> dict:
+    """CPU milliseconds per answered query over the measured run, summed over the instances: ``service`` (the
+    service processes: zenoh, callbacks, reply threads), ``workers`` (their worker processes), ``load_generator``
+    (this process) and ``total``. Far less sensitive than latency to other programs sharing the cores."""
+    service = workers = 0.0
+    for k in after:
+        if k in before:
+            service += after[k].get("service_cpu_s", after[k]["cpu_s"]) - before[k].get("service_cpu_s",
+                                                                                       before[k]["cpu_s"])
+            workers += sum(after[k].get("worker_cpu_s", [])) - sum(before[k].get("worker_cpu_s", []))
+    n = max(1, replies)
+    out = {"service": service, "workers": workers, "load_generator": client_cpu_s}
+    out["total"] = sum(out.values())
+    return {k: round(v * 1e3 / n, 2) for k, v in out.items()}
 
 
 def summarize(samples: list[Sample], cfg: LoadConfig) -> dict:
@@ -295,6 +313,7 @@ def format_report(r: dict) -> str:
                                                          for k in ("p50", "p90", "p99", "max")) + " ms"),
             ("service CPU", f"{r['service_cpu_pct_total']:.0f} % of one core ({r['cpu_count']} cores)"),
             ("load generator CPU", f"{r['client_cpu_pct']:.0f} %"),
+            ("CPU per reply", ", ".join(f"{k} {v:.1f}" for k, v in r.get("cpu_ms_per_reply", {}).items()) + " ms"),
             ("where the time went p50 / p99", ", ".join(f"{k} {v['p50']:.1f} / {v['p99']:.1f}"
                                                        for k, v in r.get("breakdown_ms", {}).items()) + " ms"),
             ("replies by instance", ", ".join(f"{k[:8]}: {v}" for k, v in r["replies_by_instance"].items())),

@@ -13,6 +13,12 @@ from collections.abc import Sequence
 import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DATA_QUEUE_BATCHES = 16
+"""Batches (64 kB each) a link may hold queued for sending at data priority, where queries and replies go: a raw
+640x480 frame is 24 of them. zenoh's 2 make the sender wait until all but the last 128 kB have been read by the
+peer, so sending one frame blocks the caller for as long as the peer's process takes to read it (a client's event
+loop stands still that long) and both sides wake a dozen more times; 16 (zenoh's largest) cost about 1 ms of CPU
+less per frame on each side. Batches are allocated when first used."""
 _WILDCARD_HOSTS = ("0.0.0.0", "[::]", "[0:0:0:0:0:0:0:0]")
 
 
@@ -22,7 +28,8 @@ def zenoh_config(*, listen: Sequence[str] | None = None, connect: Sequence[str] 
     """A zenoh Config: peer mode (unless the file sets a mode); listen/connect endpoints as given, else the file's,
     else none (a session that listens nowhere can only dial out, so no other host can connect to it); multicast
     scouting only when ``multicast`` is true or the file enables it; shared memory only when ``shared_memory``;
-    ``stall_close_ms``: close a link whose peer has not read a blocking message for this long (zenoh: 5000)."""
+    ``stall_close_ms``: close a link whose peer has not read a blocking message for this long (zenoh: 5000);
+    DATA_QUEUE_BATCHES send batches at data priority unless the file sets their number."""
     config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     if json.loads(config.get_json("mode")) is None:
         config.insert_json5("mode", json.dumps("peer"))
@@ -36,10 +43,15 @@ def zenoh_config(*, listen: Sequence[str] | None = None, connect: Sequence[str] 
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if not shared_memory:
         config.insert_json5("transport/shared_memory/enabled", "false")
+    if json.loads(config.get_json("transport/link/tx/queue/size/data")) == _ZENOH_DATA_QUEUE:
+        config.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
     if stall_close_ms is not None:
         config.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
                             str(int(stall_close_ms) * 1000))
     return config
+
+
+_ZENOH_DATA_QUEUE = json.loads(zenoh.Config().get_json("transport/link/tx/queue/size/data"))
 
 
 def file_endpoints(config: zenoh.Config, which: str) -> list[str]:

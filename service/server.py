@@ -324,6 +324,8 @@ class DetectService:
                 "uptime_s": round(time.time() - self._started, 3),
                 "cpu_s": round(times.user + times.system + times.children_user + times.children_system
                                + sum(w.cpu_s() for w in self._pipelines), 3),
+                "service_cpu_s": round(times.user + times.system, 3),
+                "worker_cpu_s": [round(w.cpu_s(), 3) for w in self._pipelines],
                 "cpu_count": os.cpu_count(),
                 **self.stats.snapshot()}
 
