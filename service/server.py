@@ -601,7 +601,7 @@ def start_workers(n: int, device: str, model: str | None, config, calibration: C
     def start(worker):
         try:
             worker.start()
-        except (ValueError, OSError) as e:
+        except Exception as e:  # any failure stops the service with its reason, never leaves a worker unstarted
             errors.append(e)
 
     starters = [threading.Thread(target=start, args=(w,), daemon=True) for w in workers]

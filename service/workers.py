@@ -132,6 +132,21 @@ def blas_threads(threads: int):
                 os.environ[k] = v
 
 
+_SPAWNING = threading.Lock()
+"""Held while a worker process starts: `blas_threads` changes the environment that the new process inherits, and
+two threads that start workers at once (`start_workers`) restored it under each other's start, so a worker could
+run without the limits (its BLAS spinning a thread per core) or be started while the environment was rewritten."""
+
+
+def spawn(target, args: tuple, threads: int, name: str = "geomdet-worker"):
+    """A started ``spawn`` process running ``target(*args)`` with numpy's BLAS limited to ``threads``
+    (`blas_threads`); safe to call from several threads at once."""
+    proc = multiprocessing.get_context("spawn").Process(target=target, args=args, name=name, daemon=True)
+    with _SPAWNING, blas_threads(threads):
+        proc.start()
+    return proc
+
+
 class ProcessWorker:
     """A pipeline in a worker process of its own (started with ``spawn``: zenoh's threads do not survive a fork).
 
@@ -159,12 +174,8 @@ class ProcessWorker:
 
     def start(self) -> "ProcessWorker":
         """Start the process and wait until its pipeline is warm. Raises ValueError with the process's reason."""
-        ctx = multiprocessing.get_context("spawn")
-        ours, theirs = ctx.Pipe()
-        proc = ctx.Process(target=_child, args=(theirs, self.spec, self.calibration, self.limits),
-                           name="geomdet-worker", daemon=True)
-        with blas_threads(self.spec.threads):
-            proc.start()
+        ours, theirs = multiprocessing.get_context("spawn").Pipe()
+        proc = spawn(_child, (theirs, self.spec, self.calibration, self.limits), self.spec.threads)
         theirs.close()
         try:
             if not ours.poll(self.start_timeout):

@@ -410,3 +410,36 @@ def test_worker_processes_start_with_blas_limited_to_their_share(monkeypatch):
     proc.join(10)
     assert seen == {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "3"}
     assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["MKL_NUM_THREADS"] == "3"
+
+
+def test_workers_started_at_once_all_get_the_blas_limits(monkeypatch):
+    """Workers started from several threads at once (as `start_workers` does) each see the limits: the environment
+    change and the start are one step, so one thread's restore cannot land under another's start (without it,
+    one of two workers of `geomdet serve` ran with unbounded BLAS)."""
+    import multiprocessing
+    import os
+    import threading
+
+    from geomdet.service.workers import spawn
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    pipes = [multiprocessing.get_context("spawn").Pipe() for _ in range(8)]
+    procs: list = [None] * len(pipes)
+
+    def start(i):
+        procs[i] = spawn(_report_env, (pipes[i][1],), 1)
+
+    starters = [threading.Thread(target=start, args=(i,)) for i in range(len(pipes))]
+    for t in starters:
+        t.start()
+    for t in starters:
+        t.join(60)
+    seen = []
+    for (ours, _), proc in zip(pipes, procs):
+        assert ours.poll(60), "a worker process did not report"
+        seen.append(ours.recv())
+        proc.join(10)
+    assert seen == [{"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}] * len(pipes)
+    assert not any(k in os.environ for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"))
