@@ -414,8 +414,9 @@ def test_worker_processes_start_with_blas_limited_to_their_share(monkeypatch):
 
 def test_workers_started_at_once_all_get_the_blas_limits(monkeypatch):
     """Workers started from several threads at once (as `start_workers` does) each see the limits: the environment
-    change and the start are one step, so one thread's restore cannot land under another's start (without it,
-    one of two workers of `geomdet serve` ran with unbounded BLAS)."""
+    change and the start are one step, so one thread's restore cannot land under another's start. Without it, one
+    of two workers of `geomdet serve` ran with unbounded BLAS, and a start whose exec read the environment while
+    the other thread rewrote it ended with status 255 and no message (docs/service.md)."""
     import multiprocessing
     import os
     import threading
@@ -436,10 +437,11 @@ def test_workers_started_at_once_all_get_the_blas_limits(monkeypatch):
         t.start()
     for t in starters:
         t.join(60)
-    seen = []
+    seen, codes = [], []
     for (ours, _), proc in zip(pipes, procs):
-        assert ours.poll(60), "a worker process did not report"
-        seen.append(ours.recv())
+        seen.append(ours.recv() if ours.poll(60) else None)  # None: it ended without reporting
         proc.join(10)
+        codes.append(proc.exitcode)
+    assert codes == [0] * len(pipes)
     assert seen == [{"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}] * len(pipes)
     assert not any(k in os.environ for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"))
