@@ -133,13 +133,15 @@ async def measure(client: AsyncDetectClient, payloads: list[bytes], cfg: LoadCon
 def cpu_per_reply(before: dict, after: dict, client_cpu_s: float, replies: int) -> dict:
     """CPU milliseconds per answered query over the measured run, summed over the instances: ``service`` (the
     service processes: zenoh, callbacks, reply threads), ``workers`` (their worker processes), ``load_generator``
-    (this process) and ``total``. Far less sensitive than latency to other programs sharing the cores."""
+    (this process) and ``total``. Far less sensitive than latency to other programs sharing the cores; error
+    replies and lost queries cost CPU too, so a run with them shows more per reply."""
     service = workers = 0.0
     for k in after:
         if k in before:
             service += after[k].get("service_cpu_s", after[k]["cpu_s"]) - before[k].get("service_cpu_s",
                                                                                        before[k]["cpu_s"])
-            workers += sum(after[k].get("worker_cpu_s", [])) - sum(before[k].get("worker_cpu_s", []))
+            workers += sum(a - b if a >= b else a  # less than before: a worker restarted, counted from then
+                           for a, b in zip(after[k].get("worker_cpu_s", []), before[k].get("worker_cpu_s", [])))
     n = max(1, replies)
     out = {"service": service, "workers": workers, "load_generator": client_cpu_s}
     out["total"] = sum(out.values())

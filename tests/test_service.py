@@ -190,6 +190,7 @@ def test_info_describes_the_instance(pipelines, frame):
     assert info["counters"]["queries"] == 1 and info["counters"]["replies"] == 1
     assert info["latency_ms"]["n"] == 1 and info["latency_ms"]["p50"] > 0
     assert info["cpu_s"] > 0 and info["workers"] == 1
+    assert 0 < info["service_cpu_s"] <= info["cpu_s"] and info["worker_cpu_s"] == [0.0]  # a worker thread's: ours
 
 
 @pytest.mark.slow
@@ -306,6 +307,21 @@ def test_loadtest_counts_every_query_and_says_where_the_time_went():
     assert b["service"]["p50"] >= 20.0  # each detect sleeps 20 ms
     assert b["service"]["p50"] + b["transport"]["p50"] == pytest.approx(r["latency_ms"]["p50"], rel=0.5)
     assert all(v["p50"] >= 0 and v["p99"] >= v["p50"] for v in b.values())
+    cpu = r["cpu_ms_per_reply"]
+    assert cpu["workers"] == 0 and cpu["service"] > 0 and cpu["load_generator"] > 0  # worker threads: the service's
+    assert cpu["total"] == pytest.approx(cpu["service"] + cpu["load_generator"], abs=0.02)
+
+
+def test_cpu_per_reply_counts_each_process_over_the_run():
+    from geomdet.clients.loadtest import cpu_per_reply
+
+    before = {"a": {"cpu_s": 12.0, "service_cpu_s": 2.0, "worker_cpu_s": [4.0, 6.0]},
+              "b": {"cpu_s": 1.0, "service_cpu_s": 1.0, "worker_cpu_s": [0.0]}}
+    after = {"a": {"cpu_s": 15.0, "service_cpu_s": 2.5, "worker_cpu_s": [5.0, 0.5]},  # worker 2 restarted
+             "b": {"cpu_s": 1.5, "service_cpu_s": 1.5, "worker_cpu_s": [0.0]},
+             "c": {"cpu_s": 9.0, "service_cpu_s": 9.0, "worker_cpu_s": [0.0]}}  # appeared during the run: unknown
+    out = cpu_per_reply(before, after, client_cpu_s=0.4, replies=100)
+    assert out == {"service": 10.0, "workers": 15.0, "load_generator": 4.0, "total": 29.0}  # ms per reply
 
 
 def test_breakdown_is_the_percentiles_of_each_part():
