@@ -324,6 +324,8 @@ class DetectService:
                 "uptime_s": round(time.time() - self._started, 3),
                 "cpu_s": round(times.user + times.system + times.children_user + times.children_system
                                + sum(w.cpu_s() for w in self._pipelines), 3),
+                "service_cpu_s": round(times.user + times.system, 3),
+                "worker_cpu_s": [round(w.cpu_s(), 3) for w in self._pipelines],
                 "cpu_count": os.cpu_count(),
                 **self.stats.snapshot()}
 
@@ -599,7 +601,7 @@ def start_workers(n: int, device: str, model: str | None, config, calibration: C
     def start(worker):
         try:
             worker.start()
-        except (ValueError, OSError) as e:
+        except Exception as e:  # any failure stops the service with its reason, never leaves a worker unstarted
             errors.append(e)
 
     starters = [threading.Thread(target=start, args=(w,), daemon=True) for w in workers]

@@ -190,6 +190,7 @@ def test_info_describes_the_instance(pipelines, frame):
     assert info["counters"]["queries"] == 1 and info["counters"]["replies"] == 1
     assert info["latency_ms"]["n"] == 1 and info["latency_ms"]["p50"] > 0
     assert info["cpu_s"] > 0 and info["workers"] == 1
+    assert 0 < info["service_cpu_s"] <= info["cpu_s"] and info["worker_cpu_s"] == [0.0]  # a worker thread's: ours
 
 
 @pytest.mark.slow
@@ -306,6 +307,21 @@ def test_loadtest_counts_every_query_and_says_where_the_time_went():
     assert b["service"]["p50"] >= 20.0  # each detect sleeps 20 ms
     assert b["service"]["p50"] + b["transport"]["p50"] == pytest.approx(r["latency_ms"]["p50"], rel=0.5)
     assert all(v["p50"] >= 0 and v["p99"] >= v["p50"] for v in b.values())
+    cpu = r["cpu_ms_per_reply"]
+    assert cpu["workers"] == 0 and cpu["service"] > 0 and cpu["load_generator"] > 0  # worker threads: the service's
+    assert cpu["total"] == pytest.approx(cpu["service"] + cpu["load_generator"], abs=0.02)
+
+
+def test_cpu_per_reply_counts_each_process_over_the_run():
+    from geomdet.clients.loadtest import cpu_per_reply
+
+    before = {"a": {"cpu_s": 12.0, "service_cpu_s": 2.0, "worker_cpu_s": [4.0, 6.0]},
+              "b": {"cpu_s": 1.0, "service_cpu_s": 1.0, "worker_cpu_s": [0.0]}}
+    after = {"a": {"cpu_s": 15.0, "service_cpu_s": 2.5, "worker_cpu_s": [5.0, 0.5]},  # worker 2 restarted
+             "b": {"cpu_s": 1.5, "service_cpu_s": 1.5, "worker_cpu_s": [0.0]},
+             "c": {"cpu_s": 9.0, "service_cpu_s": 9.0, "worker_cpu_s": [0.0]}}  # appeared during the run: unknown
+    out = cpu_per_reply(before, after, client_cpu_s=0.4, replies=100)
+    assert out == {"service": 10.0, "workers": 15.0, "load_generator": 4.0, "total": 29.0}  # ms per reply
 
 
 def test_breakdown_is_the_percentiles_of_each_part():
@@ -410,3 +426,38 @@ def test_worker_processes_start_with_blas_limited_to_their_share(monkeypatch):
     proc.join(10)
     assert seen == {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "3"}
     assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["MKL_NUM_THREADS"] == "3"
+
+
+def test_workers_started_at_once_all_get_the_blas_limits(monkeypatch):
+    """Workers started from several threads at once (as `start_workers` does) each see the limits: the environment
+    change and the start are one step, so one thread's restore cannot land under another's start. Without it, one
+    of two workers of `geomdet serve` ran with unbounded BLAS, and a start whose exec read the environment while
+    the other thread rewrote it ended with status 255 and no message (docs/service.md)."""
+    import multiprocessing
+    import os
+    import threading
+
+    from geomdet.service.workers import spawn
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    pipes = [multiprocessing.get_context("spawn").Pipe() for _ in range(8)]
+    procs: list = [None] * len(pipes)
+
+    def start(i):
+        procs[i] = spawn(_report_env, (pipes[i][1],), 1)
+
+    starters = [threading.Thread(target=start, args=(i,)) for i in range(len(pipes))]
+    for t in starters:
+        t.start()
+    for t in starters:
+        t.join(60)
+    seen, codes = [], []
+    for (ours, _), proc in zip(pipes, procs):
+        seen.append(ours.recv() if ours.poll(60) else None)  # None: it ended without reporting
+        proc.join(10)
+        codes.append(proc.exitcode)
+    assert codes == [0] * len(pipes)
+    assert seen == [{"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}] * len(pipes)
+    assert not any(k in os.environ for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"))
