@@ -95,9 +95,12 @@ class Pipeline:
         None where not measured (the CPU, a frame that ended early)."""
         return {"voxels": self.voxel_device_ms, "plane": self._planes.device_ms, "cluster": self._cluster_device_ms}
 
-    def warmup(self) -> None:
-        """Preload the kernels for this pipeline's device."""
+    def warmup(self, image_shape: tuple[int, int] = (480, 640)) -> None:
+        """Preload the kernels for this pipeline's device; a classifier on the GPU also compiles its batch shapes
+        for colour images of ``image_shape`` (rows, columns; pixels), which takes seconds that no frame should wait."""
         preload(self.device)
+        if hasattr(self.classifier, "warmup"):
+            self.classifier.warmup(image_shape)
 
     def detect(self, frame: Frame) -> Detection:
         """Find the objects standing on the supporting plane of one frame."""

@@ -60,6 +60,10 @@ class ServiceConfig:
     queue: int = 8
     limits: WireLimits = field(default_factory=WireLimits)
     model: str | None = None
+    typical_window_s: float = 10.0
+    """How long (seconds) an answered query's compute time counts in `DetectService.typical_compute_s`: an
+    estimate older than this is dropped, so one slow detect (a first compilation) cannot make every later
+    query look too late to compute, with no new answer to correct it."""
 
 
 class DetectService:
@@ -90,7 +94,7 @@ class DetectService:
         self._workers: list[threading.Thread] = []
         self._replier = ThreadPoolExecutor(REPLY_THREADS, thread_name_prefix="geomdet-reply")
         self._started = time.time()
-        self._compute_s: deque = deque(maxlen=64)  # recent seconds a worker took per answered query
+        self._compute_s: deque = deque(maxlen=64)  # (finished at, seconds a worker took) per answered query
         self._latest_replies: tuple = (None, {})  # (latest frame, {params: reply body}) of detect_latest
 
     def start(self) -> "DetectService":
@@ -160,10 +164,12 @@ class DetectService:
             bodies[replace(job.params, max_age=None)] = copy.deepcopy(body)
 
     def typical_compute_s(self) -> float:
-        """The median time (seconds) a worker took for recent answered queries (0 before the first): a query that
-        has waited so long that this would take it past its client's wait is answered ``expired`` at once."""
+        """The median time (seconds) a worker took for the queries answered in the last ``typical_window_s``
+        (0 if none): a query that has waited so long that this would take it past its client's wait is answered
+        ``expired`` at once."""
+        since = time.perf_counter() - self.config.typical_window_s
         with self._lock:
-            recent = sorted(self._compute_s)
+            recent = sorted(s for done, s in self._compute_s if done >= since)
         return recent[len(recent) // 2] if recent else 0.0
 
     def retry_after_ms(self) -> int | None:
@@ -261,8 +267,9 @@ class DetectService:
             if body is None:
                 t_work = time.perf_counter()
                 body, decode_ms = worker.answer(job)
+                done = time.perf_counter()
                 with self._lock:
-                    self._compute_s.append(time.perf_counter() - t_work)
+                    self._compute_s.append((done, done - t_work))
                     if not isinstance(job.frame, bytes):
                         self._keep_latest(job, body)
         except (WireError, RequestError) as e:
@@ -394,7 +401,8 @@ def run(args: argparse.Namespace) -> int:
         zconfig, listen, connect = session_config(args)  # before the slow part: endpoint mistakes end at once
         viewed = any(getattr(args, k, None) for k in ("rerun", "rerun_save", "rerun_connect"))
         in_process = getattr(args, "worker_threads", False) or viewed  # the viewer lives in this process
-        pipelines = (build_pipelines(args.workers, args.device, args.model, proposal) if in_process else
+        pipelines = (build_pipelines(args.workers, args.device, args.model, proposal, calibration=calibration)
+                     if in_process else
                      start_workers(args.workers, args.device, args.model, proposal, calibration, limits))
         session = zenoh.open(zconfig)
         try:
@@ -572,10 +580,12 @@ def threads_per_worker(n: int) -> int:
     return max(1, (os.cpu_count() or 1) // n)
 
 
-def build_pipelines(n: int, device: str, model: str | None, config=None, threads: int | None = None) -> list:
+def build_pipelines(n: int, device: str, model: str | None, config=None, threads: int | None = None,
+                    calibration: CameraModel | None = None) -> list:
     """n warmed-up pipelines on ``device`` with ProposalConfig ``config`` (None: defaults) sharing one classifier
-    (or none) with ``threads`` onnxruntime threads (None: the CPU cores split between the workers). Raises
-    ValueError/ImportError with a message for the user."""
+    (or none) with ``threads`` onnxruntime threads (None: the CPU cores split between the workers), warmed up for
+    the colour images of ``calibration`` (None: 640x480). Raises ValueError/ImportError with a message for the
+    user."""
     from geomdet.pipeline import Pipeline, ProposalConfig
 
     config = config or ProposalConfig()
@@ -585,7 +595,8 @@ def build_pipelines(n: int, device: str, model: str | None, config=None, threads
         pipelines = [Pipeline(config, device=device, classifier=classifier) for _ in range(n)]
     except Exception as e:  # Warp raises plain exceptions for unknown or unavailable devices
         raise ValueError(f"cannot use device {device!r}: {e}") from None
-    pipelines[0].warmup()
+    color = calibration.color if calibration is not None else None
+    pipelines[0].warmup((color.height, color.width) if color is not None else (480, 640))
     return pipelines
 
 

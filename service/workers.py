@@ -281,7 +281,8 @@ def _child(conn, spec: PipelineSpec, calibration: CameraModel | None, limits: Wi
         from .server import build_pipelines
 
         config = ProposalConfig.from_dict(spec.proposal) if spec.proposal else None
-        pipeline = build_pipelines(1, spec.device, spec.model, config, threads=spec.threads)[0]
+        pipeline = build_pipelines(1, spec.device, spec.model, config, threads=spec.threads,
+                                   calibration=calibration)[0]
     except Exception as e:  # the parent reports it and stops with status 2
         conn.send(("failed", str(e)))
         return

@@ -560,6 +560,24 @@ def test_device_classifier_scores_like_onnxruntime(frame):
     np.testing.assert_array_equal(dev.scores(frame.color, crops)[0]["probs"], ours["probs"])
 
 
+def test_pipeline_warmup_compiles_the_device_classifier(frame):
+    """`Pipeline.warmup` compiles the device classifier's batch shapes for the frame size, so no frame of that
+    size compiles (seconds on a GPU: a service whose first detects compiled answered every later query
+    ``expired``)."""
+    from geomdet.device_recognition import DeviceClassifier
+    from geomdet.recognition import Classifier
+
+    dev = DeviceClassifier(Classifier.load("default"))
+    pipe = Pipeline(device="cpu", classifier=dev)
+    pipe.warmup(frame.color.shape[:2])
+    compiled = dev._packed._cache_size()
+    assert compiled >= 3  # 1..16 crops: several padded batch shapes
+    for n in (1, 2, 3, 5, 9, 16):
+        dev.scores(frame.color, (BOXES * 16)[:n])
+    assert pipe.detect(frame).objects
+    assert dev._packed._cache_size() == compiled
+
+
 def test_device_classifier_uses_the_models_prototypes(frame):
     """For a model with several prototypes per class (the shipped effnet), the device path's cosine is the
     nearest-prototype cosine of its own features, as on the host path, and the graph's own is kept beside it."""

@@ -408,6 +408,43 @@ def test_a_query_whose_reply_would_come_too_late_is_not_computed():
     assert slow.calls == 4  # and never computed
 
 
+class SlowFirst(Counting):
+    """Counting; its first detect takes ``first`` seconds more (a first compilation, seconds on a GPU)."""
+
+    def __init__(self, first: float, delay: float):
+        super().__init__(delay)
+        self.first = first
+
+    def detect(self, frame):
+        if self.calls == 0:
+            time.sleep(self.first)
+        return super().detect(frame)
+
+
+def test_one_slow_detect_does_not_expire_every_later_query():
+    """A first detect longer than the clients' wait must not make every later query look too late to compute
+    (none would then be computed to correct the estimate: on cuda:0 a service answered 10,260 queries in a row
+    ``expired`` after its classifier's first compilation): the estimate ages out of ``typical_window_s``."""
+    slow = SlowFirst(first=1.5, delay=0.01)
+    with Serving([slow], queue=4, typical_window_s=1.0) as srv, \
+            DetectClient(connect=[srv.endpoint], timeout=WAIT) as client:
+        client.wait_for_service(WAIT)
+        client.detect(None, SMALL_DEPTH, SMALL_CAM)  # the slow one, waited for
+        answered, expired, deadline = 0, 0, time.monotonic() + 4.0
+        while answered < 3 and time.monotonic() < deadline:
+            try:
+                client.detect(None, SMALL_DEPTH, SMALL_CAM, timeout=1.0)
+                answered += 1
+            except DetectError as e:
+                assert e.code == "expired"
+                expired += 1
+                time.sleep(0.05)
+        typical = srv.service.typical_compute_s()
+    assert answered == 3, f"{expired} expired, none computed after the slow detect"
+    assert expired >= 1  # the estimate did hold them back while it was fresh
+    assert typical < 0.5
+
+
 class Held(Quick):
     """Quick, and while ``hold`` is set each detect then waits for ``release``."""
 
