@@ -239,6 +239,14 @@ class SplitConfig:
     min_piece: int = 50
     """pieces under this many voxels (at 1 cm voxels, 50 cm2 of visible surface) are dissolved into their
     neighbours (25 separates more small touching objects: docs/segmentation.md)."""
+    piece_with_crease: bool = True
+    """measure a piece for min_piece with the crease voxels it regrows into (its visible surface, the crease band
+    it lost included), not its crease-free core alone: a small object beside a larger one keeps its piece."""
+    piece_contrast: float = 25.0
+    """with piece_with_crease and a colour image: a piece under min_piece voxels without its crease share stays
+    apart only if its median colour differs by more than this (CIE76 delta E) from every piece it touches (a small
+    object of its own colour, not a strip of a neighbour's); 0: no colour test, every such piece stays; without a
+    colour image such pieces are dissolved as before."""
     normal_reach: int = 2
     """cells around a voxel its tangent plane is fitted over."""
     min_neighbours: int = 8
@@ -267,6 +275,8 @@ class SplitConfig:
 
     def __post_init__(self):
         _at_least_one(self, "min_voxels", "min_piece", "min_patch")
+        if float(self.piece_contrast) < 0:
+            raise ValueError(f"SplitConfig.piece_contrast must be >= 0 (CIE76 delta E), got {self.piece_contrast!r}")
         if float(self.edge_jump) < 0:
             raise ValueError(f"SplitConfig.edge_jump must be >= 0 (a fraction of the depth), got {self.edge_jump!r}")
         for name in ("patch_reach", "patch_grow"):

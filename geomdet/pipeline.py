@@ -146,7 +146,8 @@ class Pipeline:
         if cfg.split.enabled and objects:
             objects, extents, pieces = split_objects(voxels, objects, extents, root, grid, cfg.cluster.tolerance,
                                                      cfg.split, cfg.cluster.max_dense_cells, device,
-                                                     frame.depth, cfg.voxels.pixel_stride, frame.camera.depth)
+                                                     frame.depth, cfg.voxels.pixel_stride, frame.camera.depth,
+                                                     frame.color, frame.camera)
             more, more_extents = filter_objects(points, pieces, fit, region, cfg.cluster, cfg.filters, top, leaf)
             objects, extents = objects + more, extents + more_extents
             timer.lap("split")

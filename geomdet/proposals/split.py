@@ -126,6 +126,80 @@ def rejoin_unrelated(label: np.ndarray, before: np.ndarray, pairs) -> np.ndarray
     return out
 
 
+def voxel_lab(centroids: np.ndarray, color: np.ndarray, camera) -> np.ndarray:
+    """(N, 3) CIE Lab colour (D65) of each voxel centroid (metres, depth frame) in the colour image (uint8 RGB),
+    sampled at its projection (`camera`: a CameraModel, paper eq. 1); NaN where it falls outside the image."""
+    uv = np.floor(camera.project_to_color(centroids) + 0.5)
+    h, w = color.shape[:2]
+    inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    u, v = np.where(inside, uv[:, 0], 0).astype(np.int64), np.where(inside, uv[:, 1], 0).astype(np.int64)
+    rgb = color[v, u].astype(np.float64) / 255.0
+    rgb = np.where(rgb > 0.04045, ((rgb + 0.055) / 1.055) ** 2.4, rgb / 12.92)
+    xyz = rgb @ np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]]).T
+    xyz /= np.array([0.95047, 1.0, 1.08883])
+    f = np.where(xyz > (6 / 29) ** 3, np.cbrt(xyz), xyz / (3 * (6 / 29) ** 2) + 4 / 29)
+    lab = np.stack([116 * f[:, 1] - 16, 500 * (f[:, 0] - f[:, 1]), 200 * (f[:, 1] - f[:, 2])], axis=1)
+    lab[~inside] = np.nan
+    return lab
+
+
+def adjacent_labels(label: np.ndarray, voxels: VoxelCloud, origin, dense: wp.array) -> set[tuple[int, int]]:
+    """Pairs (a, b) of labels (both orders) held by two voxels in neighbouring cells (26-neighbourhood) of the
+    dense grid (`dense_grid`'s origin cell and cell -> voxel array)."""
+    cells = dense.numpy()
+    on = np.flatnonzero(label >= 0)
+    at = np.take(voxels.grid, on, axis=0).astype(np.int64) - np.array([origin[0], origin[1], origin[2]])
+    shape = np.array(cells.shape)
+    pairs = set()
+    for step in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1),
+                 (0, 1, -1), (1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1)):  # one of each opposite pair
+        there = at + np.array(step)
+        inside = ((there >= 0) & (there < shape)).all(axis=1)
+        other = np.full(len(on), -1, dtype=np.int64)
+        other[inside] = cells[tuple(there[inside].T)]
+        a = label[on]
+        b = np.where(other >= 0, label[np.maximum(other, 0)], -1)
+        differ = (b >= 0) & (a != b)
+        if differ.any():
+            code = np.unique(a[differ].astype(np.int64) * len(label) + b[differ])
+            for x, y in zip((code // len(label)).tolist(), (code % len(label)).tolist()):
+                pairs.update(((x, y), (y, x)))
+    return pairs
+
+
+def keep_contrasting(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved: np.ndarray, lab: np.ndarray,
+                     contrast: float, adjacent: set[tuple[int, int]] | None = None) -> np.ndarray:
+    """`label` (the pieces after dissolving small ones) with the `saved` pieces of `core` (small by their
+    crease-free voxels, not with their share of the crease, `sized`) restored where their median Lab colour differs
+    by more than `contrast` (CIE76 delta E) from the core of the piece they were dissolved into and of every piece
+    of `sized` next to them (`adjacent` label pairs): a small object the crease band ate, not a strip of an object
+    of their colour (a plate's rim around a box, a bowl's inside)."""
+    out = label.copy()
+    for piece in np.flatnonzero(saved).tolist():
+        own = core == piece
+        into = label[own]
+        into = into[into >= 0]
+        if len(into) == 0:
+            continue
+        target = int(np.bincount(into).argmax())
+        a = lab[own]
+        a = a[np.isfinite(a).all(axis=1)]
+        others = {target} | {q for p, q in (adjacent or ()) if p == piece and q != piece}
+        if len(a) == 0:
+            continue
+        colour = np.median(a, axis=0)
+        differs = True
+        for q in others:
+            b = lab[core == q]
+            b = b[np.isfinite(b).all(axis=1)]
+            if len(b) and float(np.linalg.norm(colour - np.median(b, axis=0))) <= contrast:
+                differs = False
+                break
+        if differs:
+            out[(sized == piece) & (label == target)] = piece
+    return out
+
+
 def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, index: wp.array, grid: tuple,
                     cfg: SplitConfig, device: str) -> np.ndarray:
     """Crease voxels in concave patches (a bowl's inside): the crease mask opened by cfg.patch_reach cells,
@@ -228,7 +302,7 @@ def _join_through(voxels: VoxelCloud, label: np.ndarray, extra: np.ndarray, keep
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
                    max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None,
                    depth: np.ndarray | None = None, stride: int = 1,
-                   intrinsics: Intrinsics | None = None) -> np.ndarray:
+                   intrinsics: Intrinsics | None = None, lab: np.ndarray | None = None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
     metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane,
@@ -240,7 +314,10 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
     `dense_grid` holding at least the clusters' voxels (else one is built). The depth camera's `intrinsics`, when
-    given, let the edge search skip the pixels outside the grid box's image (`pixel_window`; same result)."""
+    given, let the edge search skip the pixels outside the grid box's image (`pixel_window`; same result). With
+    cfg.piece_with_crease a piece is measured with its share of the crease; given each voxel's Lab colour `lab`
+    ((N, 3), `voxel_lab`) and cfg.piece_contrast, a piece small without that share stays only if its colour
+    differs from the piece it would join (`keep_contrasting`)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -292,7 +369,17 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
         cut |= behind
     else:
         label = link_components(voxels, keep & ~cut, tolerance, grid, device)
-    small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
+    sized, core, saved = label, None, None
+    if cfg.piece_with_crease and (keep & (label < 0)).any() and (lab is not None or cfg.piece_contrast == 0):
+        sized = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)  # crease band shared out
+        if cfg.piece_contrast > 0:
+            saved = (np.bincount(np.compress(sized >= 0, sized), minlength=n) >= cfg.min_piece) & (
+                np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece)
+            if saved.any():
+                core, share, sized = label.copy(), sized, label  # small by the core: dissolved, then by colour
+            else:
+                saved = None
+    small = np.bincount(np.compress(sized >= 0, sized), minlength=n) < cfg.min_piece
     label[(label >= 0) & small[np.maximum(label, 0)]] = -1
     if (keep & (label < 0)).any():
         label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
@@ -307,6 +394,9 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
             if size > largest.get(cluster, (0, -1))[0]:
                 largest[cluster] = (size, piece)
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
+    if saved is not None:
+        label = keep_contrasting(label, core, share, saved, lab, cfg.piece_contrast,
+                                 adjacent_labels(share, voxels, origin, dense))
     if before is not None:
         label = rejoin_unrelated(label, before, lambda: depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump))
     return np.where(keep, label, -1).astype(np.int32)
@@ -316,18 +406,25 @@ def split_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[n
                   grid: tuple | None, tolerance: float, cfg: SplitConfig,
                   max_dense_cells: int = ClusterConfig.max_dense_cells, device: str = "cpu",
                   depth: np.ndarray | None = None, stride: int = 1,
-                  intrinsics: Intrinsics | None = None) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+                  intrinsics: Intrinsics | None = None, color: np.ndarray | None = None,
+                  camera=None) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """The stage: split the objects (voxel index arrays; `root`: their cluster label per voxel) of at least
     cfg.min_voxels voxels at creases (and, given the frame's `depth` image hashed every `stride` pixels, at depth
     edges). Returns the objects that stay whole with their extents, and the piece label per voxel (-1
     elsewhere) of those that fell apart, whose pieces go through the filters again. `intrinsics`: the depth
-    camera's, to search for edges only where the objects are (same result, less time)."""
+    camera's, to search for edges only where the objects are (same result, less time). `color` (uint8 RGB) and
+    `camera` (its CameraModel): the frame's colour image, for cfg.piece_contrast."""
     candidates = np.full(len(voxels), -1, dtype=np.int32)
     for c in objects:
         if len(c) >= cfg.min_voxels:
             candidates[c] = root[c]
+    lab = None
+    if color is not None and camera is not None and cfg.piece_with_crease and cfg.piece_contrast > 0:
+        lab = np.full((len(voxels), 3), np.nan)
+        on = np.flatnonzero(candidates >= 0)
+        lab[on] = voxel_lab(np.take(voxels.centroids, on, axis=0), color, camera)
     pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride,
-                            intrinsics)
+                            intrinsics, lab)
     kept, kept_extents, cut = [], [], np.full(len(voxels), -1, dtype=np.int32)
     for c, e in zip(objects, extents):
         if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:

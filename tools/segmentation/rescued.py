@@ -1,0 +1,102 @@
+"""The pieces `piece_with_crease` rescues (small without their crease share, not with it), scored against the
+ground truth, with their colour contrast to the piece they would join (run from the repository root).
+
+usage: python tools/segmentation/rescued.py FRAMES [FRAMES ...]
+
+For each rescued piece: its frame, voxels (core / with its share), the CIE76 delta E of its median colour against
+the piece it would join and every piece next to it (the least of these), and its verdict: `object` when most of its pixels (its crease share included) belong to
+one ground-truth object and hold most of that object's pixels, `fragment` otherwise (a part of an object, or of
+nothing). Prints the delta E percentiles of both kinds, to choose
+SplitConfig.piece_contrast on the ground truth rather than on the pipeline's scores.
+"""
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import geomdet.proposals.split as split
+from geomdet import CameraModel
+from geomdet.cli.eval_seg import find_upwards
+from geomdet.config import ProposalConfig
+from geomdet.evaluation.segmentation import read_ground_truth
+from geomdet.frame import find_frames, load_png_pair
+from geomdet.pipeline import Pipeline
+
+CONFIG = {"split": {"piece_with_crease": True, "piece_contrast": 1e-9}}  # every rescued piece recorded, all kept
+
+
+def main() -> None:
+    records = []
+    original = split.keep_contrasting
+
+    def recording(label, core, sized, saved, lab, contrast, adjacent=None):
+        for piece in np.flatnonzero(saved).tolist():
+            own = core == piece
+            into = label[own]
+            into = into[into >= 0]
+            if len(into) == 0:
+                continue
+            target = int(np.bincount(into).argmax())
+            a = lab[own]
+            a = a[np.isfinite(a).all(axis=1)]
+            de = np.nan
+            for q in {target} | {q for p, q in (adjacent or ()) if p == piece and q != piece}:
+                b = lab[core == q]
+                b = b[np.isfinite(b).all(axis=1)]
+                if len(a) and len(b):
+                    de = np.nanmin([de, float(np.linalg.norm(np.median(a, axis=0) - np.median(b, axis=0)))])
+            records.append({"piece": np.flatnonzero(own), "share": np.flatnonzero((sized == piece) & (label == target)),
+                            "target": np.flatnonzero(label == target), "de": de})
+        return original(label, core, sized, saved, lab, contrast, adjacent)
+
+    split.keep_contrasting = recording
+    pipe = Pipeline(ProposalConfig.from_dict(CONFIG))
+    rows = []
+    for folder in map(Path, sys.argv[1:]):
+        camera = CameraModel.load(find_upwards(folder, "camera.json"))
+        for name, color, depth in find_frames(folder):
+            records.clear()
+            frame = load_png_pair(color, depth, camera)
+            pipe._hasher = pipe._hasher  # one hasher; the cloud below is valid until the next detect
+            det = pipe.detect(frame)
+            gt, _ = read_ground_truth(folder, name)
+            voxels = pipe._last_voxels if hasattr(pipe, "_last_voxels") else None
+            pv = pipe._hasher_cloud_pixel_voxel if hasattr(pipe, "_hasher_cloud_pixel_voxel") else None
+            if not records:
+                continue
+            pixel_voxel = LAST["pixel_voxel"]
+            seen = pixel_voxel >= 0  # the hashed pixels: those the voxels hold
+            for r in records:
+                mine = seen & np.isin(pixel_voxel, np.concatenate([r["piece"], r["share"]]))
+                ids = gt[mine]
+                ids = ids[ids > 0]
+                verdict = "fragment"
+                if len(ids):
+                    obj = int(np.bincount(ids).argmax())
+                    whole = np.count_nonzero(seen & (gt == obj))
+                    if np.count_nonzero(ids == obj) > 0.5 * len(ids) and np.count_nonzero(ids == obj) > 0.5 * whole:
+                        verdict = "object"  # mostly one object, and most of it
+                rows.append((folder.name, name, len(r["piece"]), len(r["share"]), r["de"], verdict))
+    for row in rows:
+        print(*row)
+    for kind in ("object", "fragment"):
+        de = np.array([r[4] for r in rows if r[5] == kind and np.isfinite(r[4])])
+        if len(de):
+            print(kind, len(de), "delta E percentiles 10/25/50/75/90:", np.round(np.percentile(de, [10, 25, 50, 75, 90]), 1))
+
+
+LAST = {}
+
+if __name__ == "__main__":
+    original_voxelize = None
+    import geomdet.pipeline as pipeline
+
+    real_voxelize = pipeline.voxelize
+
+    def voxelize(*args, **kwargs):
+        cloud = real_voxelize(*args, **kwargs)
+        LAST["pixel_voxel"] = cloud.pixel_voxel
+        return cloud
+
+    pipeline.voxelize = voxelize
+    main()
