@@ -167,13 +167,14 @@ def adjacent_labels(label: np.ndarray, voxels: VoxelCloud, origin, dense: wp.arr
     return pairs
 
 
-def keep_contrasting(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved: np.ndarray, lab: np.ndarray,
+def keep_contrasting(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved: np.ndarray, lab,
                      contrast: float, adjacent: set[tuple[int, int]] | None = None) -> np.ndarray:
     """`label` (the pieces after dissolving small ones) with the `saved` pieces of `core` (small by their
     crease-free voxels, not with their share of the crease, `sized`) restored where their median Lab colour differs
     by more than `contrast` (CIE76 delta E) from the core of the piece they were dissolved into and of every piece
     of `sized` next to them (`adjacent` label pairs): a small object the crease band ate, not a strip of an object
-    of their colour (a plate's rim around a box, a bowl's inside)."""
+    of their colour (a plate's rim around a box, a bowl's inside). `lab`: voxel indices -> their (k, 3) Lab
+    colours (NaN where unknown; `voxel_lab`)."""
     out = label.copy()
     for piece in np.flatnonzero(saved).tolist():
         own = core == piece
@@ -182,7 +183,7 @@ def keep_contrasting(label: np.ndarray, core: np.ndarray, sized: np.ndarray, sav
         if len(into) == 0:
             continue
         target = int(np.bincount(into).argmax())
-        a = lab[own]
+        a = lab(np.flatnonzero(own))
         a = a[np.isfinite(a).all(axis=1)]
         others = {target} | {q for p, q in (adjacent or ()) if p == piece and q != piece}
         if len(a) == 0:
@@ -190,7 +191,7 @@ def keep_contrasting(label: np.ndarray, core: np.ndarray, sized: np.ndarray, sav
         colour = np.median(a, axis=0)
         differs = True
         for q in others:
-            b = lab[core == q]
+            b = lab(np.flatnonzero(core == q))
             b = b[np.isfinite(b).all(axis=1)]
             if len(b) and float(np.linalg.norm(colour - np.median(b, axis=0))) <= contrast:
                 differs = False
@@ -302,7 +303,7 @@ def _join_through(voxels: VoxelCloud, label: np.ndarray, extra: np.ndarray, keep
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
                    max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None,
                    depth: np.ndarray | None = None, stride: int = 1,
-                   intrinsics: Intrinsics | None = None, lab: np.ndarray | None = None) -> np.ndarray:
+                   intrinsics: Intrinsics | None = None, lab=None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
     metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane,
@@ -315,9 +316,9 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
     `dense_grid` holding at least the clusters' voxels (else one is built). The depth camera's `intrinsics`, when
     given, let the edge search skip the pixels outside the grid box's image (`pixel_window`; same result). With
-    cfg.piece_with_crease a piece is measured with its share of the crease; given each voxel's Lab colour `lab`
-    ((N, 3), `voxel_lab`) and cfg.piece_contrast, a piece small without that share stays only if its colour
-    differs from the piece it would join (`keep_contrasting`)."""
+    cfg.piece_with_crease a piece is measured with its share of the crease; given `lab` (voxel indices -> their
+    (k, 3) Lab colours, `voxel_lab`) and cfg.piece_contrast, a piece small without that share stays only if its
+    colour differs from every piece it touches (`keep_contrasting`); without `lab` such pieces are dissolved."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -369,20 +370,26 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
         cut |= behind
     else:
         label = link_components(voxels, keep & ~cut, tolerance, grid, device)
-    sized, core, saved = label, None, None
-    if cfg.piece_with_crease and (keep & (label < 0)).any() and (lab is not None or cfg.piece_contrast == 0):
-        sized = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)  # crease band shared out
-        if cfg.piece_contrast > 0:
-            saved = (np.bincount(np.compress(sized >= 0, sized), minlength=n) >= cfg.min_piece) & (
-                np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece)
-            if saved.any():
-                core, share, sized = label.copy(), sized, label  # small by the core: dissolved, then by colour
-            else:
-                saved = None
-    small = np.bincount(np.compress(sized >= 0, sized), minlength=n) < cfg.min_piece
-    label[(label >= 0) & small[np.maximum(label, 0)]] = -1
-    if (keep & (label < 0)).any():
-        label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
+    size = np.bincount(np.compress(label >= 0, label), minlength=n)
+    small = size < cfg.min_piece
+    grown, saved, core, share = None, None, None, None
+    if (cfg.piece_with_crease and (lab is not None or cfg.piece_contrast == 0)
+            and ((label >= 0) & small[np.maximum(label, 0)]).any()):
+        share = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)  # the crease shared out
+        saved = small & (np.bincount(np.compress(share >= 0, share), minlength=n) >= cfg.min_piece)
+        if cfg.piece_contrast == 0 or not saved.any():
+            small &= ~saved  # measured with their share: no colour test
+            if not small[np.maximum(label, 0)][label >= 0].any():
+                grown = share  # nothing more dissolved: the growth below would repeat this one
+            saved = None
+        else:
+            core = label.copy()  # small by the core: dissolved, then restored where their colour differs
+    if grown is None:
+        label[(label >= 0) & small[np.maximum(label, 0)]] = -1
+        if (keep & (label < 0)).any():
+            label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
+    else:
+        label = grown
     lost = np.flatnonzero(keep & (label < 0))
     if len(lost):
         # voxels no piece reached join the largest piece of their cluster, or keep the cluster if none survived
@@ -418,11 +425,8 @@ def split_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[n
     for c in objects:
         if len(c) >= cfg.min_voxels:
             candidates[c] = root[c]
-    lab = None
-    if color is not None and camera is not None and cfg.piece_with_crease and cfg.piece_contrast > 0:
-        lab = np.full((len(voxels), 3), np.nan)
-        on = np.flatnonzero(candidates >= 0)
-        lab[on] = voxel_lab(np.take(voxels.centroids, on, axis=0), color, camera)
+    lab = None if color is None or camera is None else (  # sampled only for the pieces the colour test looks at
+        lambda index: voxel_lab(np.take(voxels.centroids, index, axis=0), color, camera))
     pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride,
                             intrinsics, lab)
     kept, kept_extents, cut = [], [], np.full(len(voxels), -1, dtype=np.int32)

@@ -37,11 +37,11 @@ def main() -> None:
             if len(into) == 0:
                 continue
             target = int(np.bincount(into).argmax())
-            a = lab[own]
+            a = lab(np.flatnonzero(own))
             a = a[np.isfinite(a).all(axis=1)]
             de = np.nan
             for q in {target} | {q for p, q in (adjacent or ()) if p == piece and q != piece}:
-                b = lab[core == q]
+                b = lab(np.flatnonzero(core == q))
                 b = b[np.isfinite(b).all(axis=1)]
                 if len(a) and len(b):
                     de = np.nanmin([de, float(np.linalg.norm(np.median(a, axis=0) - np.median(b, axis=0)))])
