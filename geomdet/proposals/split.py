@@ -143,28 +143,27 @@ def voxel_lab(centroids: np.ndarray, color: np.ndarray, camera) -> np.ndarray:
     return lab
 
 
-def adjacent_labels(label: np.ndarray, voxels: VoxelCloud, origin, dense: wp.array) -> set[tuple[int, int]]:
-    """Pairs (a, b) of labels (both orders) held by two voxels in neighbouring cells (26-neighbourhood) of the
-    dense grid (`dense_grid`'s origin cell and cell -> voxel array)."""
+def adjacent_labels(label: np.ndarray, voxels: VoxelCloud, origin, dense: wp.array,
+                    of: np.ndarray | None = None) -> set[tuple[int, int]]:
+    """Pairs (a, b) of different labels held by two voxels in face-neighbouring cells (6-neighbourhood) of the dense
+    grid (`dense_grid`'s origin cell and cell -> voxel array), a being one of the labels flagged in `of` (a mask
+    over label values; None: every label). Holds both orders where both labels are flagged."""
     cells = dense.numpy()
     on = np.flatnonzero(label >= 0)
+    if of is not None:
+        on = on[of[label[on]]]
     at = np.take(voxels.grid, on, axis=0).astype(np.int64) - np.array([origin[0], origin[1], origin[2]])
-    shape = np.array(cells.shape)
-    pairs = set()
-    for step in ((1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1),
-                 (0, 1, -1), (1, 1, 1), (1, 1, -1), (1, -1, 1), (1, -1, -1)):  # one of each opposite pair
-        there = at + np.array(step)
-        inside = ((there >= 0) & (there < shape)).all(axis=1)
-        other = np.full(len(on), -1, dtype=np.int64)
-        other[inside] = cells[tuple(there[inside].T)]
-        a = label[on]
+    shape, a = np.array(cells.shape), label[on]
+    codes = []
+    for step in np.array([(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]):
+        there = at + step
+        inside = np.flatnonzero(((there >= 0) & (there < shape)).all(axis=1))
+        other = cells[tuple(there[inside].T)]
         b = np.where(other >= 0, label[np.maximum(other, 0)], -1)
-        differ = (b >= 0) & (a != b)
-        if differ.any():
-            code = np.unique(a[differ].astype(np.int64) * len(label) + b[differ])
-            for x, y in zip((code // len(label)).tolist(), (code % len(label)).tolist()):
-                pairs.update(((x, y), (y, x)))
-    return pairs
+        differ = (b >= 0) & (b != a[inside])
+        codes.append(a[inside][differ].astype(np.int64) * len(label) + b[differ])
+    code = np.unique(np.concatenate(codes))
+    return set(zip((code // len(label)).tolist(), (code % len(label)).tolist()))
 
 
 def keep_contrasting(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved: np.ndarray, lab,
@@ -176,28 +175,30 @@ def keep_contrasting(label: np.ndarray, core: np.ndarray, sized: np.ndarray, sav
     of their colour (a plate's rim around a box, a bowl's inside). `lab`: voxel indices -> their (k, 3) Lab
     colours (NaN where unknown; `voxel_lab`)."""
     out = label.copy()
-    for piece in np.flatnonzero(saved).tolist():
-        own = core == piece
-        into = label[own]
+    pieces = np.flatnonzero(saved)
+    target = {}
+    for piece in pieces.tolist():
+        into = label[core == piece]
         into = into[into >= 0]
-        if len(into) == 0:
+        if len(into):
+            target[piece] = int(np.bincount(into).argmax())
+    if not target:
+        return out
+    others = {p: {t} | {q for a, q in (adjacent or ()) if a == p and q != p} for p, t in target.items()}
+    wanted = np.zeros(len(core) + 1, dtype=bool)
+    wanted[list(set(target) | set().union(*others.values()))] = True
+    index = np.flatnonzero(wanted[np.where(core >= 0, core, len(core))])
+    colours = lab(index)
+    good = np.isfinite(colours).all(axis=1)
+    index, colours = index[good], colours[good]
+    order = np.argsort(core[index], kind="stable")
+    ids, first = np.unique(core[index][order], return_index=True)
+    median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
+    for piece, t in target.items():
+        if piece not in median:
             continue
-        target = int(np.bincount(into).argmax())
-        a = lab(np.flatnonzero(own))
-        a = a[np.isfinite(a).all(axis=1)]
-        others = {target} | {q for p, q in (adjacent or ()) if p == piece and q != piece}
-        if len(a) == 0:
-            continue
-        colour = np.median(a, axis=0)
-        differs = True
-        for q in others:
-            b = lab(np.flatnonzero(core == q))
-            b = b[np.isfinite(b).all(axis=1)]
-            if len(b) and float(np.linalg.norm(colour - np.median(b, axis=0))) <= contrast:
-                differs = False
-                break
-        if differs:
-            out[(sized == piece) & (label == target)] = piece
+        if all(q not in median or float(np.linalg.norm(median[piece] - median[q])) > contrast for q in others[piece]):
+            out[(sized == piece) & (label == t)] = piece
     return out
 
 
@@ -403,7 +404,7 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
     if saved is not None:
         label = keep_contrasting(label, core, share, saved, lab, cfg.piece_contrast,
-                                 adjacent_labels(share, voxels, origin, dense))
+                                 adjacent_labels(share, voxels, origin, dense, saved))
     if before is not None:
         label = rejoin_unrelated(label, before, lambda: depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump))
     return np.where(keep, label, -1).astype(np.int32)
