@@ -313,3 +313,25 @@ def test_one_pass_dilates_both_masks_as_the_neighbourhood_definition_does(sample
             expected[i] = mask[tree.query_ball_point(voxels.grid[i].astype(np.float64), 1.0, p=np.inf)].any()
         assert expected.sum() > mask.sum()
         np.testing.assert_array_equal(got.numpy() != 0, expected)
+
+
+@pytest.mark.slow
+def test_a_cup_beside_a_box_keeps_the_piece_the_crease_band_ate(synthesizer):
+    """A cup touching a cracker box, 1 m away: the crease band between them takes most of the cup's voxels, and
+    its crease-free core (under 50 voxels) was dissolved into the box (both merged in all four views). Measured
+    with its share of the crease, and with a colour unlike the box's, the cup is a piece of its own; without the
+    colour image the colour test cannot pass and the old rule stands."""
+    from geomdet.synth import Synthesizer
+    from geomdet.synth.placement import SceneConfig
+
+    touching = Synthesizer(synthesizer.library, scene=SceneConfig(touching=True), light_shadows=False)
+    scene = touching.scene(seed=0, index=0, names=["003_cracker_box", "065-a_cups"])
+    old = Pipeline(ProposalConfig.from_dict({"split": {"piece_with_crease": False}}))
+    new = Pipeline()
+    for k, pose in enumerate(touching.poses(scene, 4)):
+        frame = touching.render(scene, pose, np.random.default_rng(k))
+        rgbd = Frame.from_arrays(frame.depth, frame.color, touching.camera)
+        assert found_once(old.detect(rgbd).labels, frame.mask) == [], f"view {k}: the case the rule is for"
+        assert found_once(new.detect(rgbd).labels, frame.mask) == [1, 2], f"view {k}"
+        depth_only = new.detect(Frame.from_arrays(frame.depth, None, touching.camera))
+        assert found_once(depth_only.labels, frame.mask) == [], f"view {k}: no colour, no colour test"
