@@ -242,11 +242,15 @@ class SplitConfig:
     piece_with_crease: bool = True
     """measure a piece for min_piece with the crease voxels it regrows into (its visible surface, the crease band
     it lost included), not its crease-free core alone: a small object beside a larger one keeps its piece."""
+    max_shared_outline: float = 0.25
+    """with piece_with_crease: a piece under min_piece voxels without its crease share stays apart when less than
+    this fraction of its outline in the image borders other pieces (a small object beside another, bordered by
+    the table elsewhere; a strip of an object, a bowl's inside, is mostly bordered by the rest of it); 0: no such
+    test."""
     piece_contrast: float = 25.0
-    """with piece_with_crease and a colour image: a piece under min_piece voxels without its crease share stays
-    apart only if its median colour differs by more than this (CIE76 delta E) from every piece it touches (a small
-    object of its own colour, not a strip of a neighbour's); 0: no colour test, every such piece stays; without a
-    colour image such pieces are dissolved as before."""
+    """with piece_with_crease and a colour image: such a piece also stays apart when its median colour differs by
+    more than this (CIE76 delta E) from every piece it touches (0: no colour test). With neither test every such
+    piece stays; with tests, one that passes none is dissolved as before."""
     normal_reach: int = 2
     """cells around a voxel its tangent plane is fitted over."""
     min_neighbours: int = 8
@@ -275,6 +279,8 @@ class SplitConfig:
 
     def __post_init__(self):
         _at_least_one(self, "min_voxels", "min_piece", "min_patch")
+        if not 0 <= float(self.max_shared_outline) <= 1:
+            raise ValueError(f"SplitConfig.max_shared_outline must be a fraction in [0, 1], got {self.max_shared_outline!r}")
         if float(self.piece_contrast) < 0:
             raise ValueError(f"SplitConfig.piece_contrast must be >= 0 (CIE76 delta E), got {self.piece_contrast!r}")
         if float(self.edge_jump) < 0:

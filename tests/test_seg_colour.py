@@ -1,4 +1,5 @@
-"""The crease-share rule's colour test (geomdet.proposals.split: voxel_lab, adjacent_labels, keep_contrasting)."""
+"""The crease-share rule's tests of a rescued piece (geomdet.proposals.split: voxel_lab, adjacent_labels,
+outline_shared, keep_separate)."""
 import types
 
 import cv2
@@ -6,7 +7,7 @@ import numpy as np
 import warp as wp
 from scipy.spatial import cKDTree
 
-from geomdet.proposals.split import adjacent_labels, keep_contrasting, voxel_lab
+from geomdet.proposals.split import adjacent_labels, keep_separate, outline_shared, voxel_lab
 
 
 class Flat:
@@ -63,10 +64,37 @@ def test_a_small_piece_stays_apart_only_if_its_colour_differs_from_every_piece_i
     saved = np.zeros(30, dtype=bool)
     saved[[20, 25]] = True
     adjacent = {(20, 0), (20, 10), (25, 10), (25, 0)}
-    out = keep_contrasting(label, core, share, saved, lambda index: lab[index], 25.0, adjacent)
+    out = keep_separate(label, core, share, saved, None, 0.0, lambda index: lab[index], 25.0, adjacent)
     assert (out[20:25] == 20).all(), "green beside red and blue is an object of its own"
     assert (out[25:30] == 10).all(), "red beside the red piece is a strip of it: it stays dissolved"
     assert (out[:20] == core[:20]).all()
     # with no neighbour but the one it went to, the red strip differs from blue and stays apart
-    out = keep_contrasting(label, core, share, saved, lambda index: lab[index], 25.0, set())
+    out = keep_separate(label, core, share, saved, None, 0.0, lambda index: lab[index], 25.0, set())
     assert (out[25:30] == 25).all()
+    # the outline test alone: the red strip mostly bordered by the table stands apart, the green one does not
+    shared = np.full(30, np.nan)
+    shared[20], shared[25] = 0.6, 0.1
+    out = keep_separate(label, core, share, saved, shared, 0.25)
+    assert (out[20:25] == 10).all() and (out[25:30] == 25).all()
+    # either test suffices
+    out = keep_separate(label, core, share, saved, shared, 0.25, lambda index: lab[index], 25.0, adjacent)
+    assert (out[20:25] == 20).all() and (out[25:30] == 25).all()
+
+
+def test_outline_shared_counts_the_pixel_pairs_leaving_a_piece_that_land_on_another():
+    # a 6 x 8 grid of hashed pixels (stride 1), one voxel per pixel: piece 7 a 2 x 2 block at rows 1-2, columns
+    # 1-2, piece 30 filling columns 3-5 of rows 0-4, the rest table (voxels of no piece) or no depth (row 5)
+    h, w = 6, 8
+    voxel = np.arange(h * w).reshape(h, w)
+    label = np.full(h * w, -1)
+    label[voxel[1:3, 1:3].ravel()] = 7
+    label[voxel[0:5, 3:6].ravel()] = 30
+    slot = voxel.copy()
+    slot[5] = -1  # no depth
+    voxels = types.SimpleNamespace(pixel_slot=slot, slot_voxel=np.arange(h * w))
+    got = outline_shared(label, np.array([7, 30]), voxels, 1)
+    assert got[7] == 2 / 8  # 8 pairs leave the block, the 2 on its right side into piece 30
+    # piece 30: 5 pairs on its left and 5 on its right (rows 0-4), 3 below it into row 5 (no depth), none above
+    # (the image's edge); 2 of them, on its left, land on piece 7
+    assert got[30] == 2 / 13
+    assert np.isnan(got[0]) and np.isnan(got[8])

@@ -166,38 +166,72 @@ def adjacent_labels(label: np.ndarray, voxels: VoxelCloud, origin, dense: wp.arr
     return set(zip((code // len(label)).tolist(), (code % len(label)).tolist()))
 
 
-def keep_contrasting(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved: np.ndarray, lab,
-                     contrast: float, adjacent: set[tuple[int, int]] | None = None) -> np.ndarray:
+def outline_shared(label: np.ndarray, pieces: np.ndarray, voxels: VoxelCloud, stride: int) -> np.ndarray:
+    """Per label value (an array over them, NaN for labels not in `pieces`): the fraction of the outline of that
+    label's pixels on the `stride` grid of hashed pixels (pairs of 4-neighbouring pixels, one in the piece, one
+    outside) whose outside pixel belongs to another labelled voxel (another piece); the rest is the table,
+    background, an unsplit object or no depth."""
+    shared = np.full(len(label), np.nan)
+    slot = voxels.pixel_slot[::stride, ::stride]
+    pixel = np.append(label, -1)[np.where(slot >= 0, np.append(voxels.slot_voxel, -1)[slot], -1)]
+    want = np.zeros(len(label) + 1, dtype=bool)
+    want[pieces] = True
+    mine = want[pixel]
+    rows, cols = np.flatnonzero(mine.any(axis=1)), np.flatnonzero(mine.any(axis=0))
+    if len(rows) == 0:
+        return shared
+    r0, r1 = max(rows[0] - 1, 0), min(rows[-1] + 2, pixel.shape[0])
+    c0, c1 = max(cols[0] - 1, 0), min(cols[-1] + 2, pixel.shape[1])
+    window = pixel[r0:r1, c0:c1]
+    border = np.zeros(len(label) + 1)
+    touching = np.zeros(len(label) + 1)
+    for a, b in ((window[:, :-1], window[:, 1:]), (window[:-1], window[1:])):
+        for inner, outer in ((a, b), (b, a)):
+            edge = want[inner] & (outer != inner)
+            border += np.bincount(inner[edge], minlength=len(label) + 1)
+            touching += np.bincount(inner[edge & (outer >= 0)], minlength=len(label) + 1)
+    seen = want[:-1] & (border[:-1] > 0)
+    shared[seen] = touching[:-1][seen] / border[:-1][seen]
+    return shared
+
+
+def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved: np.ndarray,
+                  shared: np.ndarray | None, max_shared: float, lab=None, contrast: float = 0.0,
+                  adjacent: set[tuple[int, int]] | None = None) -> np.ndarray:
     """`label` (the pieces after dissolving small ones) with the `saved` pieces of `core` (small by their
-    crease-free voxels, not with their share of the crease, `sized`) restored where their median Lab colour differs
-    by more than `contrast` (CIE76 delta E) from the core of the piece they were dissolved into and of every piece
-    of `sized` next to them (`adjacent` label pairs): a small object the crease band ate, not a strip of an object
-    of their colour (a plate's rim around a box, a bowl's inside). `lab`: voxel indices -> their (k, 3) Lab
-    colours (NaN where unknown; `voxel_lab`)."""
+    crease-free voxels, not with their share of the crease, `sized`) restored where they look like objects of
+    their own: less than `max_shared` of their outline borders other pieces (`shared`, per label, from
+    `outline_shared`: a small object beside another is bordered by it only along the contact), or their median
+    Lab colour differs by more than `contrast` (CIE76 delta E) from the core of the piece they were dissolved into
+    and of every piece of `sized` next to them (`adjacent` label pairs). A strip of an object (a bowl's inside, a
+    plate's rim around a box) is mostly bordered by the rest of it and has its colour. `lab`: voxel indices ->
+    their (k, 3) Lab colours (NaN where unknown; `voxel_lab`), or None (no colour test)."""
     out = label.copy()
-    pieces = np.flatnonzero(saved)
     target = {}
-    for piece in pieces.tolist():
+    for piece in np.flatnonzero(saved).tolist():
         into = label[core == piece]
         into = into[into >= 0]
         if len(into):
             target[piece] = int(np.bincount(into).argmax())
     if not target:
         return out
+    median = {}
     others = {p: {t} | {q for a, q in (adjacent or ()) if a == p and q != p} for p, t in target.items()}
-    wanted = np.zeros(len(core) + 1, dtype=bool)
-    wanted[list(set(target) | set().union(*others.values()))] = True
-    index = np.flatnonzero(wanted[np.where(core >= 0, core, len(core))])
-    colours = lab(index)
-    good = np.isfinite(colours).all(axis=1)
-    index, colours = index[good], colours[good]
-    order = np.argsort(core[index], kind="stable")
-    ids, first = np.unique(core[index][order], return_index=True)
-    median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
+    if lab is not None and contrast > 0:
+        wanted = np.zeros(len(core) + 1, dtype=bool)
+        wanted[list(set(target) | set().union(*others.values()))] = True
+        index = np.flatnonzero(wanted[np.where(core >= 0, core, len(core))])
+        colours = lab(index)
+        good = np.isfinite(colours).all(axis=1)
+        index, colours = index[good], colours[good]
+        order = np.argsort(core[index], kind="stable")
+        ids, first = np.unique(core[index][order], return_index=True)
+        median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
     for piece, t in target.items():
-        if piece not in median:
-            continue
-        if all(q not in median or float(np.linalg.norm(median[piece] - median[q])) > contrast for q in others[piece]):
+        alone = shared is not None and max_shared > 0 and shared[piece] < max_shared  # NaN: not seen, not alone
+        differs = piece in median and all(
+            q not in median or float(np.linalg.norm(median[piece] - median[q])) > contrast for q in others[piece])
+        if alone or differs:
             out[(sized == piece) & (label == t)] = piece
     return out
 
@@ -317,9 +351,10 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
     `dense_grid` holding at least the clusters' voxels (else one is built). The depth camera's `intrinsics`, when
     given, let the edge search skip the pixels outside the grid box's image (`pixel_window`; same result). With
-    cfg.piece_with_crease a piece is measured with its share of the crease; given `lab` (voxel indices -> their
-    (k, 3) Lab colours, `voxel_lab`) and cfg.piece_contrast, a piece small without that share stays only if its
-    colour differs from every piece it touches (`keep_contrasting`); without `lab` such pieces are dissolved."""
+    cfg.piece_with_crease a piece is measured with its share of the crease; one small without that share stays
+    only if little of its outline borders other pieces (cfg.max_shared_outline) or, given `lab` (voxel indices ->
+    their (k, 3) Lab colours, `voxel_lab`), its colour differs from every piece it touches (cfg.piece_contrast;
+    `keep_separate`)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -374,17 +409,17 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     size = np.bincount(np.compress(label >= 0, label), minlength=n)
     small = size < cfg.min_piece
     grown, saved, core, share = None, None, None, None
-    if (cfg.piece_with_crease and (lab is not None or cfg.piece_contrast == 0)
-            and ((label >= 0) & small[np.maximum(label, 0)]).any()):
+    tested = cfg.max_shared_outline > 0 or (lab is not None and cfg.piece_contrast > 0)
+    if cfg.piece_with_crease and ((label >= 0) & small[np.maximum(label, 0)]).any():
         share = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)  # the crease shared out
         saved = small & (np.bincount(np.compress(share >= 0, share), minlength=n) >= cfg.min_piece)
-        if cfg.piece_contrast == 0 or not saved.any():
+        if not tested or not saved.any():
             small &= ~saved  # measured with their share: no colour test
             if not small[np.maximum(label, 0)][label >= 0].any():
                 grown = share  # nothing more dissolved: the growth below would repeat this one
             saved = None
         else:
-            core = label.copy()  # small by the core: dissolved, then restored where their colour differs
+            core = label.copy()  # small by the core: dissolved, then restored where they look like objects
     if grown is None:
         label[(label >= 0) & small[np.maximum(label, 0)]] = -1
         if (keep & (label < 0)).any():
@@ -403,8 +438,11 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
                 largest[cluster] = (size, piece)
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
     if saved is not None:
-        label = keep_contrasting(label, core, share, saved, lab, cfg.piece_contrast,
-                                 adjacent_labels(share, voxels, origin, dense, saved))
+        colour = lab is not None and cfg.piece_contrast > 0
+        label = keep_separate(label, core, share, saved,
+                              outline_shared(share, np.flatnonzero(saved), voxels, stride)
+                              if cfg.max_shared_outline > 0 else None, cfg.max_shared_outline, lab, cfg.piece_contrast,
+                              adjacent_labels(share, voxels, origin, dense, saved) if colour else None)
     if before is not None:
         label = rejoin_unrelated(label, before, lambda: depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump))
     return np.where(keep, label, -1).astype(np.int32)

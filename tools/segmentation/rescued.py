@@ -1,13 +1,14 @@
 """The pieces `piece_with_crease` rescues (small without their crease share, not with it), scored against the
-ground truth, with their colour contrast to the piece they would join (run from the repository root).
+ground truth, with the two measures that decide whether they stay apart (run from the repository root).
 
 usage: python tools/segmentation/rescued.py FRAMES [FRAMES ...]
 
-For each rescued piece: its frame, voxels (core / with its share), the CIE76 delta E of its median colour against
-the piece it would join and every piece next to it (the least of these), and its verdict: `object` when most of its pixels (its crease share included) belong to
-one ground-truth object and hold most of that object's pixels, `fragment` otherwise (a part of an object, or of
-nothing). Prints the delta E percentiles of both kinds, to choose
-SplitConfig.piece_contrast on the ground truth rather than on the pipeline's scores.
+For each rescued piece: its set, frame, voxels (core / with its share), the CIE76 delta E of its median colour
+against the piece it would join and every piece next to it (the least of these), its verdict (`object` when most
+of its pixels, its crease share included, belong to one ground-truth object and hold most of that object's
+pixels; `fragment` otherwise: a part of an object, or of nothing), and the fraction of its outline bordering other pieces (`outline_shared`). Prints both measures'
+percentiles per kind, to choose SplitConfig.piece_contrast and max_shared_outline on the ground truth rather than
+on the pipeline's scores.
 """
 import sys
 from pathlib import Path
@@ -22,14 +23,14 @@ from geomdet.evaluation.segmentation import read_ground_truth
 from geomdet.frame import find_frames, load_png_pair
 from geomdet.pipeline import Pipeline
 
-CONFIG = {"split": {"piece_with_crease": True, "piece_contrast": 1e-9}}  # every rescued piece recorded, all kept
+CONFIG = {"split": {"piece_with_crease": True, "piece_contrast": 1e-9, "max_shared_outline": 1.0}}  # all recorded, all kept
 
 
 def main() -> None:
     records = []
-    original = split.keep_contrasting
+    original = split.keep_separate
 
-    def recording(label, core, sized, saved, lab, contrast, adjacent=None):
+    def recording(label, core, sized, saved, shared, max_shared, lab=None, contrast=0.0, adjacent=None):
         for piece in np.flatnonzero(saved).tolist():
             own = core == piece
             into = label[own]
@@ -46,10 +47,11 @@ def main() -> None:
                 if len(a) and len(b):
                     de = np.nanmin([de, float(np.linalg.norm(np.median(a, axis=0) - np.median(b, axis=0)))])
             records.append({"piece": np.flatnonzero(own), "share": np.flatnonzero((sized == piece) & (label == target)),
-                            "target": np.flatnonzero(label == target), "de": de})
-        return original(label, core, sized, saved, lab, contrast, adjacent)
+                            "target": np.flatnonzero(label == target), "de": de,
+                            "shared": float(shared[piece]) if shared is not None else np.nan})
+        return original(label, core, sized, saved, shared, max_shared, lab, contrast, adjacent)
 
-    split.keep_contrasting = recording
+    split.keep_separate = recording
     pipe = Pipeline(ProposalConfig.from_dict(CONFIG))
     rows = []
     for folder in map(Path, sys.argv[1:]):
@@ -57,11 +59,8 @@ def main() -> None:
         for name, color, depth in find_frames(folder):
             records.clear()
             frame = load_png_pair(color, depth, camera)
-            pipe._hasher = pipe._hasher  # one hasher; the cloud below is valid until the next detect
-            det = pipe.detect(frame)
+            pipe.detect(frame)
             gt, _ = read_ground_truth(folder, name)
-            voxels = pipe._last_voxels if hasattr(pipe, "_last_voxels") else None
-            pv = pipe._hasher_cloud_pixel_voxel if hasattr(pipe, "_hasher_cloud_pixel_voxel") else None
             if not records:
                 continue
             pixel_voxel = LAST["pixel_voxel"]
@@ -76,19 +75,19 @@ def main() -> None:
                     whole = np.count_nonzero(seen & (gt == obj))
                     if np.count_nonzero(ids == obj) > 0.5 * len(ids) and np.count_nonzero(ids == obj) > 0.5 * whole:
                         verdict = "object"  # mostly one object, and most of it
-                rows.append((folder.name, name, len(r["piece"]), len(r["share"]), r["de"], verdict))
+                rows.append((folder.name, name, len(r["piece"]), len(r["share"]), r["de"], verdict, r["shared"]))
     for row in rows:
         print(*row)
     for kind in ("object", "fragment"):
-        de = np.array([r[4] for r in rows if r[5] == kind and np.isfinite(r[4])])
-        if len(de):
-            print(kind, len(de), "delta E percentiles 10/25/50/75/90:", np.round(np.percentile(de, [10, 25, 50, 75, 90]), 1))
+        for column, what in ((4, "delta E"), (6, "outline shared")):
+            x = np.array([r[column] for r in rows if r[5] == kind and np.isfinite(r[column])])
+            if len(x):
+                print(kind, len(x), what, "percentiles 10/25/50/75/90:", np.round(np.percentile(x, [10, 25, 50, 75, 90]), 2))
 
 
 LAST = {}
 
 if __name__ == "__main__":
-    original_voxelize = None
     import geomdet.pipeline as pipeline
 
     real_voxelize = pipeline.voxelize
