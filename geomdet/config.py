@@ -242,11 +242,11 @@ class SplitConfig:
     piece_with_crease: bool = True
     """measure a piece for min_piece with the crease voxels it regrows into (its visible surface, the crease band
     it lost included), not its crease-free core alone: a small object beside a larger one keeps its piece."""
-    max_shared_outline: float = 0.25
+    max_shared_outline: float = 0.0
     """with piece_with_crease: a piece under min_piece voxels without its crease share stays apart when less than
     this fraction of its outline in the image borders other pieces (a small object beside another, bordered by
     the table elsewhere; a strip of an object, a bowl's inside, is mostly bordered by the rest of it); 0: no such
-    test."""
+    test. Off: at 0.25 it also cuts off a banana's tip (docs/segmentation.md, item 10)."""
     piece_contrast: float = 25.0
     """with piece_with_crease and a colour image: such a piece also stays apart when its median colour differs by
     more than this (CIE76 delta E) from every piece it touches (0: no colour test). With neither test every such
