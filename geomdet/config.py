@@ -242,11 +242,14 @@ class SplitConfig:
     piece_with_crease: bool = True
     """measure a piece for min_piece with the crease voxels it regrows into (its visible surface, the crease band
     it lost included), not its crease-free core alone: a small object beside a larger one keeps its piece."""
-    max_shared_outline: float = 0.0
+    max_shared_outline: float = 0.25
     """with piece_with_crease: a piece under min_piece voxels without its crease share stays apart when less than
-    this fraction of its outline in the image borders other pieces (a small object beside another, bordered by
-    the table elsewhere; a strip of an object, a bowl's inside, is mostly bordered by the rest of it); 0: no such
-    test. Off: at 0.25 it also cuts off a banana's tip (docs/segmentation.md, item 10)."""
+    this fraction of its outline in the image borders other pieces and it is round (min_roundness): a small object
+    beside another, bordered by the table elsewhere; a strip of an object (a bowl's inside) is mostly bordered by
+    the rest of it (0: no such test)."""
+    min_roundness: float = 0.5
+    """the outline test holds only for pieces at least this round: the square root of the ratio of their second to
+    first principal variance (a banana's tip, long and thin, is not cut off; 0: any shape)."""
     piece_contrast: float = 25.0
     """with piece_with_crease and a colour image: such a piece also stays apart when its median colour differs by
     more than this (CIE76 delta E) from every piece it touches (0: no colour test). With neither test every such
@@ -279,6 +282,8 @@ class SplitConfig:
 
     def __post_init__(self):
         _at_least_one(self, "min_voxels", "min_piece", "min_patch")
+        if not 0 <= float(self.min_roundness) <= 1:
+            raise ValueError(f"SplitConfig.min_roundness must be in [0, 1], got {self.min_roundness!r}")
         if not 0 <= float(self.max_shared_outline) <= 1:
             raise ValueError(f"SplitConfig.max_shared_outline must be a fraction in [0, 1], got {self.max_shared_outline!r}")
         if float(self.piece_contrast) < 0:

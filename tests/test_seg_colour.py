@@ -98,3 +98,23 @@ def test_outline_shared_counts_the_pixel_pairs_leaving_a_piece_that_land_on_anot
     # (the image's edge); 2 of them, on its left, land on piece 7
     assert got[30] == 2 / 13
     assert np.isnan(got[0]) and np.isnan(got[8])
+
+
+def test_the_outline_test_holds_only_for_round_pieces():
+    # pieces 0 (large) and 10, 20 (small, both mostly bordered by the table): 10 a round blob, 20 a thin rod (a
+    # banana's tip); both would join piece 0
+    rng = np.random.default_rng(2)
+    blob = rng.normal(0.0, 0.02, (10, 3))
+    rod = np.stack([np.linspace(0.0, 0.1, 10), rng.normal(0.0, 0.002, 10), rng.normal(0.0, 0.002, 10)], axis=1)
+    centroids = np.concatenate([rng.normal(0.3, 0.05, (10, 3)), blob, rod]).astype(np.float32)
+    core = np.repeat([0, 10, 20], 10)
+    label = np.zeros(30, dtype=np.int64)
+    saved = np.zeros(30, dtype=bool)
+    saved[[10, 20]] = True
+    shared = np.full(30, np.nan)
+    shared[10] = shared[20] = 0.1
+    out = keep_separate(label, core, core.copy(), saved, shared, 0.25, centroids=centroids, min_roundness=0.5)
+    assert (out[10:20] == 10).all(), "the round piece stands apart"
+    assert (out[20:30] == 0).all(), "the rod stays with its object"
+    out = keep_separate(label, core, core.copy(), saved, shared, 0.25, centroids=centroids, min_roundness=0.0)
+    assert (out[20:30] == 20).all(), "without the roundness condition the rod stands apart too"

@@ -114,7 +114,9 @@ def test_bowl_touching_a_can_stays_whole_and_apart(synthesizer):
     assert found_once(det.labels, frame.mask) == [1, 2]
 
 
-@pytest.mark.parametrize("field, value", [("patch_reach", -1), ("patch_grow", -2), ("min_patch", 0)])
+@pytest.mark.parametrize("field, value", [("patch_reach", -1), ("patch_grow", -2), ("min_patch", 0),
+                                          ("piece_contrast", -1.0), ("max_shared_outline", 1.5),
+                                          ("min_roundness", -0.1)])
 def test_patch_parameters_are_checked(field, value):
     with pytest.raises(ValueError, match=f"SplitConfig.{field}"):
         ProposalConfig.from_dict({"split": {field: value}})

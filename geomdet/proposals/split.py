@@ -197,7 +197,8 @@ def outline_shared(label: np.ndarray, pieces: np.ndarray, voxels: VoxelCloud, st
 
 def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved: np.ndarray,
                   shared: np.ndarray | None, max_shared: float, lab=None, contrast: float = 0.0,
-                  adjacent: set[tuple[int, int]] | None = None) -> np.ndarray:
+                  adjacent: set[tuple[int, int]] | None = None, centroids: np.ndarray | None = None,
+                  min_roundness: float = 0.0) -> np.ndarray:
     """`label` (the pieces after dissolving small ones) with the `saved` pieces of `core` (small by their
     crease-free voxels, not with their share of the crease, `sized`) restored where they look like objects of
     their own: less than `max_shared` of their outline borders other pieces (`shared`, per label, from
@@ -229,6 +230,10 @@ def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved:
         median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
     for piece, t in target.items():
         alone = shared is not None and max_shared > 0 and shared[piece] < max_shared  # NaN: not seen, not alone
+        if alone and centroids is not None and min_roundness > 0:
+            p = centroids[sized == piece].astype(np.float64)
+            spread = np.linalg.eigvalsh(np.cov(p.T)) if len(p) > 3 else np.zeros(3)
+            alone = spread[2] > 0 and np.sqrt(max(spread[1], 0.0) / spread[2]) >= min_roundness
         differs = piece in median and all(
             q not in median or float(np.linalg.norm(median[piece] - median[q])) > contrast for q in others[piece])
         if alone or differs:
@@ -442,7 +447,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
         label = keep_separate(label, core, share, saved,
                               outline_shared(share, np.flatnonzero(saved), voxels, stride)
                               if cfg.max_shared_outline > 0 else None, cfg.max_shared_outline, lab, cfg.piece_contrast,
-                              adjacent_labels(share, voxels, origin, dense, saved) if colour else None)
+                              adjacent_labels(share, voxels, origin, dense, saved) if colour else None,
+                              voxels.centroids, cfg.min_roundness)
     if before is not None:
         label = rejoin_unrelated(label, before, lambda: depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump))
     return np.where(keep, label, -1).astype(np.int32)

@@ -23,7 +23,8 @@ from geomdet.evaluation.segmentation import read_ground_truth
 from geomdet.frame import find_frames, load_png_pair
 from geomdet.pipeline import Pipeline
 
-CONFIG = {"split": {"piece_with_crease": True, "piece_contrast": 1e-9, "max_shared_outline": 1.0}}  # all recorded, all kept
+CONFIG = {"split": {"piece_with_crease": True, "piece_contrast": 1e-9, "max_shared_outline": 1.0,
+                    "min_roundness": 0.0}}  # every rescued piece recorded, (nearly) all kept
 
 
 def main() -> None:
