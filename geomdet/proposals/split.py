@@ -166,13 +166,18 @@ def adjacent_labels(label: np.ndarray, voxels: VoxelCloud, origin, dense: wp.arr
     return set(zip((code // len(label)).tolist(), (code % len(label)).tolist()))
 
 
-def outline_shared(label: np.ndarray, pieces: np.ndarray, voxels: VoxelCloud, stride: int) -> np.ndarray:
+def outline_shared(label: np.ndarray, pieces: np.ndarray, voxels: VoxelCloud, stride: int,
+                   window: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """Per label value (an array over them, NaN for labels not in `pieces`): the fraction of the outline of that
     label's pixels on the `stride` grid of hashed pixels (pairs of 4-neighbouring pixels, one in the piece, one
     outside) whose outside pixel belongs to another labelled voxel (another piece); the rest is the table,
-    background, an unsplit object or no depth."""
+    background, an unsplit object or no depth. `window`: (first row, last row, first column, last column) of
+    that grid holding every pixel of the pieces (`pixel_window`), searched alone when given (same result)."""
     shared = np.full(len(label), np.nan)
     slot = voxels.pixel_slot[::stride, ::stride]
+    if window is not None:
+        r0, r1, c0, c1 = window
+        slot = slot[max(r0 - 1, 0):r1 + 2, max(c0 - 1, 0):c1 + 2]  # one grid pixel more: the outline's far side
     pixel = np.append(label, -1)[np.where(slot >= 0, np.append(voxels.slot_voxel, -1)[slot], -1)]
     want = np.zeros(len(label) + 1, dtype=bool)
     want[pieces] = True
@@ -291,6 +296,19 @@ def pixel_window(lo_cell, hi_cell, leaf: float, intrinsics: Intrinsics, stride: 
     r0, r1 = math.floor(min(v) / stride) - margin, math.ceil(max(v) / stride) + margin
     c0, c1 = math.floor(min(u) / stride) - margin, math.ceil(max(u) / stride) + margin
     return max(r0, 0), min(r1, rows - 1), max(c0, 0), min(c1, columns - 1)
+
+
+def _pieces_window(voxels: VoxelCloud, label: np.ndarray, pieces: np.ndarray, intrinsics: Intrinsics | None,
+                   stride: int) -> tuple[int, int, int, int] | None:
+    """`pixel_window` of the voxels whose label is flagged in `pieces` (a mask over label values); None without
+    the depth camera's intrinsics or when the box reaches behind the camera."""
+    if intrinsics is None:
+        return None
+    cells = np.take(voxels.grid, np.flatnonzero(pieces[np.maximum(label, 0)] & (label >= 0)), axis=0)
+    if len(cells) == 0:
+        return None
+    return pixel_window(cells.min(axis=0), cells.max(axis=0), voxels.leaf, intrinsics, stride,
+                        voxels.pixel_slot.shape)
 
 
 def _behind_edges(voxels: VoxelCloud, wp_keep: wp.array, depth: np.ndarray, stride: int, jump: float,
@@ -445,7 +463,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     if saved is not None:
         colour = lab is not None and cfg.piece_contrast > 0
         label = keep_separate(label, core, share, saved,
-                              outline_shared(share, np.flatnonzero(saved), voxels, stride)
+                              outline_shared(share, np.flatnonzero(saved), voxels, stride,
+                                             _pieces_window(voxels, share, saved, intrinsics, stride))
                               if cfg.max_shared_outline > 0 else None, cfg.max_shared_outline, lab, cfg.piece_contrast,
                               adjacent_labels(share, voxels, origin, dense, saved) if colour else None,
                               voxels.centroids, cfg.min_roundness)
