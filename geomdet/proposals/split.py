@@ -7,7 +7,11 @@ cluster. A cluster with no crease stays whole. A concave surface of one object (
 patch, not a line: patches (the crease mask's morphological opening) and creases wider than a junction do not
 cut. Where one object stands in front of another, the depth image jumps at the front one's outline (a depth
 edge): the voxels behind such a jump cut as creases do, wherever the surfaces' creases are too faint or too
-wide to cut. The parameters are geomdet.config.SplitConfig's fields.
+wide to cut. A small object beside a larger one loses most of its voxels to the crease band between them, so a
+piece is measured with its share of the crease; one that is small without that share stands apart only if it
+looks like an object of its own (its colour differs from every piece it touches, or it is round and mostly
+bordered by the table), else it is a strip of its neighbour and joins it. The parameters are
+geomdet.config.SplitConfig's fields.
 """
 from __future__ import annotations
 
@@ -209,8 +213,10 @@ def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved:
     their own: less than `max_shared` of their outline borders other pieces (`shared`, per label, from
     `outline_shared`: a small object beside another is bordered by it only along the contact), or their median
     Lab colour differs by more than `contrast` (CIE76 delta E) from the core of the piece they were dissolved into
-    and of every piece of `sized` next to them (`adjacent` label pairs). A strip of an object (a bowl's inside, a
-    plate's rim around a box) is mostly bordered by the rest of it and has its colour. `lab`: voxel indices ->
+    and of every piece of `sized` next to them (`adjacent` label pairs). With `centroids` (metres) and
+    `min_roundness`, the outline test holds only for pieces whose second principal spread (standard deviation) is
+    at least that fraction of their first (a banana's cut-off tip is thin). A strip of an object (a bowl's inside,
+    a plate's rim around a box) is mostly bordered by the rest of it and has its colour. `lab`: voxel indices ->
     their (k, 3) Lab colours (NaN where unknown; `voxel_lab`), or None (no colour test)."""
     out = label.copy()
     target = {}
