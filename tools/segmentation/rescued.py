@@ -31,7 +31,8 @@ def main() -> None:
     records = []
     original = split.keep_separate
 
-    def recording(label, core, sized, saved, shared, max_shared, lab=None, contrast=0.0, adjacent=None):
+    def recording(label, core, sized, saved, shared, max_shared, lab=None, contrast=0.0, adjacent=None,
+                  centroids=None, min_roundness=0.0):
         for piece in np.flatnonzero(saved).tolist():
             own = core == piece
             into = label[own]
@@ -50,7 +51,8 @@ def main() -> None:
             records.append({"piece": np.flatnonzero(own), "share": np.flatnonzero((sized == piece) & (label == target)),
                             "target": np.flatnonzero(label == target), "de": de,
                             "shared": float(shared[piece]) if shared is not None else np.nan})
-        return original(label, core, sized, saved, shared, max_shared, lab, contrast, adjacent)
+        return original(label, core, sized, saved, shared, max_shared, lab, contrast, adjacent, centroids,
+                        min_roundness)
 
     split.keep_separate = recording
     pipe = Pipeline(ProposalConfig.from_dict(CONFIG))
