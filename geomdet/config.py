@@ -239,6 +239,21 @@ class SplitConfig:
     min_piece: int = 50
     """pieces under this many voxels (at 1 cm voxels, 50 cm2 of visible surface) are dissolved into their
     neighbours (25 separates more small touching objects: docs/segmentation.md)."""
+    piece_with_crease: bool = True
+    """measure a piece for min_piece with the crease voxels it regrows into (its visible surface, the crease band
+    it lost included), not its crease-free core alone: a small object beside a larger one keeps its piece."""
+    max_shared_outline: float = 0.25
+    """with piece_with_crease: a piece under min_piece voxels without its crease share stays apart when less than
+    this fraction of its outline in the image borders other pieces and it is round (min_roundness): a small object
+    beside another, bordered by the table elsewhere; a strip of an object (a bowl's inside) is mostly bordered by
+    the rest of it (0: no such test)."""
+    min_roundness: float = 0.5
+    """the outline test holds only for pieces at least this round: the square root of the ratio of their second to
+    first principal variance (a banana's tip, long and thin, is not cut off; 0: any shape)."""
+    piece_contrast: float = 25.0
+    """with piece_with_crease and a colour image: such a piece also stays apart when its median colour differs by
+    more than this (CIE76 delta E) from every piece it touches (0: no colour test). With neither test every such
+    piece stays; with tests, one that passes none is dissolved as before."""
     normal_reach: int = 2
     """cells around a voxel its tangent plane is fitted over."""
     min_neighbours: int = 8
@@ -267,6 +282,12 @@ class SplitConfig:
 
     def __post_init__(self):
         _at_least_one(self, "min_voxels", "min_piece", "min_patch")
+        if not 0 <= float(self.min_roundness) <= 1:
+            raise ValueError(f"SplitConfig.min_roundness must be in [0, 1], got {self.min_roundness!r}")
+        if not 0 <= float(self.max_shared_outline) <= 1:
+            raise ValueError(f"SplitConfig.max_shared_outline must be a fraction in [0, 1], got {self.max_shared_outline!r}")
+        if float(self.piece_contrast) < 0:
+            raise ValueError(f"SplitConfig.piece_contrast must be >= 0 (CIE76 delta E), got {self.piece_contrast!r}")
         if float(self.edge_jump) < 0:
             raise ValueError(f"SplitConfig.edge_jump must be >= 0 (a fraction of the depth), got {self.edge_jump!r}")
         for name in ("patch_reach", "patch_grow"):

@@ -7,7 +7,11 @@ cluster. A cluster with no crease stays whole. A concave surface of one object (
 patch, not a line: patches (the crease mask's morphological opening) and creases wider than a junction do not
 cut. Where one object stands in front of another, the depth image jumps at the front one's outline (a depth
 edge): the voxels behind such a jump cut as creases do, wherever the surfaces' creases are too faint or too
-wide to cut. The parameters are geomdet.config.SplitConfig's fields.
+wide to cut. A small object beside a larger one loses most of its voxels to the crease band between them, so a
+piece is measured with its share of the crease; one that is small without that share stands apart only if it
+looks like an object of its own (its colour differs from every piece it touches, or it is round and mostly
+bordered by the table), else it is a strip of its neighbour and joins it. The parameters are
+geomdet.config.SplitConfig's fields.
 """
 from __future__ import annotations
 
@@ -126,6 +130,128 @@ def rejoin_unrelated(label: np.ndarray, before: np.ndarray, pairs) -> np.ndarray
     return out
 
 
+def voxel_lab(centroids: np.ndarray, color: np.ndarray, camera) -> np.ndarray:
+    """(N, 3) CIE Lab colour (D65) of each voxel centroid (metres, depth frame) in the colour image (uint8 RGB),
+    sampled at its projection (`camera`: a CameraModel, paper eq. 1); NaN where it falls outside the image."""
+    uv = np.floor(camera.project_to_color(centroids) + 0.5)
+    h, w = color.shape[:2]
+    inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    u, v = np.where(inside, uv[:, 0], 0).astype(np.int64), np.where(inside, uv[:, 1], 0).astype(np.int64)
+    rgb = color[v, u].astype(np.float64) / 255.0
+    rgb = np.where(rgb > 0.04045, ((rgb + 0.055) / 1.055) ** 2.4, rgb / 12.92)
+    xyz = rgb @ np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]]).T
+    xyz /= np.array([0.95047, 1.0, 1.08883])
+    f = np.where(xyz > (6 / 29) ** 3, np.cbrt(xyz), xyz / (3 * (6 / 29) ** 2) + 4 / 29)
+    lab = np.stack([116 * f[:, 1] - 16, 500 * (f[:, 0] - f[:, 1]), 200 * (f[:, 1] - f[:, 2])], axis=1)
+    lab[~inside] = np.nan
+    return lab
+
+
+def adjacent_labels(label: np.ndarray, voxels: VoxelCloud, origin, dense: wp.array,
+                    of: np.ndarray | None = None) -> set[tuple[int, int]]:
+    """Pairs (a, b) of different labels held by two voxels in face-neighbouring cells (6-neighbourhood) of the dense
+    grid (`dense_grid`'s origin cell and cell -> voxel array), a being one of the labels flagged in `of` (a mask
+    over label values; None: every label). Holds both orders where both labels are flagged."""
+    cells = dense.numpy()
+    on = np.flatnonzero(label >= 0)
+    if of is not None:
+        on = on[of[label[on]]]
+    at = np.take(voxels.grid, on, axis=0).astype(np.int64) - np.array([origin[0], origin[1], origin[2]])
+    shape, a = np.array(cells.shape), label[on]
+    codes = []
+    for step in np.array([(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]):
+        there = at + step
+        inside = np.flatnonzero(((there >= 0) & (there < shape)).all(axis=1))
+        other = cells[tuple(there[inside].T)]
+        b = np.where(other >= 0, label[np.maximum(other, 0)], -1)
+        differ = (b >= 0) & (b != a[inside])
+        codes.append(a[inside][differ].astype(np.int64) * len(label) + b[differ])
+    code = np.unique(np.concatenate(codes))
+    return set(zip((code // len(label)).tolist(), (code % len(label)).tolist()))
+
+
+def outline_shared(label: np.ndarray, pieces: np.ndarray, voxels: VoxelCloud, stride: int,
+                   window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """Per label value (an array over them, NaN for labels not in `pieces`): the fraction of the outline of that
+    label's pixels on the `stride` grid of hashed pixels (pairs of 4-neighbouring pixels, one in the piece, one
+    outside) whose outside pixel belongs to another labelled voxel (another piece); the rest is the table,
+    background, an unsplit object or no depth. `window`: (first row, last row, first column, last column) of
+    that grid holding every pixel of the pieces (`pixel_window`), searched alone when given (same result)."""
+    shared = np.full(len(label), np.nan)
+    slot = voxels.pixel_slot[::stride, ::stride]
+    if window is not None:
+        r0, r1, c0, c1 = window
+        slot = slot[max(r0 - 1, 0):r1 + 2, max(c0 - 1, 0):c1 + 2]  # one grid pixel more: the outline's far side
+    pixel = np.append(label, -1)[np.where(slot >= 0, np.append(voxels.slot_voxel, -1)[slot], -1)]
+    want = np.zeros(len(label) + 1, dtype=bool)
+    want[pieces] = True
+    mine = want[pixel]
+    rows, cols = np.flatnonzero(mine.any(axis=1)), np.flatnonzero(mine.any(axis=0))
+    if len(rows) == 0:
+        return shared
+    r0, r1 = max(rows[0] - 1, 0), min(rows[-1] + 2, pixel.shape[0])
+    c0, c1 = max(cols[0] - 1, 0), min(cols[-1] + 2, pixel.shape[1])
+    window = pixel[r0:r1, c0:c1]
+    border = np.zeros(len(label) + 1)
+    touching = np.zeros(len(label) + 1)
+    for a, b in ((window[:, :-1], window[:, 1:]), (window[:-1], window[1:])):
+        for inner, outer in ((a, b), (b, a)):
+            edge = want[inner] & (outer != inner)
+            border += np.bincount(inner[edge], minlength=len(label) + 1)
+            touching += np.bincount(inner[edge & (outer >= 0)], minlength=len(label) + 1)
+    seen = want[:-1] & (border[:-1] > 0)
+    shared[seen] = touching[:-1][seen] / border[:-1][seen]
+    return shared
+
+
+def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved: np.ndarray,
+                  shared: np.ndarray | None, max_shared: float, lab=None, contrast: float = 0.0,
+                  adjacent: set[tuple[int, int]] | None = None, centroids: np.ndarray | None = None,
+                  min_roundness: float = 0.0) -> np.ndarray:
+    """`label` (the pieces after dissolving small ones) with the `saved` pieces of `core` (small by their
+    crease-free voxels, not with their share of the crease, `sized`) restored where they look like objects of
+    their own: less than `max_shared` of their outline borders other pieces (`shared`, per label, from
+    `outline_shared`: a small object beside another is bordered by it only along the contact), or their median
+    Lab colour differs by more than `contrast` (CIE76 delta E) from the core of the piece they were dissolved into
+    and of every piece of `sized` next to them (`adjacent` label pairs). With `centroids` (metres) and
+    `min_roundness`, the outline test holds only for pieces whose second principal spread (standard deviation) is
+    at least that fraction of their first (a banana's cut-off tip is thin). A strip of an object (a bowl's inside,
+    a plate's rim around a box) is mostly bordered by the rest of it and has its colour. `lab`: voxel indices ->
+    their (k, 3) Lab colours (NaN where unknown; `voxel_lab`), or None (no colour test)."""
+    out = label.copy()
+    target = {}
+    for piece in np.flatnonzero(saved).tolist():
+        into = label[core == piece]
+        into = into[into >= 0]
+        if len(into):
+            target[piece] = int(np.bincount(into).argmax())
+    if not target:
+        return out
+    median = {}
+    others = {p: {t} | {q for a, q in (adjacent or ()) if a == p and q != p} for p, t in target.items()}
+    if lab is not None and contrast > 0:
+        wanted = np.zeros(len(core) + 1, dtype=bool)
+        wanted[list(set(target) | set().union(*others.values()))] = True
+        index = np.flatnonzero(wanted[np.where(core >= 0, core, len(core))])
+        colours = lab(index)
+        good = np.isfinite(colours).all(axis=1)
+        index, colours = index[good], colours[good]
+        order = np.argsort(core[index], kind="stable")
+        ids, first = np.unique(core[index][order], return_index=True)
+        median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
+    for piece, t in target.items():
+        alone = shared is not None and max_shared > 0 and shared[piece] < max_shared  # NaN: not seen, not alone
+        if alone and centroids is not None and min_roundness > 0:
+            p = centroids[sized == piece].astype(np.float64)
+            spread = np.linalg.eigvalsh(np.cov(p.T)) if len(p) > 3 else np.zeros(3)
+            alone = spread[2] > 0 and np.sqrt(max(spread[1], 0.0) / spread[2]) >= min_roundness
+        differs = piece in median and all(
+            q not in median or float(np.linalg.norm(median[piece] - median[q])) > contrast for q in others[piece])
+        if alone or differs:
+            out[(sized == piece) & (label == t)] = piece
+    return out
+
+
 def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, index: wp.array, grid: tuple,
                     cfg: SplitConfig, device: str) -> np.ndarray:
     """Crease voxels in concave patches (a bowl's inside): the crease mask opened by cfg.patch_reach cells,
@@ -178,6 +304,19 @@ def pixel_window(lo_cell, hi_cell, leaf: float, intrinsics: Intrinsics, stride: 
     return max(r0, 0), min(r1, rows - 1), max(c0, 0), min(c1, columns - 1)
 
 
+def _pieces_window(voxels: VoxelCloud, label: np.ndarray, pieces: np.ndarray, intrinsics: Intrinsics | None,
+                   stride: int) -> tuple[int, int, int, int] | None:
+    """`pixel_window` of the voxels whose label is flagged in `pieces` (a mask over label values); None without
+    the depth camera's intrinsics or when the box reaches behind the camera."""
+    if intrinsics is None:
+        return None
+    cells = np.take(voxels.grid, np.flatnonzero(pieces[np.maximum(label, 0)] & (label >= 0)), axis=0)
+    if len(cells) == 0:
+        return None
+    return pixel_window(cells.min(axis=0), cells.max(axis=0), voxels.leaf, intrinsics, stride,
+                        voxels.pixel_slot.shape)
+
+
 def _behind_edges(voxels: VoxelCloud, wp_keep: wp.array, depth: np.ndarray, stride: int, jump: float,
                   device: str, window: tuple[int, int, int, int] | None = None) -> wp.array | None:
     """The voxels behind a depth edge (`depth_edge_pairs`' far side) as an int32 mask on the Warp device, by one
@@ -228,7 +367,7 @@ def _join_through(voxels: VoxelCloud, label: np.ndarray, extra: np.ndarray, keep
 def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: SplitConfig, device: str = "cpu",
                    max_dense_cells: int = ClusterConfig.max_dense_cells, grid: tuple | None = None,
                    depth: np.ndarray | None = None, stride: int = 1,
-                   intrinsics: Intrinsics | None = None) -> np.ndarray:
+                   intrinsics: Intrinsics | None = None, lab=None) -> np.ndarray:
     """New component labels (smallest member index; -1 = not kept) after splitting each cluster of `root` at
     concave creases: voxels whose neighbours (within cfg.normal_reach cells) sit more than cfg.crease_depth
     metres (beyond cfg.crease_range metres of depth, times the squared ratio) in front of their tangent plane,
@@ -240,7 +379,11 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     Pieces under cfg.min_piece voxels are dissolved into their neighbours; crease voxels no piece reaches in
     cfg.grow_steps cells join their cluster's largest piece. Pieces connect within `tolerance` metres. `grid`: a
     `dense_grid` holding at least the clusters' voxels (else one is built). The depth camera's `intrinsics`, when
-    given, let the edge search skip the pixels outside the grid box's image (`pixel_window`; same result)."""
+    given, let the edge search skip the pixels outside the grid box's image (`pixel_window`; same result). With
+    cfg.piece_with_crease a piece is measured with its share of the crease; one small without that share stays
+    only if little of its outline borders other pieces (cfg.max_shared_outline) or, given `lab` (voxel indices ->
+    their (k, 3) Lab colours, `voxel_lab`), its colour differs from every piece it touches (cfg.piece_contrast;
+    `keep_separate`)."""
     keep = root >= 0
     n = len(voxels)
     if not keep.any():
@@ -292,10 +435,26 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
         cut |= behind
     else:
         label = link_components(voxels, keep & ~cut, tolerance, grid, device)
-    small = np.bincount(np.compress(label >= 0, label), minlength=n) < cfg.min_piece
-    label[(label >= 0) & small[np.maximum(label, 0)]] = -1
-    if (keep & (label < 0)).any():
-        label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
+    size = np.bincount(np.compress(label >= 0, label), minlength=n)
+    small = size < cfg.min_piece
+    grown, saved, core, share = None, None, None, None
+    tested = cfg.max_shared_outline > 0 or (lab is not None and cfg.piece_contrast > 0)
+    if cfg.piece_with_crease and ((label >= 0) & small[np.maximum(label, 0)]).any():
+        share = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)  # the crease shared out
+        saved = small & (np.bincount(np.compress(share >= 0, share), minlength=n) >= cfg.min_piece)
+        if not tested or not saved.any():
+            small &= ~saved  # measured with their share: no colour test
+            if not small[np.maximum(label, 0)][label >= 0].any():
+                grown = share  # nothing more dissolved: the growth below would repeat this one
+            saved = None
+        else:
+            core = label.copy()  # small by the core: dissolved, then restored where they look like objects
+    if grown is None:
+        label[(label >= 0) & small[np.maximum(label, 0)]] = -1
+        if (keep & (label < 0)).any():
+            label = grow_labels(voxels, label, root, origin, dense, cfg.grow_steps, device)
+    else:
+        label = grown
     lost = np.flatnonzero(keep & (label < 0))
     if len(lost):
         # voxels no piece reached join the largest piece of their cluster, or keep the cluster if none survived
@@ -307,6 +466,14 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
             if size > largest.get(cluster, (0, -1))[0]:
                 largest[cluster] = (size, piece)
         label[lost] = [largest.get(r, (0, r))[1] for r in root[lost].tolist()]
+    if saved is not None:
+        colour = lab is not None and cfg.piece_contrast > 0
+        label = keep_separate(label, core, share, saved,
+                              outline_shared(share, np.flatnonzero(saved), voxels, stride,
+                                             _pieces_window(voxels, share, saved, intrinsics, stride))
+                              if cfg.max_shared_outline > 0 else None, cfg.max_shared_outline, lab, cfg.piece_contrast,
+                              adjacent_labels(share, voxels, origin, dense, saved) if colour else None,
+                              voxels.centroids, cfg.min_roundness)
     if before is not None:
         label = rejoin_unrelated(label, before, lambda: depth_edge_pairs(voxels, keep, depth, stride, cfg.edge_jump))
     return np.where(keep, label, -1).astype(np.int32)
@@ -316,18 +483,22 @@ def split_objects(voxels: VoxelCloud, objects: list[np.ndarray], extents: list[n
                   grid: tuple | None, tolerance: float, cfg: SplitConfig,
                   max_dense_cells: int = ClusterConfig.max_dense_cells, device: str = "cpu",
                   depth: np.ndarray | None = None, stride: int = 1,
-                  intrinsics: Intrinsics | None = None) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+                  intrinsics: Intrinsics | None = None, color: np.ndarray | None = None,
+                  camera=None) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """The stage: split the objects (voxel index arrays; `root`: their cluster label per voxel) of at least
     cfg.min_voxels voxels at creases (and, given the frame's `depth` image hashed every `stride` pixels, at depth
     edges). Returns the objects that stay whole with their extents, and the piece label per voxel (-1
     elsewhere) of those that fell apart, whose pieces go through the filters again. `intrinsics`: the depth
-    camera's, to search for edges only where the objects are (same result, less time)."""
+    camera's, to search for edges only where the objects are (same result, less time). `color` (uint8 RGB) and
+    `camera` (its CameraModel): the frame's colour image, for cfg.piece_contrast."""
     candidates = np.full(len(voxels), -1, dtype=np.int32)
     for c in objects:
         if len(c) >= cfg.min_voxels:
             candidates[c] = root[c]
+    lab = None if color is None or camera is None else (  # sampled only for the pieces the colour test looks at
+        lambda index: voxel_lab(np.take(voxels.centroids, index, axis=0), color, camera))
     pieces = split_clusters(voxels, candidates, tolerance, cfg, device, max_dense_cells, grid, depth, stride,
-                            intrinsics)
+                            intrinsics, lab)
     kept, kept_extents, cut = [], [], np.full(len(voxels), -1, dtype=np.int32)
     for c, e in zip(objects, extents):
         if candidates[c[0]] < 0 or len(np.unique(pieces[c])) == 1:
