@@ -55,11 +55,7 @@ def model_layers(arch: str, n_classes: int) -> tuple:
     """The layer tuple of a classifier architecture (labels.json ``arch``)."""
     from .recognition import models
 
-    if arch == "small":
-        return models.small_layers(n_classes)
-    if arch == "effnet":
-        return models.lite0_backbone_layers() + models.effnet_head_layers(n_classes)
-    raise ValueError(f"unknown classifier architecture {arch!r}")
+    return models.arch_layers(arch, n_classes)
 
 
 def area_weights(start: int, stop: int, n: int, size: int) -> np.ndarray:

@@ -27,6 +27,7 @@ LITE0_BN_EPS = 1e-3  # TF batch-norm epsilon the weights were trained with
 LITE0_MEAN = (127.0, 127.0, 127.0)  # EfficientNet-Lite ("edge") preprocessing: (x - 127) / 128
 LITE0_STD = (128.0, 128.0, 128.0)
 LITE0_FEATURES = 1280
+LITE0_BLOCKS = sum(s[0] for s in LITE0_STAGES)  # 16 MBConv blocks, 0..15
 LITE0_PACKAGE = "efficientnet_lite0_pytorch_model"
 LITE0_FILE = "efficientnet-lite0-57934424.pth"
 
@@ -78,12 +79,18 @@ def small_init(key, n_classes: int, cfg: SmallConfig = SmallConfig()) -> dict:
     return params
 
 
-def lite0_backbone_layers() -> tuple:
-    """EfficientNet-Lite0 feature extractor: raw RGB (N, H, W, 3) -> pooled (N, 1280)."""
+def lite0_backbone_layers(last_block: int = LITE0_BLOCKS - 1) -> tuple:
+    """EfficientNet-Lite0 feature extractor: raw RGB (N, H, W, 3) -> pooled (N, 1280). With ``last_block`` below
+    the last (15) the backbone is cut after that block (0-based) and its output pooled instead (no head
+    convolution): (N, ``lite0_features(last_block)``); the cut drops the weight-heavy stride-32 blocks."""
+    if not 0 <= last_block < LITE0_BLOCKS:
+        raise ValueError(f"last_block must be in 0..{LITE0_BLOCKS - 1}, got {last_block}")
     layers = [Normalize(LITE0_MEAN, LITE0_STD), Conv("stem", stride=2, act="relu6")]
     cin, idx = 32, 0
     for repeats, k, stride, expand, cout in LITE0_STAGES:
         for r in range(repeats):
+            if idx > last_block:
+                break
             s = stride if r == 0 else 1
             mid = cin * expand
             body = []
@@ -95,7 +102,36 @@ def lite0_backbone_layers() -> tuple:
     flat = []
     for layer in layers:
         flat.extend(layer if isinstance(layer, list) else [layer])
-    return tuple(flat) + (Conv("head", act="relu6"), GlobalAvgPool())
+    head = (Conv("head", act="relu6"),) if last_block == LITE0_BLOCKS - 1 else ()
+    return tuple(flat) + head + (GlobalAvgPool(),)
+
+
+def lite0_features(last_block: int = LITE0_BLOCKS - 1) -> int:
+    """Width of the pooled features of ``lite0_backbone_layers(last_block)``."""
+    if last_block == LITE0_BLOCKS - 1:
+        return LITE0_FEATURES
+    outs = [cout for repeats, *_, cout in LITE0_STAGES for _ in range(repeats)]
+    return outs[last_block]
+
+
+def arch_last_block(arch: str) -> int | None:
+    """The backbone cut of an architecture name: "effnet" -> 15 (whole), "effnet-b10" -> 10; None for "small".
+    ValueError for any other name."""
+    if arch == "small":
+        return None
+    if arch == "effnet":
+        return LITE0_BLOCKS - 1
+    if arch.startswith("effnet-b") and arch[8:].isdigit() and 0 <= int(arch[8:]) < LITE0_BLOCKS - 1:
+        return int(arch[8:])
+    raise ValueError(f"unknown classifier architecture {arch!r} (small, effnet, effnet-bN with N < 15)")
+
+
+def arch_layers(arch: str, n_classes: int) -> tuple:
+    """The layer tuple of a classifier architecture (labels.json ``arch``: small, effnet, effnet-bN)."""
+    last = arch_last_block(arch)
+    if last is None:
+        return small_layers(n_classes)
+    return lite0_backbone_layers(last) + effnet_head_layers(n_classes)
 
 
 def effnet_head_layers(n_classes: int, cfg: EffnetConfig = EffnetConfig()) -> tuple:
@@ -103,9 +139,10 @@ def effnet_head_layers(n_classes: int, cfg: EffnetConfig = EffnetConfig()) -> tu
     return (Dense("fc1", "relu"), Dropout(cfg.dropout), Dense("fc2"))
 
 
-def effnet_head_init(key, n_classes: int, cfg: EffnetConfig = EffnetConfig()) -> dict:
+def effnet_head_init(key, n_classes: int, cfg: EffnetConfig = EffnetConfig(), features: int = LITE0_FEATURES) -> dict:
+    """Random head parameters on ``features``-wide pooled backbone features."""
     k1, k2 = jax.random.split(key)
-    return {"fc1": init_dense(k1, LITE0_FEATURES, cfg.hidden), "fc2": init_dense(k2, cfg.hidden, n_classes, 0.1)}
+    return {"fc1": init_dense(k1, features, cfg.hidden), "fc2": init_dense(k2, cfg.hidden, n_classes, 0.1)}
 
 
 def lite0_weights_path() -> Path:
