@@ -114,24 +114,36 @@ def lite0_features(last_block: int = LITE0_BLOCKS - 1) -> int:
     return outs[last_block]
 
 
+LINEAR = "-linear"  # architecture-name suffix: one dense layer on the pooled backbone features
+
+
 def arch_last_block(arch: str) -> int | None:
-    """The backbone cut of an architecture name: "effnet" -> 15 (whole), "effnet-b10" -> 10; None for "small".
-    ValueError for any other name."""
+    """The backbone cut of an architecture name: "effnet" -> 15 (whole), "effnet-b10" or "effnet-b10-linear"
+    -> 10; None for "small". ValueError for any other name."""
     if arch == "small":
         return None
     if arch == "effnet":
         return LITE0_BLOCKS - 1
-    if arch.startswith("effnet-b") and arch[8:].isdigit() and 0 <= int(arch[8:]) < LITE0_BLOCKS - 1:
-        return int(arch[8:])
-    raise ValueError(f"unknown classifier architecture {arch!r} (small, effnet, effnet-bN with N < 15)")
+    cut = arch[:-len(LINEAR)] if arch.endswith(LINEAR) else arch
+    if cut.startswith("effnet-b") and cut[8:].isdigit() and 0 <= int(cut[8:]) < LITE0_BLOCKS - 1:
+        return int(cut[8:])
+    raise ValueError(f"unknown classifier architecture {arch!r} (small, effnet, effnet-bN[-linear] with N < 15)")
+
+
+def linear_head_layers(cfg: EffnetConfig = EffnetConfig()) -> tuple:
+    """One dense layer on the pooled backbone features, which are then the embedding the prototypes live in:
+    frozen ImageNet features the renders never shaped."""
+    return (Dropout(cfg.dropout), Dense("fc"))
 
 
 def arch_layers(arch: str, n_classes: int) -> tuple:
-    """The layer tuple of a classifier architecture (labels.json ``arch``: small, effnet, effnet-bN)."""
+    """The layer tuple of a classifier architecture (labels.json ``arch``: small, effnet, effnet-bN: cut
+    backbone + the effnet head, effnet-bN-linear: cut backbone + ``linear_head_layers``)."""
     last = arch_last_block(arch)
     if last is None:
         return small_layers(n_classes)
-    return lite0_backbone_layers(last) + effnet_head_layers(n_classes)
+    head = linear_head_layers() if arch.endswith(LINEAR) else effnet_head_layers(n_classes)
+    return lite0_backbone_layers(last) + head
 
 
 def effnet_head_layers(n_classes: int, cfg: EffnetConfig = EffnetConfig()) -> tuple:
