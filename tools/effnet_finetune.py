@@ -36,13 +36,16 @@ BATCH = 128
 HEAD = ("fc1", "fc2")
 
 
-def read_pack(pack: Path):
-    """Images (N, S, S, 3) uint8 RGB, labels, groups (0 train, 1 validation; packs merged by hand may add 2: more
-    training crops, 3: held out), class names, extents (metres)."""
+def read_pack(pack: Path, size: int = SIZE):
+    """Images (N, size, size, 3) uint8 RGB (the packed 128 px crops, resized as at run time), labels, groups (0
+    train, 1 validation; packs merged by hand may add 2: more training crops, 3: held out), class names, extents
+    (metres)."""
+    from geomdet.recognition.preprocess import resize
+
     d = np.load(pack / "data.npz")
     jpg, off = d["jpg"], d["off"]
-    imgs = np.stack([cv2.cvtColor(cv2.imdecode(jpg[off[i]:off[i + 1]], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-                     for i in range(len(off) - 1)])
+    imgs = np.stack([resize(cv2.cvtColor(cv2.imdecode(jpg[off[i]:off[i + 1]], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB),
+                            size) for i in range(len(off) - 1)])
     return imgs, d["label"].astype(np.int32), d["group"], [str(c) for c in d["classes"]], d["ext"]
 
 
@@ -136,7 +139,7 @@ def block_of(layer) -> int:
     return int(name.split(".")[0][1:]) if name.startswith("b") and name[1].isdigit() else 99
 
 
-def trunk_session(trunk_layers, params):
+def trunk_session(trunk_layers, params, size: int = SIZE):
     """The frozen lower layers as an onnxruntime function, raw RGB (N, S, S, 3) -> activations NHWC (onnxruntime
     runs them about 20 times faster than XLA on a CPU)."""
     import onnxruntime as ort
@@ -148,7 +151,7 @@ def trunk_session(trunk_layers, params):
     y, _ = b.layers(trunk_layers, b.node("Transpose", ["image"], perm=[0, 3, 1, 2]), "NCHW")
     b.nodes.append(helper.make_node("Transpose", [y], ["acts"], name="acts", perm=[0, 2, 3, 1]))
     graph = helper.make_graph(b.nodes, "trunk", [helper.make_tensor_value_info("image", TensorProto.FLOAT,
-                                                                                ["N", SIZE, SIZE, 3])],
+                                                                                ["N", size, size, 3])],
                               [helper.make_tensor_value_info("acts", TensorProto.FLOAT, None)], initializer=b.inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
     model.ir_version = IR_VERSION
@@ -191,14 +194,17 @@ def train(args) -> None:
     print(jax.devices(), flush=True)
     src, out = Path(args.pack), Path(args.params)
     out.mkdir(parents=True, exist_ok=True)
-    imgs, lab, grp, classes, _ = read_pack(src)
+    imgs, lab, grp, classes, _ = read_pack(src, args.size)
     tr, va, ho = np.flatnonzero((grp == 0) | (grp == 2)), np.flatnonzero(grp == 1), np.flatnonzero(grp == 3)
     if len(tr) < BATCH:
         raise SystemExit(f"{src}: {len(tr)} training crops, fewer than one batch of {BATCH}")
     n_classes = len(classes)
-    layers = models.lite0_backbone_layers() + models.effnet_head_layers(n_classes)
-    backbone = jax.tree_util.tree_map(jnp.asarray, unflatten(np.load(src / "backbone.npz")))
-    params = {**backbone, **models.effnet_head_init(jax.random.PRNGKey(0), n_classes)}
+    layers = models.lite0_backbone_layers(args.last_block) + models.effnet_head_layers(n_classes)
+    kept = {getattr(x, "name", None) for x in _walk(layers)}
+    backbone = jax.tree_util.tree_map(jnp.asarray, {k: v for k, v in unflatten(np.load(src / "backbone.npz")).items()
+                                                    if k in kept})
+    params = {**backbone, **models.effnet_head_init(jax.random.PRNGKey(0), n_classes,
+                                                     features=models.lite0_features(args.last_block))}
 
     def trainable(name):
         if name in ("fc1", "fc2", "head"):
@@ -215,7 +221,7 @@ def train(args) -> None:
     net, feed, views = layers, imgs, None  # feed: what the trained layers get (crops, or cached activations)
     if args.cache_views:
         split = next(i for i, layer in enumerate(layers) if block_of(layer) >= args.from_block)
-        net, trunk = layers[split:], trunk_session(layers[:split], jax.tree_util.tree_map(np.asarray, fp))
+        net, trunk = layers[split:], trunk_session(layers[:split], jax.tree_util.tree_map(np.asarray, fp), args.size)
         feed, views = cache_trunk(trunk, imgs, tr, args.cache_views, CAMERA if args.augment == "camera"
                                   else AugmentConfig())
 
@@ -295,7 +301,8 @@ def train(args) -> None:
             best = (vl + hl, jax.tree_util.tree_map(np.asarray, tp), ep + 1)  # short by a time limit keeps it)
             save(best[1])
         (out / f"{args.tag}.json").write_text(json.dumps({"best_epoch": best[2], "history": hist,
-                                                          "from_block": args.from_block,
+                                                          "from_block": args.from_block, "size": args.size,
+                                                          "last_block": args.last_block,
                                                           "lr_backbone": args.lr_backbone, "augment": args.augment},
                                                          indent=1))
     print("best epoch", best[2], flush=True)
@@ -314,13 +321,14 @@ def finish(args) -> None:
     src = Path(args.params)
     params = unflatten({k: v for part in "ab" for z in [np.load(src / f"{args.tag}_{part}.npz")]
                         for k, v in ((k, z[k]) for k in z.files)})
-    imgs, lab, grp, classes, ext = read_pack(Path(args.pack))
+    imgs, lab, grp, classes, ext = read_pack(Path(args.pack), args.size)
     n_classes = len(classes)
-    layers = models.lite0_backbone_layers() + models.effnet_head_layers(n_classes)
+    arch = "effnet" if args.last_block == models.LITE0_BLOCKS - 1 else f"effnet-b{args.last_block}"
+    layers = models.arch_layers(arch, n_classes)
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 2
     opts.log_severity_level = 3
-    sess = ort.InferenceSession(build_model(layers, params, SIZE, np.zeros((n_classes, 256), np.float32))
+    sess = ort.InferenceSession(build_model(layers, params, args.size, np.zeros((n_classes, 256), np.float32))
                                 .SerializeToString(), opts, providers=["CPUExecutionProvider"])
 
     def run(x):
@@ -345,13 +353,18 @@ def finish(args) -> None:
     probs, cos = np.concatenate(probs), np.concatenate(cos)
     min_cos = calibrate(gate(classes, rule, probs, extents), cos, 0.01)
     rule = OpenSetRule(0.5, min_cos, 0.01, ranges)
-    report = {"arch": "effnet", "recipe": f"tools/effnet_finetune.py pack + train ({args.tag}) + finish",
+    if args.like:  # the size gate of another model directory, so both meet the same gate
+        from geomdet.recognition.modelfile import read
+
+        g = read(args.like)[0].open_set
+        rule = OpenSetRule(g.min_prob, min_cos, g.extent_margin, g.extents, {}, g.dims, g.size_tolerance)
+    report = {"arch": arch, "recipe": f"tools/effnet_finetune.py pack + train ({args.tag}) + finish",
               "min_cosine": float(min_cos), "val_acc": float((run(imgs[va].astype(np.float32))[0].argmax(1)
                                                               == lab[va]).mean())}
     print(report)
-    model = build_model(layers, params, SIZE, protos,
+    model = build_model(layers, params, args.size, protos,
                         doc=f"geomdet effnet classifier (fine-tuned); classes: {', '.join(classes)}")
-    info = ModelInfo("effnet", tuple(classes), SIZE, 0.4, tuple(float(x) for x in models.LITE0_MEAN),
+    info = ModelInfo(arch, tuple(classes), args.size, 0.4, tuple(float(x) for x in models.LITE0_MEAN),
                      tuple(float(x) for x in models.LITE0_STD), rule, training=report)
     write(args.out, info, model.SerializeToString())
     Classifier.load(args.out, threads=2)  # the written directory must load
@@ -487,11 +500,16 @@ def main(argv=None) -> None:
                         "train the upper blocks on those activations (CPU; default 0: augment every step)")
     p.add_argument("--augment", choices=("camera", "paper"), default="camera",
                    help="augment.CAMERA (real camera effects, default) or the paper's set")
+    p.add_argument("--last-block", type=int, default=15, help="last backbone block kept (default 15: all)")
+    p.add_argument("--size", type=int, default=SIZE, help=f"input side, pixels (default {SIZE})")
     p = sub.add_parser("finish", help="PARAMS/TAG_*.npz + PACK -> a model directory (ONNX + labels.json)")
     p.add_argument("pack")
     p.add_argument("params")
     p.add_argument("--tag", required=True)
     p.add_argument("--out", required=True, help="model directory to write")
+    p.add_argument("--last-block", type=int, default=15, help="as trained (default 15: all)")
+    p.add_argument("--size", type=int, default=SIZE, help=f"input side, pixels, as trained (default {SIZE})")
+    p.add_argument("--like", help="model directory whose size gate is copied (default: ranges of the pack)")
     p = sub.add_parser("head", help="PACK -> a model directory: the frozen backbone cut after --last-block, a "
                                     "dense head trained on its pooled features")
     p.add_argument("pack")
