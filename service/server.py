@@ -60,10 +60,11 @@ class ServiceConfig:
     queue: int = 8
     limits: WireLimits = field(default_factory=WireLimits)
     model: str | None = None
-    typical_window_s: float = 10.0
+    typical_window_s: float = 5.0
     """How long (seconds) an answered query's compute time counts in `DetectService.typical_compute_s`: an
     estimate older than this is dropped, so one slow detect (a first compilation) cannot make every later
-    query look too late to compute, with no new answer to correct it."""
+    query look too late to compute, with no new answer to correct it. A busy service answers many queries in
+    this time; an idle one needs no estimate."""
 
 
 class DetectService:
