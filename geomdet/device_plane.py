@@ -17,7 +17,7 @@ import warp as wp
 from .config import PlaneConfig, SupportConfig
 from .kernels import plane_fit as kp
 from .kernels import ransac as kr
-from .proposals.plane import (PlaneFit, Support, candidate, choose_support, distinct_best, fit_plane_lstsq,
+from .proposals.plane import (PlaneFit, Support, best_hypothesis, candidate, choose_support, fit_plane_lstsq,
                               largest_patch, refine_plane, toward_camera)
 from .rows import select, take
 from .warp_arrays import to_warp
@@ -152,14 +152,9 @@ class DevicePlanes:
         the host), as a one-hypothesis table for refine_plane; (None, None, 0) when there is none."""
         s = scores.numpy()[:cfg.num_hypotheses]
         q = planes.numpy()[:cfg.num_hypotheses].astype(np.float64)
-        kept = distinct_best(sample, q, s, cfg.distance_threshold, cfg.num_refined)
-        if not kept:
+        best = best_hypothesis(pts, sample, q, s, cfg.distance_threshold, cfg.num_refined)
+        if best is None:
             return None, None, 0
-        best = kept[0]
-        if len(kept) > 1:
-            counts = (np.abs(pts @ q[kept, :3].T.astype(np.float32) + q[kept, 3].astype(np.float32))
-                      <= cfg.distance_threshold).sum(axis=0)
-            best = kept[int(np.argmax(counts))]
         one = wp.array(q[best:best + 1].astype(np.float32), dtype=wp.vec4, device=self.device)
         return one, wp.array(np.array([max(int(s[best]), 3)], np.int32), device=self.device), 1
 

@@ -109,14 +109,9 @@ def segment_plane(points: np.ndarray, distance_threshold: float = PlaneConfig.di
                                                    float(distance_threshold)], outputs=[planes, scores], device=device)
     s = scores.numpy()[:num_hypotheses]
     q = planes.numpy()[:num_hypotheses].astype(np.float64)
-    kept = distinct_best(sample, q, s, distance_threshold, num_refined)
-    if not kept:
+    best = best_hypothesis(pts, sample, q, s, distance_threshold, num_refined)
+    if best is None:
         return None
-    best = kept[0]
-    if len(kept) > 1:  # each distinct hypothesis counted on every point at once; one needs no count
-        counts = (np.abs(pts @ q[kept, :3].T.astype(np.float32) + q[kept, 3].astype(np.float32))
-                  <= distance_threshold).sum(axis=0)
-        best = kept[int(np.argmax(counts))]
     normal, d = q[best, :3], float(q[best, 3])
     normal, d, inliers = refine_plane(pts, normal, d, distance_threshold, refine_iterations - 1)
     normal, d = toward_camera(normal, d)
@@ -139,6 +134,21 @@ def refine_plane(pts: np.ndarray, normal: np.ndarray, d: float, distance_thresho
             break
         inliers = new
     return normal, d, inliers
+
+
+def best_hypothesis(pts: np.ndarray, sample: np.ndarray, planes: np.ndarray, scores: np.ndarray,
+                    distance_threshold: float, count: int) -> int | None:
+    """segment_plane's choice of the hypothesis to refine (planes (H, 4), sample scores (H,)): of the `count`
+    best distinct ones (`distinct_best`), the one with most inliers among all (N, 3) float32 points `pts`; None
+    when there is none."""
+    kept = distinct_best(sample, planes, scores, distance_threshold, count)
+    if not kept:
+        return None
+    if len(kept) == 1:  # each distinct hypothesis counted on every point at once; one needs no count
+        return kept[0]
+    counts = (np.abs(pts @ planes[kept, :3].T.astype(np.float32) + planes[kept, 3].astype(np.float32))
+              <= distance_threshold).sum(axis=0)
+    return kept[int(np.argmax(counts))]
 
 
 def distinct_best(sample: np.ndarray, planes: np.ndarray, scores: np.ndarray, distance_threshold: float,
