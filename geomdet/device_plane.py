@@ -1,8 +1,8 @@
 """The support plane stage on the device buffers of the single-frame path: each plane's RANSAC hypotheses scored
 and its winner refined to convergence on the device (kernels geomdet.kernels.ransac and .plane_fit: inlier
 tests, float64 sums and a float64 eigensolve per step, in one launch), the host waiting once per plane for the
-inliers; the support rule's patches, footprints and choice are geomdet.proposals.plane's own host functions
-(`candidate`, `largest_patch`, `choose_support`) on those inliers.
+inliers (`DevicePlanes.fitter`, a plane fitter for geomdet.proposals.plane.support_plane); the support rule's
+patches, footprints and choice are that module's own host functions on those inliers.
 
 The same planes and inliers as `geomdet.proposals.plane.support_plane`, to the bit: the same random sample and
 hypotheses, the same float32 inlier test and stopping rule on the device, and the final plane computed on the
@@ -11,14 +11,15 @@ confirming the fixed point; the host goes on refining in the rare case where it 
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import warp as wp
 
-from .config import PlaneConfig, SupportConfig
+from .config import PlaneConfig
 from .kernels import plane_fit as kp
 from .kernels import ransac as kr
-from .proposals.plane import (PlaneFit, Support, best_hypothesis, candidate, choose_support, fit_plane_lstsq,
-                              largest_patch, refine_plane, toward_camera)
+from .proposals.plane import PlaneFit, PlaneFitter, best_hypothesis, fit_plane_lstsq, refine_plane, toward_camera
 from .rows import select, take
 from .warp_arrays import to_warp
 
@@ -105,6 +106,19 @@ class DevicePlanes:
         normal, d = toward_camera(normal, d)
         return PlaneFit(normal=normal, d=d, inliers=inliers)
 
+    def fitter(self, points: np.ndarray, wp_points: wp.array,
+               cfg: PlaneConfig) -> Callable[[np.ndarray], PlaneFitter]:
+        """The `PlaneFitter` maker for geomdet.proposals.plane.support_plane on one frame's (N, 3) voxel centroids
+        `points` (metres), whose device copy is `wp_points`: `fit` on them, or on the workspace rows it is given
+        (uploaded once). Starts the frame's `reset_timing`."""
+        self.reset_timing()
+
+        def make(pts: np.ndarray) -> PlaneFitter:
+            wp_pts = wp_points if pts is points else to_warp(np.ascontiguousarray(pts, dtype=np.float32), wp.vec3,
+                                                             self.device)
+            return lambda active, seed: self.fit(pts, wp_pts, active, cfg, seed)
+        return make
+
     def _hypothesis_buffers(self, count: int) -> tuple[wp.array, wp.array]:
         """Planes and scores of `count` hypotheses padded to whole threads, kept for the next fit: the planes
         zeroed once (the padding is never written, so it stays degenerate)."""
@@ -157,52 +171,3 @@ class DevicePlanes:
             return None, None, 0
         one = wp.array(q[best:best + 1].astype(np.float32), dtype=wp.vec4, device=self.device)
         return one, wp.array(np.array([max(int(s[best]), 3)], np.int32), device=self.device), 1
-
-
-def device_support_plane(planes: DevicePlanes, points: np.ndarray, wp_points: wp.array, pixels: np.ndarray,
-                         in_workspace: np.ndarray, min_height: float, max_height: float, leaf: float,
-                         ransac: PlaneConfig, cfg: SupportConfig) -> Support | None:
-    """geomdet.proposals.plane.support_plane with each plane fitted on the device (`planes`): (N, 3) voxel
-    centroids `points` (metres; `wp_points` the same on the device), `pixels` per voxel, the workspace mask;
-    the same Support."""
-    planes.reset_timing()
-    ws = np.flatnonzero(in_workspace)
-    everywhere = len(ws) == len(points)
-    pts = points if everywhere else take(points, ws)
-    wp_pts = wp_points if everywhere else to_warp(np.ascontiguousarray(pts, dtype=np.float32), wp.vec3,
-                                                  planes.device)
-    px = pixels if everywhere else np.take(pixels, ws)
-    if cfg.rule:
-        found, qualified = find_support(planes, pts, wp_pts, px, min_height, max_height, leaf, cfg, ransac)
-        if found is None:
-            return None
-        fit, footprint = found.fit, found.footprint
-    else:
-        fit = planes.fit(pts, wp_pts, np.ones(len(pts), bool), ransac, ransac.seed)
-        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
-            return None
-        footprint = largest_patch(pts, fit, cfg.footprint_cell, max_cells=cfg.max_footprint_cells)[1]
-        qualified = True
-    inliers = np.zeros(len(points), dtype=bool)
-    inliers[np.compress(fit.inliers, ws)] = True
-    return Support(PlaneFit(fit.normal, fit.d, inliers), footprint, qualified)
-
-
-def find_support(planes: DevicePlanes, points: np.ndarray, wp_points: wp.array, pixels: np.ndarray,
-                 min_height: float, max_height: float, leaf: float, cfg: SupportConfig, ransac: PlaneConfig):
-    """geomdet.proposals.plane.find_support with each plane fitted on the device among the points no earlier
-    plane claimed: (the support candidate or None, whether it qualified)."""
-    remaining = np.ones(len(points), dtype=bool)
-    found = []
-    for k in range(cfg.max_planes):
-        if int(remaining.sum()) < cfg.min_plane_points:
-            break
-        fit = planes.fit(points, wp_points, remaining, ransac, ransac.seed + k)
-        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
-            break
-        bridge = ~remaining & (np.abs(fit.height(points)) <= ransac.distance_threshold) if found else None
-        c = candidate(points, pixels, fit, min_height, max_height, cfg.footprint_cell, leaf, cfg.base_band, bridge,
-                      cfg.max_footprint_cells)
-        found.append(c)
-        remaining &= ~fit.inliers
-    return choose_support(found, points, cfg, max_height)

@@ -9,7 +9,7 @@ import warp as wp
 
 from .config import ProposalConfig
 from .device_path import DeviceVoxelCloud, FrameVoxels
-from .device_plane import DevicePlanes, device_support_plane
+from .device_plane import DevicePlanes
 from .device_stages import BandStage, DeviceHoles, device_object_pixels, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
@@ -127,11 +127,9 @@ class Pipeline:
             return timer.empty(frame, None, "no valid depth in range")
         points = voxels.centroids
         in_ws = workspace_mask(points, cfg.workspace)
-        if isinstance(voxels, DeviceVoxelCloud):  # each plane fitted on the voxels the device holds
-            support = device_support_plane(self._planes, points, voxels.wp_centroids, voxels.counts, in_ws, floor,
-                                           top, leaf, cfg.plane, cfg.support)
-        else:
-            support = support_plane(points, voxels.counts, in_ws, floor, top, leaf, cfg.plane, cfg.support, device)
+        fitter = (self._planes.fitter(points, voxels.wp_centroids, cfg.plane)  # on the voxels the device holds
+                  if isinstance(voxels, DeviceVoxelCloud) else None)
+        support = support_plane(points, voxels.counts, in_ws, floor, top, leaf, cfg.plane, cfg.support, device, fitter)
         timer.lap("plane")
         if support is None:
             return timer.empty(frame, None, "no supporting plane found")

@@ -616,7 +616,7 @@ def test_device_support_plane_equals_host(check_frame, device, variant):
     from dataclasses import replace
 
     from geomdet.config import WorkspaceConfig
-    from geomdet.device_plane import DevicePlanes, device_support_plane
+    from geomdet.device_plane import DevicePlanes
 
     cfg = {"paper": ProposalConfig.paper(), "num_refined": ProposalConfig.from_dict({"plane": {"num_refined": 4}})
            }.get(variant, ProposalConfig())
@@ -632,8 +632,8 @@ def test_device_support_plane_equals_host(check_frame, device, variant):
     for seed in (0, 3):
         ransac = replace(cfg.plane, seed=seed)
         ref = support_plane(v.centroids, v.counts, ws, floor, top, leaf, ransac, cfg.support, "cpu")
-        ours = device_support_plane(planes, v.centroids, v.wp_centroids, v.counts, ws, floor, top, leaf, ransac,
-                                    cfg.support)
+        ours = support_plane(v.centroids, v.counts, ws, floor, top, leaf, ransac, cfg.support, device,
+                             planes.fitter(v.centroids, v.wp_centroids, ransac))
         assert ref is not None
         assert_same_support(ours, ref)
 

@@ -48,7 +48,7 @@ times = {"old (1 hypothesis, 1 refinement)": [], "new (16 distinct, to convergen
 for _ in range(args.repeat):
     for a, k in captured:
         for name, cfg in zip(times, (old, base)):
-            a2 = list(a)
+            a2 = list(a[:8])  # without the captured plane fitter, which holds the pipeline's own PlaneConfig
             a2[6] = cfg
             t = time.perf_counter()
             orig(*a2, **k)

@@ -42,6 +42,7 @@ the paper), the dominant plane is the table.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 from dataclasses import dataclass
 
@@ -301,29 +302,50 @@ def fit_plane(points: np.ndarray, cfg: PlaneConfig, seed: int, device: str) -> P
                          seed, device, cfg.num_refined)
 
 
+PlaneFitter = Callable[[np.ndarray, int], PlaneFit | None]
+"""fit(active, seed): the dominant plane among the `active` rows of one set of points (`fit_plane` on those rows),
+its inliers over all the rows; None when no plane can be formed."""
+
+
+def host_fitter(cfg: PlaneConfig, device: str = "cpu") -> Callable[[np.ndarray], PlaneFitter]:
+    """The `PlaneFitter` maker of the host path: for (N, 3) points, `fit_plane` on the active rows."""
+    def make(points: np.ndarray) -> PlaneFitter:
+        def fit(active: np.ndarray, seed: int) -> PlaneFit | None:
+            idx = np.flatnonzero(active)
+            if len(idx) == len(points):
+                return fit_plane(points, cfg, seed, device)
+            sub = fit_plane(take(points, idx), cfg, seed, device)
+            if sub is None:
+                return None
+            full = np.zeros(len(points), dtype=bool)
+            full[np.compress(sub.inliers, idx)] = True
+            return PlaneFit(sub.normal, sub.d, full)
+        return fit
+    return make
+
+
 def find_support(points: np.ndarray, pixels: np.ndarray, min_height: float, max_height: float, leaf: float,
-                 cfg: SupportConfig, ransac: PlaneConfig,
-                 device: str = "cpu") -> tuple[SupportCandidate | None, bool]:
+                 cfg: SupportConfig, ransac: PlaneConfig, device: str = "cpu",
+                 fit: PlaneFitter | None = None) -> tuple[SupportCandidate | None, bool]:
     """The supporting plane of (N, 3) voxel centroids (metres; `pixels` per voxel) by the rule in this module's
     docstring, and whether it qualified (has objects on it); the height band is (min_height, max_height]
-    metres. Planes are extracted in turn by `segment_plane`, each among the points that are no earlier plane's
-    inliers; where a plane crosses an earlier one, the points they share still connect its patches."""
+    metres. Planes are extracted in turn by `fit` (default: `host_fitter`), each among the points that are no
+    earlier plane's inliers; where a plane crosses an earlier one, the points they share still connect its
+    patches."""
+    fit = fit or host_fitter(ransac, device)(points)
     remaining = np.ones(len(points), dtype=bool)
     found: list[SupportCandidate] = []
     for k in range(cfg.max_planes):
-        idx = np.flatnonzero(remaining)
-        if len(idx) < cfg.min_plane_points:
+        if int(remaining.sum()) < cfg.min_plane_points:
             break
-        fit = fit_plane(take(points, idx) if found else points, ransac, ransac.seed + k, device)
-        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
+        plane = fit(remaining, ransac.seed + k)
+        if plane is None or plane.inliers.sum() < cfg.min_plane_points:
             break
-        full = np.zeros(len(points), dtype=bool)
-        full[np.compress(fit.inliers, idx)] = True
-        bridge = ~remaining & (np.abs(fit.height(points)) <= ransac.distance_threshold) if found else None
-        c = candidate(points, pixels, PlaneFit(fit.normal, fit.d, full), min_height, max_height, cfg.footprint_cell,
-                      leaf, cfg.base_band, bridge, cfg.max_footprint_cells)
+        bridge = ~remaining & (np.abs(plane.height(points)) <= ransac.distance_threshold) if found else None
+        c = candidate(points, pixels, plane, min_height, max_height, cfg.footprint_cell, leaf, cfg.base_band, bridge,
+                      cfg.max_footprint_cells)
         found.append(c)
-        remaining &= ~full
+        remaining &= ~plane.inliers
     return choose_support(found, points, cfg, max_height)
 
 
@@ -428,23 +450,28 @@ class Support:
 
 def support_plane(points: np.ndarray, pixels: np.ndarray, in_workspace: np.ndarray, min_height: float,
                   max_height: float, leaf: float, ransac: PlaneConfig, cfg: SupportConfig,
-                  device: str = "cpu") -> Support | None:
+                  device: str = "cpu", fitter: Callable[[np.ndarray], PlaneFitter] | None = None) -> Support | None:
     """The stage: the supporting plane among the workspace's voxels (centroids `points`, metres; `pixels` per
-    voxel), by the support rule (`find_support`) or, without it, the dominant plane; None when there is none."""
+    voxel), by the support rule (`find_support`) or, without it, the dominant plane; None when there is none.
+    `fitter` makes the plane fitter for the workspace's points (default `host_fitter`; the device path's fits
+    on the voxels it holds, geomdet.device_plane)."""
     ws = np.flatnonzero(in_workspace)
+    everywhere = len(ws) == len(points)
+    pts = points if everywhere else take(points, ws)
+    fit = (fitter or host_fitter(ransac, device))(pts)
     if cfg.rule:
-        found, qualified = find_support(take(points, ws), np.take(pixels, ws), min_height, max_height, leaf, cfg,
-                                        ransac, device)
+        found, qualified = find_support(pts, pixels if everywhere else np.take(pixels, ws), min_height, max_height,
+                                        leaf, cfg, ransac, device, fit)
         if found is None:
             return None
-        fit, footprint = found.fit, found.footprint
+        plane, footprint = found.fit, found.footprint
     else:
-        fit = fit_plane(take(points, ws), ransac, ransac.seed, device)
-        if fit is None or fit.inliers.sum() < cfg.min_plane_points:
+        plane = fit(np.ones(len(pts), dtype=bool), ransac.seed)
+        if plane is None or plane.inliers.sum() < cfg.min_plane_points:
             return None
         # for the filters, if they are on
-        footprint = largest_patch(take(points, ws), fit, cfg.footprint_cell, max_cells=cfg.max_footprint_cells)[1]
+        footprint = largest_patch(pts, plane, cfg.footprint_cell, max_cells=cfg.max_footprint_cells)[1]
         qualified = True
     inliers = np.zeros(len(points), dtype=bool)
-    inliers[np.compress(fit.inliers, ws)] = True
-    return Support(PlaneFit(fit.normal, fit.d, inliers), footprint, qualified)
+    inliers[np.compress(plane.inliers, ws)] = True
+    return Support(PlaneFit(plane.normal, plane.d, inliers), footprint, qualified)
