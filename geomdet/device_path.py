@@ -41,9 +41,9 @@ class DeviceWork:
         self._waiting = 0
         self._local = threading.local()
 
-    def held(self) -> bool:
-        """Whether this thread shares the devices now."""
-        return getattr(self._local, "depth", 0) > 0
+    def held(self) -> int:
+        """How deeply this thread shares the devices now (0: not)."""
+        return getattr(self._local, "depth", 0)
 
     def _wait(self, busy, what: str) -> None:
         deadline = time.monotonic() + CAPTURE_WAIT_S
@@ -132,11 +132,14 @@ class FrameVoxels:
     on CUDA devices); where capture fails the launches run one by one (`graph_error` says why).
     After each call `device_ms` is the device time of the frame's launches (CUDA events; None on the CPU).
 
-    On a GPU the launches and the copies run on a stream of the instance's own, so that pipelines in several
-    threads (the service's workers) do not wait on each other's frames. A capture holds `work` exclusively
-    (no other thread's device work runs meanwhile); `Pipeline.detect` calls `prepare` (which captures, if
-    needed, before the frame) and then shares `work` for the frame. A call that needs a new graph while its
-    thread shares `work` launches directly, and the next `prepare` captures.
+    Every device operation (allocations and frees included) runs inside `work`: a frame's shared, a capture's
+    exclusive. Warp's current stream and its capture state belong to a device, not to a thread, so a frame
+    uses the device's current stream (never switching it: another thread's frame would follow the switch) and
+    only a capture, holding `work` exclusively, makes this instance's own stream current and captures on it;
+    a buffer allocated or freed by another thread during a capture would go to the capturing stream or to the
+    legacy stream, which may not depend on it (CUDA error 906). `Pipeline.detect` calls `prepare` (which
+    captures, if needed, before the frame) and then shares `work` for the frame. A call that needs a new graph
+    while its thread shares `work` launches directly, and the next `prepare` captures.
     """
 
     work = DeviceWork()  # one for the process: Warp's stream and capture state are per device, not per thread
@@ -152,23 +155,24 @@ class FrameVoxels:
         self._params = None
         self._graph = None
         self._fallback: VoxelHasher | None = None
-        self._stream = wp.Stream(self.device) if self._cuda else None
+        self._stream: wp.Stream | None = None  # the capture's, made inside the exclusive device work
 
     def __call__(self, depth, intrinsics: Intrinsics, leaf: float, min_depth: float = VoxelConfig.min_depth,
                  max_depth: float = VoxelConfig.max_depth, stride: int = 1) -> VoxelCloud:
         """Downsample a (H, W) metres depth image (numpy, or a float32 Warp array on this device: no upload) to
         one centroid per occupied leaf-sized voxel (metres), in first-pixel order."""
         self.prepare(tuple(depth.shape), intrinsics, leaf, min_depth, max_depth, stride)
-        with self.work.shared(), self._on_stream():
+        with self.work.shared():
             self._load(depth)
             start = end = None
             if self._cuda:
+                stream = wp.get_stream(self.device)
                 start, end = wp.Event(self.device, enable_timing=True), wp.Event(self.device, enable_timing=True)
-                self._stream.record_event(start)
+                stream.record_event(start)
             self._replay()
             if end is not None:
-                self._stream.record_event(end)
-            n, overflow = (int(x) for x in self._n_keys.numpy())  # the frame's one wait (this stream's)
+                stream.record_event(end)
+            n, overflow = (int(x) for x in self._n_keys.numpy())  # the frame's one wait
         self.device_ms = wp.get_event_elapsed_time(start, end) if end is not None else None
         if overflow:  # a probe run past MAX_PROBES: the growing table of the host path takes the frame
             if self._fallback is None:
@@ -177,7 +181,7 @@ class FrameVoxels:
                 return self._fallback(np.asarray(depth.numpy() if isinstance(depth, wp.array) else depth),
                                       intrinsics, leaf, min_depth, max_depth, stride)
         copy = (lambda a: a.numpy()) if self._cuda else (lambda a: np.array(a.numpy()))  # host buffers get reused
-        with self.work.shared(), self._on_stream():
+        with self.work.shared():
             return DeviceVoxelCloud(
                 centroids=copy(self._centroids[:n]).reshape(-1, 3), counts=copy(self._counts[:n]),
                 grid=copy(self._grid[:n]).reshape(-1, 3), leaf=float(leaf), wp_centroids=self._centroids[:n],
@@ -188,12 +192,13 @@ class FrameVoxels:
                 max_depth: float = VoxelConfig.max_depth, stride: int = 1) -> None:
         """Buffers and, with graphs, the captured launch sequence for frames of this (H, W) shape and these
         parameters (the arguments of a call), before a frame shares `work`: a capture waits for the other
-        threads' frames in flight."""
-        self._configure(tuple(shape), intrinsics, leaf, min_depth, max_depth, stride)
-        if not self.graphs or self._graph is not None or self.work.held():
-            return
-        with self.work.shared(), self._on_stream():  # first-use allocations (the sort scratch) before the capture
-            self._depth.zero_()
+        threads' frames in flight. Buffers are made and freed inside the shared device work, never beside
+        another thread's capture."""
+        with self.work.shared():
+            self._configure(tuple(shape), intrinsics, leaf, min_depth, max_depth, stride)
+            if not self.graphs or self._graph is not None or self.work.held() > 1:
+                return
+            self._depth.zero_()  # first-use allocations (the sort scratch) before the capture
             self._launches()
         try:
             with self.work.exclusive(), self._on_stream(), wp.ScopedCapture(device=self.device,
@@ -206,8 +211,13 @@ class FrameVoxels:
             self.graphs, self.graph_error = False, f"{type(e).__name__}: {e}"
 
     def _on_stream(self):
-        """This instance's stream as the device's current one (on a GPU)."""
-        return wp.ScopedStream(self._stream) if self._cuda else contextlib.nullcontext()
+        """This instance's stream as the device's current one (on a GPU): only inside `work.exclusive()`, where no
+        other thread's device work runs to follow it there."""
+        if not self._cuda:
+            return contextlib.nullcontext()
+        if self._stream is None:
+            self._stream = wp.Stream(self.device)
+        return wp.ScopedStream(self._stream)
 
     def _configure(self, shape: tuple, intrinsics: Intrinsics, leaf: float, min_depth: float, max_depth: float,
                    stride: int) -> None:
@@ -272,7 +282,7 @@ class FrameVoxels:
         if self._graph is None:  # no graphs, a failed capture, or none yet inside a frame's shared work
             self._launches()
             return
-        wp.capture_launch(self._graph, stream=self._stream)
+        wp.capture_launch(self._graph)  # on the device's current stream, where the frame's other work goes
 
     def _launches(self) -> None:
         """Hash every valid pixel, then list the voxels in first-pixel order: on the CPU by their insertion rank

@@ -449,6 +449,40 @@ def test_device_work_capture_excludes_frames(monkeypatch):
         pass
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_frame_voxels_buffers_change_only_inside_the_shared_work(samples, device):
+    """A new frame layout frees the old buffers and makes new ones: `prepare` does it only inside the shared
+    device work, so never while another thread captures (on a GPU a buffer freed beside a capture broke it:
+    CUDA error 906, and one allocated went to the capturing stream). Held exclusively, the layout stays; once
+    released, the new one comes and its voxels are VoxelHasher's."""
+    import threading
+    import time
+
+    frame = load_png_pair(samples / "learn0-color.png", samples / "learn0-depth.png",
+                          CameraModel.load(samples / "camera.json"))
+    half = half_frame(frame)
+    fv = FrameVoxels(device, graphs=True)
+    fv(frame.depth, frame.camera.depth, 0.01)
+    old, done = fv._centroids, threading.Event()
+
+    def other_thread():
+        fv.prepare(half.depth.shape, half.camera.depth, 0.01)
+        done.set()
+
+    with FrameVoxels.work.exclusive():
+        t = threading.Thread(target=other_thread)
+        t.start()
+        time.sleep(0.3)
+        assert not done.is_set() and fv._centroids is old and fv._layout[0] == frame.depth.shape
+    t.join(60)
+    assert done.is_set() and fv._layout[0] == half.depth.shape
+    ours = fv(half.depth, half.camera.depth, 0.01)
+    ref = VoxelHasher(device)(half.depth, half.camera.depth, 0.01)
+    np.testing.assert_array_equal(ours.grid, ref.grid)
+    np.testing.assert_array_equal(ours.counts, ref.counts)
+    assert fv.graphs and fv.graph_error is None
+
+
 def half_frame(f):
     """A frame at half resolution (every other depth pixel, intrinsics halved; no colour)."""
     i = f.camera.depth
