@@ -7,6 +7,7 @@ import time
 import numpy as np
 import warp as wp
 
+from .camera import CameraModel
 from .config import ProposalConfig
 from .device_path import DeviceVoxelCloud, FrameVoxels
 from .device_plane import DevicePlanes
@@ -26,6 +27,7 @@ from .proposals.workspace import workspace_mask
 from .recognition.classifier import classify_objects
 from .recognition.glue import glue_recognised
 from .result import Detection, Plane
+from .warmup import camera_for, warmup_frame
 
 __all__ = ["Pipeline", "ProposalConfig", "preload"]
 
@@ -95,12 +97,17 @@ class Pipeline:
         None where not measured (the CPU, a frame that ended early)."""
         return {"voxels": self.voxel_device_ms, "plane": self._planes.device_ms, "cluster": self._cluster_device_ms}
 
-    def warmup(self, image_shape: tuple[int, int] = (480, 640)) -> None:
-        """Preload the kernels for this pipeline's device; a classifier on the GPU also compiles its batch shapes
-        for colour images of ``image_shape`` (rows, columns; pixels), which takes seconds that no frame should wait."""
+    def warmup(self, image_shape: tuple[int, int] = (480, 640), camera: CameraModel | None = None) -> None:
+        """Pay every first-time cost before the first real frame: the kernels loaded, a classifier on the GPU
+        compiled for its batch shapes, then one full detect (this pipeline's stages, graph capture and
+        classifier) on a synthetic tabletop frame (geomdet.warmup) of ``camera``'s sizes, or without one of a
+        registered camera of ``image_shape`` (rows, columns; pixels). On a GPU these take seconds that no
+        frame should wait."""
+        camera = camera if camera is not None else camera_for(image_shape)
         preload(self.device)
         if hasattr(self.classifier, "warmup"):
-            self.classifier.warmup(image_shape)
+            self.classifier.warmup((camera.color.height, camera.color.width))
+        self.detect(warmup_frame(camera))
 
     def detect(self, frame: Frame) -> Detection:
         """Find the objects standing on the supporting plane of one frame."""

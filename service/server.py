@@ -584,8 +584,8 @@ def threads_per_worker(n: int) -> int:
 def build_pipelines(n: int, device: str, model: str | None, config=None, threads: int | None = None,
                     calibration: CameraModel | None = None) -> list:
     """n warmed-up pipelines on ``device`` with ProposalConfig ``config`` (None: defaults) sharing one classifier
-    (or none) with ``threads`` onnxruntime threads (None: the CPU cores split between the workers), warmed up for
-    the colour images of ``calibration`` (None: 640x480). Raises ValueError/ImportError with a message for the
+    (or none) with ``threads`` onnxruntime threads (None: the CPU cores split between the workers), each warmed up
+    by a detect on a synthetic frame of ``calibration``'s sizes (None: 640x480). Raises ValueError/ImportError with a message for the
     user."""
     from geomdet.pipeline import Pipeline, ProposalConfig
 
@@ -596,8 +596,8 @@ def build_pipelines(n: int, device: str, model: str | None, config=None, threads
         pipelines = [Pipeline(config, device=device, classifier=classifier) for _ in range(n)]
     except Exception as e:  # Warp raises plain exceptions for unknown or unavailable devices
         raise ValueError(f"cannot use device {device!r}: {e}") from None
-    color = calibration.color if calibration is not None else None
-    pipelines[0].warmup((color.height, color.width) if color is not None else (480, 640))
+    for pipeline in pipelines:  # each its own first detect (voxel graph, buffers) before any client's
+        pipeline.warmup(camera=calibration)
     return pipelines
 
 

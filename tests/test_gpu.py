@@ -612,6 +612,31 @@ def test_pipeline_warmup_compiles_the_device_classifier(frame):
     assert dev._packed._cache_size() == compiled
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_pipeline_warmup_runs_a_full_detect_first(samples, device):
+    """After `Pipeline.warmup(camera=...)` the device path has its voxel graph for the camera's frames and the
+    first real detect (classifier included) takes no longer than 3x the median of the later ones: no client's
+    frame pays the graph capture, the kernel loads or the classifier's compile (on cuda:0 the first detect
+    without it took seconds and put the service's time estimate over its clients' waits)."""
+    import time
+
+    from geomdet.recognition import Classifier
+
+    cam = CameraModel.load(samples / "camera.json")
+    f = load_png_pair(samples / "learn12-color.png", samples / "learn12-depth.png", cam)
+    pipe = Pipeline(device=device, classifier=Classifier.load("default"), voxels=FrameVoxels(device, graphs=True))
+    pipe.warmup(camera=cam)
+    assert pipe._hasher._graph is not None and pipe._hasher._layout[0] == cam.depth.shape
+    times, objects = [], []
+    for _ in range(6):
+        t0 = time.perf_counter()
+        det = pipe.detect(f)
+        times.append(time.perf_counter() - t0)
+        objects.append([o.to_dict() for o in det.objects])
+    assert objects[0] and all(o == objects[0] for o in objects)
+    assert times[0] <= 3 * np.median(times[1:]), f"first {times[0] * 1e3:.1f} ms, later {np.array(times[1:]) * 1e3}"
+
+
 def test_device_classifier_uses_the_models_prototypes(frame):
     """For a model with several prototypes per class (the shipped effnet), the device path's cosine is the
     nearest-prototype cosine of its own features, as on the host path, and the graph's own is kept beside it."""
