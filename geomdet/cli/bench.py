@@ -34,6 +34,9 @@ def add_arguments(p):
     p.add_argument("--batch", type=batch_sizes, default=[],
                    help="also time batches of this many frames (the bundled ones repeated): the Pipeline frame by frame "
                         "for the first size, geomdet.batch for each of a comma-separated list, e.g. 8,64,256")
+    p.add_argument("--profile", type=int, default=0, metavar="PASSES",
+                   help="also run the pipeline this many passes over the frames under cProfile and report where the "
+                        "host time goes (functions by own and cumulative ms per frame)")
     p.add_argument("--no-open3d", action="store_true", help="skip the Open3D baseline")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     p.add_argument("--plot", help="write a bar chart of the stage medians to this PNG")
@@ -164,6 +167,10 @@ def run(args) -> int:
         result["device_cluster_ms"] = med(device_cluster_ms)
         result["device_plane_ms"] = med(device_plane_ms)
         result["planes_host_refined"] = host_refined
+        device_of = {"voxels": result["device_voxels_ms"], "plane": result["device_plane_ms"],
+                     "cluster": result["device_cluster_ms"]}
+        result["stage_host_ms"] = {s: (result["geomdet_ms"][s] - d if d is not None and result["geomdet_ms"][s]
+                                       else None) for s, d in device_of.items()}  # wall less device time
         result["classify_parts_ms"] = ({k: med(v) for k, v in classify_parts.items()}
                                        if classify_parts["wait"] else None)
         result["voxel_graph"] = getattr(pipe._hasher, "graphs", None)
@@ -185,6 +192,8 @@ def run(args) -> int:
         result["batch_paper"] = [bench_batch_proposals(repeat_frames(frames, n), cfg, args.device, max(5, args.repeat))
                                  for n in tqdm(args.batch, desc="batches", unit="size", file=sys.stderr,
                                                disable=args.json)]
+    if args.profile > 0:
+        result["host_profile"] = host_profile(pipe, frames, args.profile)
     if args.plot:
         plot(result, args.plot)
     if args.json:
@@ -217,10 +226,21 @@ def run(args) -> int:
               f"({result['planes_host_refined']} refined further on the host); "
               f"band + clusters + records: {ms(result['device_cluster_ms'])} ms device time; "
               f"classifier: {result['classifier']}")
+        split = ", ".join(f"{s} {v:.2f}" for s, v in result["stage_host_ms"].items() if v is not None)
+        if split:
+            print(f"host time and waits of the stages with device time (wall less device, ms): {split}")
         if result["classify_parts_ms"]:
             c = result["classify_parts_ms"]
             print(f"device classifier per frame: host preparation {c['prepare']:.3f} ms, dispatch (uploads, "
                   f"launch) {c['dispatch']:.3f} ms, wait for the scores {c['wait']:.3f} ms (medians)")
+    if args.profile > 0:
+        print(f"host profile on {pipe.device} (cProfile, {args.profile} passes; ms per frame, profiler overhead "
+              f"included): own time, cumulative time, calls per frame")
+        for r in result["host_profile"]["own"]:
+            print(f"  {r['own_ms']:7.3f} {r['cum_ms']:7.3f} {r['calls']:6.1f}  {r['function']}")
+        print("  geomdet functions by cumulative time:")
+        for r in result["host_profile"]["geomdet"]:
+            print(f"  {r['own_ms']:7.3f} {r['cum_ms']:7.3f} {r['calls']:6.1f}  {r['function']}")
     print(f"geomdet {result['geomdet_fps']:.0f} frames/s, {result['objects_per_frame']:.0f} objects/frame median"
           + (f"; open3d {result['open3d_objects_per_frame']:.0f}" if not args.no_open3d else ""))
     if args.batch:
@@ -233,6 +253,28 @@ def run(args) -> int:
         for b in result["batch_paper"]:
             print(f"{b['size']:6d} {b['ms']:9.2f} {b['fps']:9.0f}   {b['device_ms']:9.2f} {b['device_fps']:9.0f}")
     return 0
+
+
+def host_profile(pipe, frames: list[Frame], passes: int, top: int = 25) -> dict:
+    """Where a frame's host time goes: `pipe.detect` over the frames `passes` times under cProfile; the
+    functions with the most own time and the geomdet functions with the most cumulative time, each with its own
+    and cumulative ms and calls per frame (the profiler's overhead included: read shares, not totals)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(passes):
+        for f in frames:
+            pipe.detect(f)
+    prof.disable()
+    n = passes * len(frames)
+    rows = [{"function": f"{'/'.join(Path(file).parts[-2:])}:{line}({name})", "calls": nc / n,
+             "own_ms": tt * 1e3 / n, "cum_ms": ct * 1e3 / n, "geomdet": "geomdet" in Path(file).parts}
+            for (file, line, name), (_, nc, tt, ct, _) in pstats.Stats(prof).stats.items()]
+    strip = lambda r: {k: v for k, v in r.items() if k != "geomdet"}
+    return {"own": [strip(r) for r in sorted(rows, key=lambda r: -r["own_ms"])[:top]],
+            "geomdet": [strip(r) for r in sorted((r for r in rows if r["geomdet"]), key=lambda r: -r["cum_ms"])[:top]]}
 
 
 def host_baseline(pipe, cfg, frames: list[Frame], device_path: bool = False):
