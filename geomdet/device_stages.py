@@ -284,48 +284,80 @@ class DeviceHoles:
         return listed[:, 0], listed[:, 1], listed[:, 2]
 
 
-def device_object_pixels(voxels: DeviceVoxelCloud, camera: CameraModel, clusters: list[np.ndarray],
-                         min_depth: float, max_depth: float, device: str, holes: DeviceHoles | None = None,
-                         masks: MaskConfig | None = None, depth: np.ndarray | None = None) -> ObjectPixels:
-    """geomdet.proposals.objects.object_pixels on the frame's depth image already on the device (no second
-    upload): the pixel regions painted there from the clusters' boxes, the label image and the per-object
-    accumulators initialised there; uploads the voxel -> object map and the boxes, downloads the label image
-    and K records. With `holes` and `masks` (fill_holes on), also fill_object_holes: the hole pixels found on
-    the device (DeviceHoles), measured with their objects on the host (masks.add_pixels; `depth`: the frame's
-    depth image, metres)."""
-    k = len(clusters)
-    kk = max(k, 1)
-    h, w = voxels.wp_depth.shape
-    boxes = _pixel_regions(voxels, clusters, camera, w, h)
-    region = wp.zeros((h, w), dtype=wp.uint8, device=device)
-    if k:
-        wp.launch(ks.paint_boxes, dim=(k, h), inputs=[to_warp(boxes.astype(np.int32), wp.int32, device)],
-                  outputs=[region], device=device)
-    u0, u1 = (int(boxes[:, 0].min()), int(boxes[:, 1].max())) if k else (0, 0)
-    v0, v1 = (int(boxes[:, 2].min()), int(boxes[:, 3].max())) if k else (0, 0)
-    labels = wp.zeros((h, w), dtype=wp.uint16, device=device)
-    counts = wp.zeros(kk, dtype=wp.int32, device=device)
-    sums = wp.zeros((kk, 3), dtype=wp.int64, device=device)
-    bmin = wp.full(kk, wp.vec3(np.inf, np.inf, np.inf), dtype=wp.vec3, device=device)
-    bmax = wp.full(kk, wp.vec3(-np.inf, -np.inf, -np.inf), dtype=wp.vec3, device=device)
-    box2d = to_warp(np.tile(np.array([np.inf, np.inf, -np.inf, -np.inf], np.float32), (kk, 1)), float, device)
-    t = camera.depth_to_color
-    di, ci = camera.depth, camera.color
-    wp.launch(ko.object_pixels, dim=max(v1 - v0, 0),
-              inputs=[voxels.wp_depth, 1.0 / di.fx, 1.0 / di.fy, di.cx, di.cy, 1.0 / voxels.leaf, float(min_depth),
-                      float(max_depth), voxels.wp_keys, voxels.wp_slot_voxel,
-                      to_warp(cluster_labels(clusters, len(voxels)), wp.int32, device),
-                      wp.mat33(t[:3, :3].astype(np.float32)), wp.vec3(*t[:3, 3].astype(np.float32)),
-                      ci.fx, ci.fy, ci.cx, ci.cy, region, u0, u1, v0],
-              outputs=[labels, counts, sums, bmin, bmax, box2d], device=device)
-    fill = holes is not None and masks is not None and masks.fill_holes and k > 0
-    if fill:
-        hole = holes(labels, voxels.wp_depth, min_depth, max_depth, masks.max_hole_fraction, masks.max_behind)
-    n = np.array(counts.numpy()[:k])
-    ext = np.array(box2d.numpy()[:k], dtype=np.float64)
-    ext[~np.isfinite(ext)] = np.nan
-    stats = ObjectPixels(labels=np.array(labels.numpy()), counts=n,
-                         centroids=np.array(sums.numpy()[:k]) / (np.maximum(n, 1)[:, None] * kv.FIXED_POINT),
-                         box_min=np.array(bmin.numpy()[:k], dtype=np.float64).reshape(-1, 3),
-                         box_max=np.array(bmax.numpy()[:k], dtype=np.float64).reshape(-1, 3), image_extent=ext)
-    return add_pixels(stats, *hole, depth, camera) if fill else stats
+class ObjectStage:
+    """geomdet.proposals.objects.object_pixels (and, with fill_holes, fill_object_holes) on the frame's depth
+    image already on the device, with buffers kept across frames: the pixel regions painted there from the
+    clusters' boxes, the label image and the per-object accumulators reset there by launches (no array made
+    per frame), the records packed into one table (one download) beside the label image. Uploads the voxel ->
+    object map and the boxes."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self.holes = DeviceHoles(device)
+        self._cuda = wp.get_device(device).is_cuda
+        self._shape = None
+        self._capacity = 0
+
+    def _reserve(self, shape: tuple, k: int) -> None:
+        dev = self.device
+        if shape != self._shape:
+            self._shape = shape
+            self.region = wp.empty(shape, dtype=wp.uint8, device=dev)
+            self.labels = wp.empty(shape, dtype=wp.uint16, device=dev)
+        if k > self._capacity:
+            cap = 1 << int(np.ceil(np.log2(max(k, 8))))
+            self._capacity = cap
+            self.counts = wp.empty(cap, dtype=wp.int32, device=dev)
+            self.sums = wp.empty((cap, 3), dtype=wp.int64, device=dev)
+            self.bmin = wp.empty(cap, dtype=wp.vec3, device=dev)
+            self.bmax = wp.empty(cap, dtype=wp.vec3, device=dev)
+            self.box2d = wp.empty((cap, 4), dtype=float, device=dev)
+            self.packed = wp.empty((cap, ks.OBJECT_COLUMNS), dtype=wp.float64, device=dev)
+
+    def __call__(self, voxels: DeviceVoxelCloud, camera: CameraModel, clusters: list[np.ndarray], min_depth: float,
+                 max_depth: float, masks: MaskConfig | None = None, depth: np.ndarray | None = None) -> ObjectPixels:
+        """The raw-pixel statistics of the clusters' objects; with `masks` (fill_holes on) their pinholes found on
+        the device (DeviceHoles) and measured with their objects on the host (masks.add_pixels; `depth`: the
+        frame's depth image, metres)."""
+        k, device = len(clusters), self.device
+        h, w = voxels.wp_depth.shape
+        self._reserve((h, w), max(k, 1))
+        boxes = _pixel_regions(voxels, clusters, camera, w, h)
+        self.region.zero_()
+        self.labels.zero_()
+        if k:
+            wp.launch(ks.paint_boxes, dim=(k, h), inputs=[to_warp(boxes.astype(np.int32), wp.int32, device)],
+                      outputs=[self.region], device=device)
+            wp.launch(ks.reset_objects, dim=k, outputs=[self.counts, self.sums, self.bmin, self.bmax, self.box2d],
+                      device=device)
+        u0, u1 = (int(boxes[:, 0].min()), int(boxes[:, 1].max())) if k else (0, 0)
+        v0, v1 = (int(boxes[:, 2].min()), int(boxes[:, 3].max())) if k else (0, 0)
+        t = camera.depth_to_color
+        di, ci = camera.depth, camera.color
+        if v1 > v0:
+            wp.launch(ko.object_pixels, dim=v1 - v0,
+                      inputs=[voxels.wp_depth, 1.0 / di.fx, 1.0 / di.fy, di.cx, di.cy, 1.0 / voxels.leaf,
+                              float(min_depth), float(max_depth), voxels.wp_keys, voxels.wp_slot_voxel,
+                              to_warp(cluster_labels(clusters, len(voxels)), wp.int32, device),
+                              wp.mat33(t[:3, :3].astype(np.float32)), wp.vec3(*t[:3, 3].astype(np.float32)),
+                              ci.fx, ci.fy, ci.cx, ci.cy, self.region, u0, u1, v0],
+                      outputs=[self.labels, self.counts, self.sums, self.bmin, self.bmax, self.box2d],
+                      device=device)
+        fill = masks is not None and masks.fill_holes and k > 0
+        if fill:
+            hole = self.holes(self.labels, voxels.wp_depth, min_depth, max_depth, masks.max_hole_fraction,
+                              masks.max_behind)
+        if k:
+            wp.launch(ks.pack_objects, dim=k, inputs=[self.counts, self.sums, self.bmin, self.bmax, self.box2d],
+                      outputs=[self.packed], device=device)
+            packed = np.array(self.packed[:k].numpy())  # copies: the buffers are reused
+        else:
+            packed = np.zeros((0, ks.OBJECT_COLUMNS))
+        n = packed[:, 0].astype(np.int32)
+        ext = packed[:, 10:14].copy()
+        ext[~np.isfinite(ext)] = np.nan
+        stats = ObjectPixels(labels=np.array(self.labels.numpy()), counts=n,
+                             centroids=packed[:, 1:4].astype(np.int64) / (np.maximum(n, 1)[:, None] * kv.FIXED_POINT),
+                             box_min=packed[:, 4:7].copy(), box_max=packed[:, 7:10].copy(), image_extent=ext)
+        return add_pixels(stats, *hole, depth, camera) if fill else stats
+

@@ -11,7 +11,7 @@ from .camera import CameraModel
 from .config import ProposalConfig
 from .device_path import DeviceVoxelCloud, FrameVoxels
 from .device_plane import DevicePlanes
-from .device_stages import BandStage, DeviceHoles, device_object_pixels, filter_records
+from .device_stages import BandStage, ObjectStage, filter_records
 from .frame import Frame
 from .proposals.bases import base_candidates, bases_and_grid, grow_objects
 from .proposals.cluster import cluster_voxels
@@ -83,7 +83,7 @@ class Pipeline:
         self._cluster_device_ms: float | None = None
         self._band = BandStage(self.device)  # used where the voxel stage keeps the voxels on the device
         self._planes = DevicePlanes(self.device)  # likewise
-        self._holes = DeviceHoles(self.device)
+        self._objects = ObjectStage(self.device)
 
     @property
     def voxel_device_ms(self) -> float | None:
@@ -184,8 +184,8 @@ class Pipeline:
         if base is not None:
             objects = grow_objects(voxels, objects, base, cfg.bases.steps, device, grid)
         if isinstance(voxels, DeviceVoxelCloud):  # the depth image is already on the device; holes found there
-            stats = device_object_pixels(voxels, frame.camera, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
-                                         device, self._holes, cfg.masks, frame.depth)
+            stats = self._objects(voxels, frame.camera, objects, cfg.voxels.min_depth, cfg.voxels.max_depth,
+                                  cfg.masks, frame.depth)
         else:
             stats = object_pixels(frame.depth, frame.camera, voxels, objects, cfg.voxels.min_depth,
                                   cfg.voxels.max_depth, device)

@@ -259,3 +259,41 @@ def pack_records(total: wp.array(dtype=wp.int32), first: wp.array(dtype=wp.int32
     for a in range(2):
         packed[k, 23 + a] = lo[k, a]
         packed[k, 25 + a] = hi[k, a]
+
+
+OBJECT_COLUMNS = 14  # pack_objects' columns
+
+
+@wp.kernel
+def reset_objects(counts: wp.array(dtype=wp.int32), sums: wp.array2d(dtype=wp.int64),
+                  box3d_min: wp.array(dtype=wp.vec3), box3d_max: wp.array(dtype=wp.vec3),
+                  box2d: wp.array2d(dtype=float)):
+    """Empty per-object accumulators of geomdet.kernels.objects.object_pixels: no pixels, zero sums, inverted
+    3D and image boxes (+-inf), one launch over the objects instead of a fresh array each."""
+    k = wp.tid()
+    inf = wp.inf
+    counts[k] = 0
+    for a in range(3):
+        sums[k, a] = wp.int64(0)
+    box3d_min[k] = wp.vec3(inf, inf, inf)
+    box3d_max[k] = wp.vec3(-inf, -inf, -inf)
+    box2d[k, 0] = inf
+    box2d[k, 1] = inf
+    box2d[k, 2] = -inf
+    box2d[k, 3] = -inf
+
+
+@wp.kernel
+def pack_objects(counts: wp.array(dtype=wp.int32), sums: wp.array2d(dtype=wp.int64),
+                 box3d_min: wp.array(dtype=wp.vec3), box3d_max: wp.array(dtype=wp.vec3),
+                 box2d: wp.array2d(dtype=float), packed: wp.array2d(dtype=wp.float64)):
+    """Per object one float64 row (one download): pixel count, point sums (3, fixed point: exact below 2^53),
+    3D box low and high (3 + 3) and image box (4), the float32 values exact in float64."""
+    k = wp.tid()
+    packed[k, 0] = wp.float64(counts[k])
+    for a in range(3):
+        packed[k, 1 + a] = wp.float64(sums[k, a])
+        packed[k, 4 + a] = wp.float64(box3d_min[k][a])
+        packed[k, 7 + a] = wp.float64(box3d_max[k][a])
+    for a in range(4):
+        packed[k, 10 + a] = wp.float64(box2d[k, a])

@@ -450,6 +450,37 @@ def test_device_work_capture_excludes_frames(monkeypatch):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_object_stage_equals_object_pixels(samples, device):
+    """ObjectStage (buffers kept across frames, accumulators reset on the device, one packed download) gives
+    exactly geomdet.proposals.objects.object_pixels + masks.fill_object_holes on the same voxels and clusters,
+    frame after frame (more objects, then fewer, then none: nothing of an earlier frame stays)."""
+    from geomdet.config import MaskConfig
+    from geomdet.device_stages import ObjectStage
+    from geomdet.proposals.masks import fill_object_holes
+    from geomdet.proposals.objects import object_pixels
+
+    cam = CameraModel.load(samples / "camera.json")
+    fv, stage, masks = FrameVoxels(device), ObjectStage(device), MaskConfig()
+    seen = []
+    for name in NAMES + NAMES[:2][::-1]:
+        f = load_png_pair(samples / f"{name}-color.png", samples / f"{name}-depth.png", cam)
+        vox = fv(f.depth, f.camera.depth, 0.01)
+        fit = segment_plane(vox.centroids, device="cpu")
+        keep = ~fit.inliers & (fit.height(vox.centroids) > 0.015)
+        clusters = components_to_clusters(cluster_voxels(vox, keep, 0.02, "cpu"), 20)
+        for chosen in (clusters, clusters[:1], []):
+            ours = stage(vox, f.camera, chosen, 0.2, 4.0, masks, f.depth)
+            ref = fill_object_holes(object_pixels(f.depth, f.camera, vox, chosen, 0.2, 4.0, "cpu"), f.depth, f.camera,
+                                    0.2, 4.0, max_hole_fraction=masks.max_hole_fraction, max_behind=masks.max_behind)
+            np.testing.assert_array_equal(ours.labels, ref.labels)
+            np.testing.assert_array_equal(ours.counts, ref.counts)
+            for field in ("centroids", "box_min", "box_max", "image_extent"):
+                np.testing.assert_array_equal(getattr(ours, field), getattr(ref, field), err_msg=field)
+            seen.append(len(chosen))
+    assert max(seen) >= 3 and 0 in seen
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_frame_voxels_buffers_change_only_inside_the_shared_work(samples, device):
     """A new frame layout frees the old buffers and makes new ones: `prepare` does it only inside the shared
     device work, so never while another thread captures (on a GPU a buffer freed beside a capture broke it:
