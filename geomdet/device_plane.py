@@ -11,6 +11,8 @@ confirming the fixed point; the host goes on refining in the rare case where it 
 """
 from __future__ import annotations
 
+import contextlib
+import threading
 from collections.abc import Callable
 
 import numpy as np
@@ -24,6 +26,10 @@ from .rows import select, take
 from .warp_arrays import to_warp
 
 RESULT_SIZE = 12  # refine_plane's result: normal, offset, found, inlier count, refinements, converged, hypothesis
+CPU_TILES = threading.Lock()
+"""Held by a tiled launch on Warp's CPU device: there a tile kernel's "shared memory" hangs off one process-wide
+pointer (warp/native/tile.h: not thread-local), so two threads' tiled launches at once corrupt each other
+(a segfault in about 1 of 4 runs of two pipelines in threads). A GPU gives each block its own."""
 
 
 class DevicePlanes:
@@ -87,11 +93,12 @@ class DevicePlanes:
         np.copyto(self._staging.numpy()[:n], active, casting="unsafe")
         wp.copy(self._active, self._staging, count=n)
         ref = wp.vec3d(*(float(x) for x in sample.astype(np.float64).mean(axis=0)))
-        wp.launch_tiled(kp.refine_plane, dim=[1], block_dim=kp.BLOCK if self._cuda else 1,
-                        inputs=[wp_points, self._active[:n], planes, scores, num, float(cfg.distance_threshold),
-                                int(cfg.refine_iterations) - 1, ref, self._inliers[:n], self._previous[:n],
-                                self._result],
-                        device=dev)
+        with contextlib.nullcontext() if self._cuda else CPU_TILES:
+            wp.launch_tiled(kp.refine_plane, dim=[1], block_dim=kp.BLOCK if self._cuda else 1,
+                            inputs=[wp_points, self._active[:n], planes, scores, num, float(cfg.distance_threshold),
+                                    int(cfg.refine_iterations) - 1, ref, self._inliers[:n], self._previous[:n],
+                                    self._result],
+                            device=dev)
         if end is not None:
             wp.get_stream(dev).record_event(end)
         result = self._result.numpy()  # the plane's one wait
