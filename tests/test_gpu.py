@@ -465,13 +465,16 @@ def test_object_stage_equals_object_pixels(samples, device):
     for name in NAMES + NAMES[:2][::-1]:
         f = load_png_pair(samples / f"{name}-color.png", samples / f"{name}-depth.png", cam)
         vox = fv(f.depth, f.camera.depth, 0.01)
-        fit = segment_plane(vox.centroids, device="cpu")
-        keep = ~fit.inliers & (fit.height(vox.centroids) > 0.015)
-        clusters = components_to_clusters(cluster_voxels(vox, keep, 0.02, "cpu"), 20)
+        host = VoxelHasher("cpu")(f.depth, f.camera.depth, 0.01)  # the same voxels in the same order
+        np.testing.assert_array_equal(vox.grid, host.grid)
+        fit = segment_plane(host.centroids, device="cpu")
+        keep = ~fit.inliers & (fit.height(host.centroids) > 0.015)
+        clusters = components_to_clusters(cluster_voxels(host, keep, 0.02, "cpu"), 20)
         for chosen in (clusters, clusters[:1], []):
             ours = stage(vox, f.camera, chosen, 0.2, 4.0, masks, f.depth)
-            ref = fill_object_holes(object_pixels(f.depth, f.camera, vox, chosen, 0.2, 4.0, "cpu"), f.depth, f.camera,
-                                    0.2, 4.0, max_hole_fraction=masks.max_hole_fraction, max_behind=masks.max_behind)
+            ref = fill_object_holes(object_pixels(f.depth, f.camera, host, chosen, 0.2, 4.0, "cpu"), f.depth,
+                                    f.camera, 0.2, 4.0, max_hole_fraction=masks.max_hole_fraction,
+                                    max_behind=masks.max_behind)
             np.testing.assert_array_equal(ours.labels, ref.labels)
             np.testing.assert_array_equal(ours.counts, ref.counts)
             for field in ("centroids", "box_min", "box_max", "image_extent"):
