@@ -449,6 +449,74 @@ def test_device_work_capture_excludes_frames(monkeypatch):
         pass
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_object_stage_equals_object_pixels(samples, device):
+    """ObjectStage (buffers kept across frames, accumulators reset on the device, one packed download) gives
+    exactly geomdet.proposals.objects.object_pixels + masks.fill_object_holes on the same voxels and clusters,
+    frame after frame (more objects, then fewer, then none: nothing of an earlier frame stays)."""
+    from geomdet.config import MaskConfig
+    from geomdet.device_stages import ObjectStage
+    from geomdet.proposals.masks import fill_object_holes
+    from geomdet.proposals.objects import object_pixels
+
+    cam = CameraModel.load(samples / "camera.json")
+    fv, stage, masks = FrameVoxels(device), ObjectStage(device), MaskConfig()
+    seen = []
+    for name in NAMES + NAMES[:2][::-1]:
+        f = load_png_pair(samples / f"{name}-color.png", samples / f"{name}-depth.png", cam)
+        vox = fv(f.depth, f.camera.depth, 0.01)
+        host = VoxelHasher("cpu")(f.depth, f.camera.depth, 0.01)  # the same voxels in the same order
+        np.testing.assert_array_equal(vox.grid, host.grid)
+        fit = segment_plane(host.centroids, device="cpu")
+        keep = ~fit.inliers & (fit.height(host.centroids) > 0.015)
+        clusters = components_to_clusters(cluster_voxels(host, keep, 0.02, "cpu"), 20)
+        for chosen in (clusters, clusters[:1], []):
+            ours = stage(vox, f.camera, chosen, 0.2, 4.0, masks, f.depth)
+            ref = fill_object_holes(object_pixels(f.depth, f.camera, host, chosen, 0.2, 4.0, "cpu"), f.depth,
+                                    f.camera, 0.2, 4.0, max_hole_fraction=masks.max_hole_fraction,
+                                    max_behind=masks.max_behind)
+            np.testing.assert_array_equal(ours.labels, ref.labels)
+            np.testing.assert_array_equal(ours.counts, ref.counts)
+            for field in ("centroids", "box_min", "box_max", "image_extent"):
+                np.testing.assert_array_equal(getattr(ours, field), getattr(ref, field), err_msg=field)
+            seen.append(len(chosen))
+    assert max(seen) >= 3 and 0 in seen
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_frame_voxels_buffers_change_only_inside_the_shared_work(samples, device):
+    """A new frame layout frees the old buffers and makes new ones: `prepare` does it only inside the shared
+    device work, so never while another thread captures (on a GPU a buffer freed beside a capture broke it:
+    CUDA error 906, and one allocated went to the capturing stream). Held exclusively, the layout stays; once
+    released, the new one comes and its voxels are VoxelHasher's."""
+    import threading
+    import time
+
+    frame = load_png_pair(samples / "learn0-color.png", samples / "learn0-depth.png",
+                          CameraModel.load(samples / "camera.json"))
+    half = half_frame(frame)
+    fv = FrameVoxels(device, graphs=True)
+    fv(frame.depth, frame.camera.depth, 0.01)
+    old, done = fv._centroids, threading.Event()
+
+    def other_thread():
+        fv.prepare(half.depth.shape, half.camera.depth, 0.01)
+        done.set()
+
+    with FrameVoxels.work.exclusive():
+        t = threading.Thread(target=other_thread)
+        t.start()
+        time.sleep(0.3)
+        assert not done.is_set() and fv._centroids is old and fv._layout[0] == frame.depth.shape
+    t.join(60)
+    assert done.is_set() and fv._layout[0] == half.depth.shape
+    ours = fv(half.depth, half.camera.depth, 0.01)
+    ref = VoxelHasher(device)(half.depth, half.camera.depth, 0.01)
+    np.testing.assert_array_equal(ours.grid, ref.grid)
+    np.testing.assert_array_equal(ours.counts, ref.counts)
+    assert fv.graphs and fv.graph_error is None
+
+
 def half_frame(f):
     """A frame at half resolution (every other depth pixel, intrinsics halved; no colour)."""
     i = f.camera.depth
@@ -576,6 +644,31 @@ def test_pipeline_warmup_compiles_the_device_classifier(frame):
         dev.scores(frame.color, (BOXES * 16)[:n])
     assert pipe.detect(frame).objects
     assert dev._packed._cache_size() == compiled
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_pipeline_warmup_runs_a_full_detect_first(samples, device):
+    """After `Pipeline.warmup(camera=...)` the device path has its voxel graph for the camera's frames and the
+    first real detect (classifier included) takes no longer than 3x the median of the later ones: no client's
+    frame pays the graph capture, the kernel loads or the classifier's compile (on cuda:0 the first detect
+    without it took seconds and put the service's time estimate over its clients' waits)."""
+    import time
+
+    from geomdet.recognition import Classifier
+
+    cam = CameraModel.load(samples / "camera.json")
+    f = load_png_pair(samples / "learn12-color.png", samples / "learn12-depth.png", cam)
+    pipe = Pipeline(device=device, classifier=Classifier.load("default"), voxels=FrameVoxels(device, graphs=True))
+    pipe.warmup(camera=cam)
+    assert pipe._hasher._graph is not None and pipe._hasher._layout[0] == cam.depth.shape
+    times, objects = [], []
+    for _ in range(6):
+        t0 = time.perf_counter()
+        det = pipe.detect(f)
+        times.append(time.perf_counter() - t0)
+        objects.append([o.to_dict() for o in det.objects])
+    assert objects[0] and all(o == objects[0] for o in objects)
+    assert times[0] <= 3 * np.median(times[1:]), f"first {times[0] * 1e3:.1f} ms, later {np.array(times[1:]) * 1e3}"
 
 
 def test_device_classifier_uses_the_models_prototypes(frame):
