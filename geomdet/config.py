@@ -274,6 +274,9 @@ class SplitConfig:
     opening leaves, would cut the bowl in two)."""
     min_patch: int = 20
     """voxels the inside of a concave patch needs (fewer: a pocket where several objects meet, which cuts)."""
+    patch_contrast: float = 25.0
+    """with a colour image: a concave patch whose neighbouring pieces differ in colour by more than this (CIE76
+    delta E of their median colours) is a junction between objects and cuts (`junction_patches`; 0: off)."""
     grow_steps: int = 4
     """cells crease and dissolved voxels grow into the nearest piece of their cluster."""
     edge_jump: float = 0.04

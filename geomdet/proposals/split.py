@@ -252,6 +252,47 @@ def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved:
     return out
 
 
+def junction_patches(voxels: VoxelCloud, keep: np.ndarray, cut: np.ndarray, patches: np.ndarray, lab,
+                     tolerance: float, cfg: SplitConfig, grid: tuple, device: str) -> np.ndarray:
+    """The voxels of the concave patches (`_crease_patches`) that are junctions between objects, not one object's
+    concave surface: those whose neighbouring pieces (the kept voxels less every crease, `cut`, linked within
+    `tolerance` metres; those of at
+    least cfg.min_piece voxels) differ in colour, two of them by more than cfg.patch_contrast (CIE76 delta E of
+    their median Lab colours, `lab`: voxel indices -> (k, 3) Lab, `voxel_lab`). A bowl's inside is bordered by the
+    bowl's own wall and rim, of one colour; a small far object whose surface the crease band covers, pressed
+    against a nearer one, is bordered by the two objects' own faces."""
+    origin, dense = grid
+    pieces = link_components(voxels, keep & ~cut, tolerance, grid, device)
+    patch = link_components(voxels, patches, cfg.crease_link * voxels.leaf, grid, device)
+    n = len(voxels)
+    size = np.bincount(np.compress(pieces >= 0, pieces), minlength=n)
+    combined = np.where(patch >= 0, patch, np.where(size[np.maximum(pieces, 0)] >= cfg.min_piece, pieces, -1))
+    of = np.zeros(n, dtype=bool)
+    of[patch[patch >= 0]] = True
+    touching: dict[int, set[int]] = {}
+    for p, q in adjacent_labels(combined, voxels, origin, dense, of):
+        if not of[q]:
+            touching.setdefault(p, set()).add(q)
+    touching = {p: qs for p, qs in touching.items() if len(qs) >= 2}
+    junction = np.zeros(n, dtype=bool)
+    if not touching:
+        return junction
+    wanted = np.zeros(n, dtype=bool)
+    wanted[list(set().union(*touching.values()))] = True
+    index = np.flatnonzero(wanted[np.maximum(pieces, 0)] & (pieces >= 0) & (patch < 0))
+    colours = lab(index)
+    good = np.isfinite(colours).all(axis=1)
+    index, colours = index[good], colours[good]
+    order = np.argsort(pieces[index], kind="stable")
+    ids, first = np.unique(pieces[index][order], return_index=True)
+    median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
+    for p, qs in touching.items():
+        c = [median[q] for q in qs if q in median]
+        if any(float(np.linalg.norm(a - b)) > cfg.patch_contrast for k, a in enumerate(c) for b in c[k + 1:]):
+            junction |= patch == p
+    return junction
+
+
 def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, index: wp.array, grid: tuple,
                     cfg: SplitConfig, device: str) -> np.ndarray:
     """Crease voxels in concave patches (a bowl's inside): the crease mask opened by cfg.patch_reach cells,
@@ -422,6 +463,8 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     if cut.any():
         if cfg.patch_reach > 0:
             patches = _crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
+            if patches.any() and lab is not None and cfg.patch_contrast > 0:
+                patches &= ~junction_patches(voxels, keep, cut, patches, lab, tolerance, cfg, grid, device)
             cut &= ~patches
         crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
         cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
