@@ -274,9 +274,10 @@ class SplitConfig:
     opening leaves, would cut the bowl in two)."""
     min_patch: int = 20
     """voxels the inside of a concave patch needs (fewer: a pocket where several objects meet, which cuts)."""
-    patch_contrast: float = 25.0
+    patch_contrast: float = 0.0
     """with a colour image: a concave patch whose neighbouring pieces differ in colour by more than this (CIE76
-    delta E of their median colours) is a junction between objects and cuts (`junction_patches`; 0: off)."""
+    delta E of their median colours) is a junction between objects and cuts (`junction_patches`; 0: off). 25 gains
+    synthetic clutter a little and costs one graspnet object (docs/segmentation.md, session 6): off by default."""
     grow_steps: int = 4
     """cells crease and dissolved voxels grow into the nearest piece of their cluster."""
     edge_jump: float = 0.04
@@ -291,6 +292,8 @@ class SplitConfig:
             raise ValueError(f"SplitConfig.max_shared_outline must be a fraction in [0, 1], got {self.max_shared_outline!r}")
         if float(self.piece_contrast) < 0:
             raise ValueError(f"SplitConfig.piece_contrast must be >= 0 (CIE76 delta E), got {self.piece_contrast!r}")
+        if float(self.patch_contrast) < 0:
+            raise ValueError(f"SplitConfig.patch_contrast must be >= 0 (CIE76 delta E), got {self.patch_contrast!r}")
         if float(self.edge_jump) < 0:
             raise ValueError(f"SplitConfig.edge_jump must be >= 0 (a fraction of the depth), got {self.edge_jump!r}")
         for name in ("patch_reach", "patch_grow"):

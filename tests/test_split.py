@@ -114,8 +114,30 @@ def test_bowl_touching_a_can_stays_whole_and_apart(synthesizer):
     assert found_once(det.labels, frame.mask) == [1, 2]
 
 
+@pytest.mark.slow
+def test_a_patch_between_objects_of_different_colours_cuts(synthesizer):
+    """Touching scenes 34 and 38 of the seed-2200 set (docs/segmentation.md): a small object pressed against a
+    nearer one, its visible surface all crease band, is a concave patch, which does not cut, so the two were one
+    proposal. Bordered by pieces of different colours, the patch is a junction (`patch_contrast` 25) and cuts:
+    more objects found once, none lost."""
+    from geomdet.synth import Synthesizer
+    from geomdet.synth.placement import SceneConfig
+
+    touching = Synthesizer(synthesizer.library, scene=SceneConfig(touching=True), light_shadows=False)
+    old = Pipeline(ProposalConfig.from_dict({"split": {"patch_contrast": 0}}))
+    new = Pipeline(ProposalConfig.from_dict({"split": {"patch_contrast": 25}}))
+    for index in (34, 38):
+        scene = touching.scene(2200, index)
+        frame = touching.render(scene, touching.poses(scene, 1)[0], np.random.default_rng([2200, index, 0, 1]))
+        rgbd = Frame.from_arrays(frame.depth, frame.color, touching.camera)
+        before, after = found_once(old.detect(rgbd).labels, frame.mask), found_once(new.detect(rgbd).labels, frame.mask)
+        assert set(before) < set(after), f"scene {index}: {before} -> {after}"
+        depth_only = new.detect(Frame.from_arrays(frame.depth, None, touching.camera))
+        assert found_once(depth_only.labels, frame.mask) == before, f"scene {index}: no colour, no colour test"
+
+
 @pytest.mark.parametrize("field, value", [("patch_reach", -1), ("patch_grow", -2), ("min_patch", 0),
-                                          ("piece_contrast", -1.0), ("max_shared_outline", 1.5),
+                                          ("piece_contrast", -1.0), ("patch_contrast", -1.0), ("max_shared_outline", 1.5),
                                           ("min_roundness", -0.1)])
 def test_patch_parameters_are_checked(field, value):
     with pytest.raises(ValueError, match=f"SplitConfig.{field}"):
