@@ -276,8 +276,12 @@ class SplitConfig:
     """voxels the inside of a concave patch needs (fewer: a pocket where several objects meet, which cuts)."""
     patch_contrast: float = 0.0
     """with a colour image: a concave patch whose neighbouring pieces differ in colour by more than this (CIE76
-    delta E of their median colours) is a junction between objects and cuts (`junction_patches`; 0: off). 25 gains
+    delta E of their median colours) is a junction between objects and cuts (`patch_verdicts`; 0: off). 25 gains
     synthetic clutter a little and costs one graspnet object (docs/segmentation.md, session 6): off by default."""
+    patch_apart_contrast: float = 0.0
+    """with a colour image: a concave patch whose own median colour differs by more than this from every
+    neighbouring piece is an object of its own (a small far object all crease band) and is linked on its own
+    (`patch_verdicts`; 0: off)."""
     grow_steps: int = 4
     """cells crease and dissolved voxels grow into the nearest piece of their cluster."""
     edge_jump: float = 0.04
@@ -292,6 +296,9 @@ class SplitConfig:
             raise ValueError(f"SplitConfig.max_shared_outline must be a fraction in [0, 1], got {self.max_shared_outline!r}")
         if float(self.piece_contrast) < 0:
             raise ValueError(f"SplitConfig.piece_contrast must be >= 0 (CIE76 delta E), got {self.piece_contrast!r}")
+        if float(self.patch_apart_contrast) < 0:
+            raise ValueError(f"SplitConfig.patch_apart_contrast must be >= 0 (CIE76 delta E), got "
+                             f"{self.patch_apart_contrast!r}")
         if float(self.patch_contrast) < 0:
             raise ValueError(f"SplitConfig.patch_contrast must be >= 0 (CIE76 delta E), got {self.patch_contrast!r}")
         if float(self.edge_jump) < 0:

@@ -137,7 +137,7 @@ def test_a_patch_between_objects_of_different_colours_cuts(synthesizer):
 
 
 @pytest.mark.parametrize("field, value", [("patch_reach", -1), ("patch_grow", -2), ("min_patch", 0),
-                                          ("piece_contrast", -1.0), ("patch_contrast", -1.0), ("max_shared_outline", 1.5),
+                                          ("piece_contrast", -1.0), ("patch_contrast", -1.0), ("patch_apart_contrast", -1.0), ("max_shared_outline", 1.5),
                                           ("min_roundness", -0.1)])
 def test_patch_parameters_are_checked(field, value):
     with pytest.raises(ValueError, match=f"SplitConfig.{field}"):

@@ -252,19 +252,24 @@ def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved:
     return out
 
 
-def junction_patches(voxels: VoxelCloud, keep: np.ndarray, cut: np.ndarray, patches: np.ndarray, lab,
-                     tolerance: float, cfg: SplitConfig, grid: tuple, device: str) -> np.ndarray:
-    """The voxels of the concave patches (`_crease_patches`) that are junctions between objects, not one object's
-    concave surface: those whose neighbouring pieces (the kept voxels less every crease, `cut`, linked within
-    `tolerance` metres; those of at
-    least cfg.min_piece voxels) differ in colour, two of them by more than cfg.patch_contrast (CIE76 delta E of
-    their median Lab colours, `lab`: voxel indices -> (k, 3) Lab, `voxel_lab`). A bowl's inside is bordered by the
-    bowl's own wall and rim, of one colour; a small far object whose surface the crease band covers, pressed
-    against a nearer one, is bordered by the two objects' own faces."""
+def patch_verdicts(voxels: VoxelCloud, keep: np.ndarray, cut: np.ndarray, patches: np.ndarray, lab,
+                   tolerance: float, cfg: SplitConfig, grid: tuple, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Two masks over the voxels of the concave patches (`_crease_patches`), judged by the colours around them
+    (CIE76 delta E of median Lab colours, `lab`: voxel indices -> (k, 3) Lab, `voxel_lab`), against the
+    neighbouring pieces (the kept voxels less every crease, `cut`, linked within `tolerance` metres; those of at
+    least cfg.min_piece voxels):
+    - junctions: patches whose neighbouring pieces differ in colour, two of them by more than cfg.patch_contrast:
+      a patch between objects, which cuts;
+    - apart: patches whose own colour differs from every neighbouring piece by more than cfg.patch_apart_contrast:
+      an object of its own whose visible surface the crease band covers (a small far object pressed against a
+      nearer one), which does not cut and is linked on its own. A mug's inside, darker than its wall, passes too
+      (synthetic plain scene 28: the mug in two), which is why it is off by default.
+    A bowl's inside has the bowl's colour and is bordered by the bowl's own wall and rim: neither."""
     origin, dense = grid
+    n = len(voxels)
+    junction, apart = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
     pieces = link_components(voxels, keep & ~cut, tolerance, grid, device)
     patch = link_components(voxels, patches, cfg.crease_link * voxels.leaf, grid, device)
-    n = len(voxels)
     size = np.bincount(np.compress(pieces >= 0, pieces), minlength=n)
     combined = np.where(patch >= 0, patch, np.where(size[np.maximum(pieces, 0)] >= cfg.min_piece, pieces, -1))
     of = np.zeros(n, dtype=bool)
@@ -273,24 +278,27 @@ def junction_patches(voxels: VoxelCloud, keep: np.ndarray, cut: np.ndarray, patc
     for p, q in adjacent_labels(combined, voxels, origin, dense, of):
         if not of[q]:
             touching.setdefault(p, set()).add(q)
-    touching = {p: qs for p, qs in touching.items() if len(qs) >= 2}
-    junction = np.zeros(n, dtype=bool)
     if not touching:
-        return junction
+        return junction, apart
     wanted = np.zeros(n, dtype=bool)
-    wanted[list(set().union(*touching.values()))] = True
-    index = np.flatnonzero(wanted[np.maximum(pieces, 0)] & (pieces >= 0) & (patch < 0))
+    wanted[list(set().union(*touching.values()) | set(touching))] = True
+    group = np.where(patch >= 0, patch, pieces)  # labels are member voxels: patch and piece labels never clash
+    index = np.flatnonzero(wanted[np.maximum(group, 0)] & (group >= 0))
     colours = lab(index)
     good = np.isfinite(colours).all(axis=1)
     index, colours = index[good], colours[good]
-    order = np.argsort(pieces[index], kind="stable")
-    ids, first = np.unique(pieces[index][order], return_index=True)
+    order = np.argsort(group[index], kind="stable")
+    ids, first = np.unique(group[index][order], return_index=True)
     median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
     for p, qs in touching.items():
         c = [median[q] for q in qs if q in median]
-        if any(float(np.linalg.norm(a - b)) > cfg.patch_contrast for k, a in enumerate(c) for b in c[k + 1:]):
+        if cfg.patch_contrast > 0 and any(float(np.linalg.norm(a - b)) > cfg.patch_contrast
+                                          for k, a in enumerate(c) for b in c[k + 1:]):
             junction |= patch == p
-    return junction
+        elif cfg.patch_apart_contrast > 0 and p in median and c and all(
+                float(np.linalg.norm(median[p] - b)) > cfg.patch_apart_contrast for b in c):
+            apart |= patch == p
+    return junction, apart
 
 
 def _crease_patches(voxels: VoxelCloud, crease: wp.array, wp_keep: wp.array, index: wp.array, grid: tuple,
@@ -459,25 +467,35 @@ def split_clusters(voxels: VoxelCloud, root: np.ndarray, tolerance: float, cfg: 
     cut = keep & (crease.numpy() != 0)
     if not cut.any() and edge is None:
         return root
-    patches = None
+    patches, apart = None, None
     if cut.any():
         if cfg.patch_reach > 0:
             patches = _crease_patches(voxels, crease, wp_keep, index, grid, cfg, device)
-            if patches.any() and lab is not None and cfg.patch_contrast > 0:
-                patches &= ~junction_patches(voxels, keep, cut, patches, lab, tolerance, cfg, grid, device)
+            if patches.any() and lab is not None and (cfg.patch_contrast > 0 or cfg.patch_apart_contrast > 0):
+                junction, apart = patch_verdicts(voxels, keep, cut, patches, lab, tolerance, cfg, grid, device)
+                patches &= ~junction
+                if not apart.any():
+                    apart = None
             cut &= ~patches
         crease_label = link_components(voxels, cut, cfg.crease_link * voxels.leaf, grid, device)
         cut &= ~_surface_creases(voxels, crease_label, cfg.max_crease_width)
     before = None
+
+    def pieces_of(mask: np.ndarray) -> np.ndarray:
+        if apart is None:
+            return link_components(voxels, mask, tolerance, grid, device)
+        alone = link_components(voxels, mask & apart, tolerance, grid, device)  # patches apart link on their own
+        return np.where(mask & apart, alone, link_components(voxels, mask & ~apart, tolerance, grid, device))
+
     if edge is not None:
         behind = keep & (edge.numpy() != 0) & ~cut
         if patches is not None:
             behind &= ~patches  # behind a bowl's rim: its own inside
-        label = link_components(voxels, keep & ~cut & ~behind, tolerance, grid, device)
+        label = pieces_of(keep & ~cut & ~behind)
         before = _join_through(voxels, label, behind, keep & ~cut, tolerance, grid, device)
         cut |= behind
     else:
-        label = link_components(voxels, keep & ~cut, tolerance, grid, device)
+        label = pieces_of(keep & ~cut)
     size = np.bincount(np.compress(label >= 0, label), minlength=n)
     small = size < cfg.min_piece
     grown, saved, core, share = None, None, None, None
