@@ -1,6 +1,7 @@
 """`geomdet loadtest`: drive a running service with real frames and measure rate, latency and losses.
 
-N asyncio tasks share one zenoh session; ``--rate`` is the total open-loop rate (each task sends on its own
+N asyncio tasks share one zenoh session (or, with ``--processes P``, P spawned processes with a session each run
+every P-th task and their samples make one report); ``--rate`` is the total open-loop rate (each task sends on its own
 schedule and does not wait for replies), ``--rate max`` makes every task send its next query as soon as the
 previous one is answered. A query without any reply before ``--timeout`` is *lost*; an error reply (e.g. ``busy``)
 is an *error*. Service CPU comes from the instances' ``info`` (process CPU seconds) before and after the run.
@@ -14,7 +15,8 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import astuple, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +78,8 @@ async def _one(client: AsyncDetectClient, payload: bytes, t0: float, timeout: fl
 
 
 async def _task(client, payloads, k: int, cfg: LoadConfig, t0: float, t_end: float, out: list, pending: set):
-    """Task k of cfg.clients: open loop at rate/clients (phase-shifted), or closed loop for rate None."""
+    """Client k of cfg.clients (numbered over all processes): open loop, query j of the whole schedule
+    (j = k, k + clients, ...) at t0 + j / rate, or closed loop for rate None."""
     i = k
     if cfg.rate is None:
         while time.perf_counter() < t_end:
@@ -91,17 +94,22 @@ async def _task(client, payloads, k: int, cfg: LoadConfig, t0: float, t_end: flo
         job.add_done_callback(pending.discard)
 
 
-async def _phase(client, payloads, cfg: LoadConfig, seconds: float, progress=None) -> tuple[list[Sample], float]:
+async def _phase(client, payloads, cfg: LoadConfig, seconds: float, progress=None, tasks: Sequence[int] | None = None,
+                 t0: float | None = None) -> tuple[list[Sample], float]:
+    """Run ``seconds`` of load from perf_counter time ``t0`` (default now) with the clients ``tasks`` (default all
+    of cfg.clients: this process is the whole load generator)."""
     out: list[Sample] = []
     pending: set = set()
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() if t0 is None else t0
+    await asyncio.sleep(max(0.0, t0 - time.perf_counter()))
     t_end = t0 + seconds
-    tasks = [asyncio.create_task(_task(client, payloads, k, cfg, t0, t_end, out, pending)) for k in range(cfg.clients)]
-    while not all(t.done() for t in tasks):
+    ks = range(cfg.clients) if tasks is None else tasks
+    jobs = [asyncio.create_task(_task(client, payloads, k, cfg, t0, t_end, out, pending)) for k in ks]
+    while not all(t.done() for t in jobs):
         await asyncio.sleep(0.25)
         if progress is not None:
             progress(out, time.perf_counter() - t0)
-    await asyncio.gather(*tasks)
+    await asyncio.gather(*jobs)
     while pending:
         await asyncio.gather(*list(pending))
     return out, t0
@@ -118,16 +126,151 @@ async def measure(client: AsyncDetectClient, payloads: list[bytes], cfg: LoadCon
     wall1, cpu1 = time.time(), os.times()
     after = {i.instance: i.raw for i in await client.infos()}
     report = summarize(samples, cfg)
+    _add_cpu(report, before, after, (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system), wall1 - wall0)
+    report["processes"] = 1
+    return report, samples
+
+
+READY_TIMEOUT_S = 90.0
+"""Seconds a load-generator process may take to start (spawn, imports, encoding the frames, finding the service)."""
+
+
+def _share(clients: int, processes: int) -> list[list[int]]:
+    """The client numbers each of ``processes`` runs: round robin, so that their open-loop sends interleave."""
+    return [list(range(p, clients, processes)) for p in range(processes)]
+
+
+def _generator_process(conn, opts: dict, cfg: LoadConfig, tasks: list[int]) -> None:
+    """One process of ``--processes``: its own session and the clients ``tasks``; talks to the parent over
+    ``conn`` ("ready" after its warm-up, then "progress" counts and "done" with its samples, or "error")."""
+    try:
+        asyncio.run(_generator(conn, opts, cfg, tasks))
+    except BaseException as e:  # Ctrl-C and a missing service too: the parent is told, and this process ends
+        try:
+            conn.send(("error", e.message if isinstance(e, DetectError) else f"{type(e).__name__}: {e}"))
+        except OSError:
+            pass
+
+
+async def _generator(conn, opts: dict, cfg: LoadConfig, tasks: list[int]) -> None:
+    payloads, _ = load_payloads(opts["frames"], opts["camera"], cfg.encoding)
+    gc.collect()
+    gc.freeze()
+    async with AsyncDetectClient(opts["camera_id"], connect=opts["connect"], config=opts["config"],
+                                 timeout=cfg.timeout) as client:
+        await client.wait_for_service(timeout=15.0)
+        if cfg.warmup > 0:
+            await _phase(client, payloads, cfg, cfg.warmup, tasks=tasks)
+        conn.send(("ready", None))
+        if not await asyncio.to_thread(conn.poll, READY_TIMEOUT_S + cfg.warmup):
+            raise TimeoutError("the parent process never said when to start")
+        kind, start_wall = conn.recv()
+        if kind != "go":
+            return
+        last = [0.0]
+
+        def progress(samples: list[Sample], elapsed: float) -> None:
+            if elapsed - last[0] >= 1.0:
+                last[0] = elapsed
+                conn.send(("progress", _counts(samples)))
+
+        cpu0 = os.times()
+        t0 = time.perf_counter() + (start_wall - time.time())
+        samples, _ = await _phase(client, payloads, cfg, cfg.duration, progress, tasks=tasks, t0=t0)
+        cpu1 = os.times()
+        conn.send(("done", ([astuple(s) for s in samples],
+                            (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system), len(client.instances))))
+
+
+def _counts(samples: list[Sample]) -> tuple[int, int, int]:
+    """(sent, answered, lost)."""
+    return len(samples), sum(s.outcome == "ok" for s in samples), sum(s.outcome == "lost" for s in samples)
+
+
+async def _receive(conn, proc, deadline: float, want: str, on_progress=None):
+    """The next message ``want`` from one load-generator process (progress messages go to ``on_progress``);
+    RuntimeError on its error, its death or the deadline (time.monotonic())."""
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise RuntimeError(f"a load-generator process sent no {want!r} in time")
+        if not await asyncio.to_thread(conn.poll, min(0.25, left)):
+            if not proc.is_alive() and not conn.poll():
+                raise RuntimeError(f"a load-generator process exited (status {proc.exitcode}) before {want!r}")
+            continue
+        kind, body = conn.recv()
+        if kind == "error":
+            raise RuntimeError(f"a load-generator process failed: {body}")
+        if kind == want:
+            return body
+        if kind == "progress" and on_progress is not None:
+            on_progress(body)
+
+
+async def measure_processes(client: AsyncDetectClient, opts: dict, cfg: LoadConfig, processes: int,
+                            progress=None) -> tuple[dict, list[Sample], int]:
+    """`measure` with the load split over ``processes`` spawned processes, each with its own zenoh session (from
+    ``opts``: camera_id, connect, config, frames, camera) and its share of the clients and so of the rate; they
+    warm up, start the measured run at one wall-clock time, and their samples make one report (see `summarize`;
+    the load generator's CPU is theirs and this process's). ``client`` (this process's session) only reads the
+    instances' ``info`` before and after. ``progress((sent, answered, lost), elapsed)``. Returns (report,
+    samples, instances seen)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # zenoh's threads do not survive a fork
+    links = []
+    try:
+        for tasks in _share(cfg.clients, processes):
+            ours, theirs = ctx.Pipe()
+            proc = ctx.Process(target=_generator_process, args=(theirs, opts, cfg, tasks), daemon=True,
+                               name="geomdet-loadtest")
+            proc.start()
+            theirs.close()
+            links.append((ours, proc))
+        deadline = time.monotonic() + READY_TIMEOUT_S + 2 * cfg.warmup + cfg.timeout
+        for conn, proc in links:
+            await _receive(conn, proc, deadline, "ready")
+        before = {i.instance: i.raw for i in await client.infos()}
+        wall0, cpu0 = time.time(), os.times()
+        start = wall0 + 0.2
+        for conn, _ in links:
+            conn.send(("go", start))
+        counts = [(0, 0, 0)] * len(links)
+        done = []
+        deadline = time.monotonic() + 0.2 + cfg.duration + cfg.timeout + 30.0
+        for n, (conn, proc) in enumerate(links):
+            def on_progress(c, n=n):
+                counts[n] = c
+                if progress is not None:
+                    progress(tuple(map(sum, zip(*counts))), time.time() - start)
+            done.append(await _receive(conn, proc, deadline, "done", on_progress))
+        wall1, cpu1 = time.time(), os.times()
+        after = {i.instance: i.raw for i in await client.infos()}
+    finally:
+        for conn, proc in links:
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=5.0)
+            conn.close()
+    samples = [Sample(*t) for rows, _, _ in done for t in rows]
+    generator_cpu_s = sum(c for _, c, _ in done) + (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)
+    report = summarize(samples, cfg)
+    _add_cpu(report, before, after, generator_cpu_s, wall1 - wall0)
+    report["processes"] = processes
+    return report, samples, max(n for _, _, n in done)
+
+
+def _add_cpu(report: dict, before: dict, after: dict, generator_cpu_s: float, wall_s: float) -> None:
+    """The CPU entries of a report from the instances' ``info`` before and after the run and the load generator's
+    own CPU seconds over it."""
     report["service_cpu_pct"] = {k: round(100 * (after[k]["cpu_s"] - before[k]["cpu_s"])
                                           / max(1e-9, after[k]["uptime_s"] - before[k]["uptime_s"]), 1)
                                  for k in after if k in before}
     report["service_cpu_pct_total"] = round(sum(report["service_cpu_pct"].values()), 1)
-    report["client_cpu_pct"] = round(100 * ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system))
-                                     / max(1e-9, wall1 - wall0), 1)
+    report["client_cpu_pct"] = round(100 * generator_cpu_s / max(1e-9, wall_s), 1)
     report["cpu_count"] = os.cpu_count()
-    report["cpu_ms_per_reply"] = cpu_per_reply(before, after, (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system),
-                                               report["replies"])
-    return report, samples
+    report["cpu_ms_per_reply"] = cpu_per_reply(before, after, generator_cpu_s, report["replies"])
 
 
 def cpu_per_reply(before: dict, after: dict, client_cpu_s: float, replies: int) -> dict:
@@ -223,20 +366,23 @@ def plot(samples: list[Sample], report: dict, path: str | Path) -> None:
 
 
 def _progress_bar(duration: float, enabled: bool):
-    """A tqdm bar over the measured seconds; returns (update(samples, elapsed), close())."""
+    """A tqdm bar over the measured seconds; returns (update(samples, elapsed), update_counts((sent, answered,
+    lost), elapsed), close())."""
     from tqdm import tqdm
 
     bar = tqdm(total=round(duration), unit="s", desc="loadtest", disable=not enabled, file=sys.stderr,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s {postfix}")
 
+    def update_counts(counts: tuple[int, int, int], elapsed: float, p50: str = "") -> None:
+        sent, ok, lost = counts
+        bar.n = min(bar.total, max(0.0, elapsed))
+        bar.set_postfix_str(f"sent {sent} ok {ok} err {sent - ok - lost} lost {lost}{p50}", refresh=True)
+
     def update(samples: list[Sample], elapsed: float) -> None:
         ok = [s.latency_ms for s in samples if s.outcome == "ok"]
-        bar.n = min(bar.total, elapsed)
-        lost = sum(s.outcome == "lost" for s in samples)
-        bar.set_postfix_str(f"sent {len(samples)} ok {len(ok)} err {len(samples) - len(ok) - lost} lost {lost} "
-                            f"p50 {np.median(ok) if ok else 0:.1f} ms", refresh=True)
+        update_counts(_counts(samples), elapsed, f" p50 {np.median(ok) if ok else 0:.1f} ms")
 
-    return update, bar.close
+    return update, update_counts, bar.close
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -247,6 +393,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="zenoh JSON5 config file")
     parser.add_argument("--camera-id", default="cam0", help="which service: geomdet/<id>/detect (default cam0)")
     parser.add_argument("--clients", type=int, default=d.clients, help="concurrent client tasks (default %(default)s)")
+    parser.add_argument("--processes", type=int, default=1,
+                        help="split the clients and the rate over this many processes, each with its own zenoh "
+                             "session, for more load than one process's event loop can send (default %(default)s)")
     parser.add_argument("--rate", default=str(d.rate), help="total queries per second over all clients, or 'max' "
                                                             "(default %(default)s)")
     parser.add_argument("--duration", type=float, default=d.duration, help="measured seconds (default %(default)s)")
@@ -270,6 +419,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--rate must be positive or 'max'")
         if args.clients < 1 or not args.duration > 0 or not args.timeout > 0:
             raise ValueError("--clients must be >= 1, --duration and --timeout positive")
+        if not 1 <= args.processes <= args.clients:
+            raise ValueError(f"--processes must be between 1 and --clients ({args.clients}), not {args.processes}")
         cfg = LoadConfig(args.clients, rate, args.duration, max(0.0, args.warmup), args.timeout, args.encoding)
         payloads, size = load_payloads(args.frames, args.camera, args.encoding)
         gc.collect()
@@ -288,12 +439,21 @@ async def _main(args, cfg: LoadConfig, payloads: list[bytes], size: tuple[int, i
         except DetectTimeout as e:
             print(f"geomdet loadtest: error: {e.message}", file=sys.stderr)
             return 1
-        update, close = _progress_bar(cfg.duration, not args.no_progress)
+        update, update_counts, close = _progress_bar(cfg.duration, not args.no_progress)
         try:
-            report, samples = await measure(client, payloads, cfg, update)
+            if args.processes > 1:
+                opts = dict(camera_id=args.camera_id, connect=args.connect, config=args.config, frames=args.frames,
+                            camera=args.camera)
+                report, samples, seen = await measure_processes(client, opts, cfg, args.processes, update_counts)
+            else:
+                report, samples = await measure(client, payloads, cfg, update)
+                seen = len(client.instances)
+        except RuntimeError as e:
+            print(f"geomdet loadtest: error: {e}", file=sys.stderr)
+            return 1
         finally:
             close()
-        report["instances_seen"] = len(client.instances)
+        report["instances_seen"] = seen
     report["frame_size"] = list(size)
     report["payload_bytes"] = int(np.mean([len(p) for p in payloads]))
     if args.plot:
@@ -309,6 +469,7 @@ def format_report(r: dict) -> str:
     lat = r["latency_ms"]
     rate = "max" if r["target_hz"] is None else f"{r['target_hz']:g} Hz"
     rows = [("target rate", rate), ("achieved", f"{r['achieved_hz']:.1f} Hz"),
+            ("clients / processes", f"{r['clients']} / {r.get('processes', 1)}"),
             ("sent / replies", f"{r['sent']} / {r['replies']}"),
             ("errors", f"{r['errors']} {r['errors_by_code'] or ''}".strip()), ("lost", str(r["lost"])),
             ("latency p50 / p90 / p99 / max", " / ".join("-" if lat[k] is None else f"{lat[k]:.1f}"
