@@ -70,7 +70,12 @@ class PlaneFit:
 
 def fit_plane_lstsq(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares plane through (N, 3) points: unit normal and offset (metres)."""
-    q = columns(points).astype(np.float64)
+    return fit_plane_columns(columns(points).astype(np.float64))
+
+
+def fit_plane_columns(q: np.ndarray) -> tuple[np.ndarray, float]:
+    """`fit_plane_lstsq` of points given as a (3, N) C-contiguous float64 array of their coordinates, which it
+    overwrites (centred)."""
     c = q.mean(axis=1)
     q -= c[:, None]
     _, vecs = np.linalg.eigh(q @ q.T)
@@ -126,10 +131,13 @@ def refine_plane(pts: np.ndarray, normal: np.ndarray, d: float, distance_thresho
     hypothesis started, so neither do the plane and its inliers. Returns the normal, offset and inlier mask."""
     if inliers is None:
         inliers = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
+    coords = None  # (3, N) float64, made once for every iteration's inliers (the same values as each one's copy)
     for _ in range(iterations):
-        if inliers.sum() < 3:
+        if np.count_nonzero(inliers) < 3:
             break
-        normal, d = fit_plane_lstsq(select(pts, inliers))
+        if coords is None:
+            coords = columns(pts).astype(np.float64)
+        normal, d = fit_plane_columns(coords.compress(inliers, axis=1))
         new = np.abs(pts @ normal.astype(np.float32) + np.float32(d)) <= distance_threshold
         if np.array_equal(new, inliers):
             break
