@@ -27,7 +27,8 @@ def find_root(parent: wp.array(dtype=wp.int32), x: int):
 @wp.func
 def union(parent: wp.array(dtype=wp.int32), a: int, b: int):
     """Merge the trees of a and b, hooking the larger root under the smaller; a lost race re-reads both roots."""
-    for _attempt in range(parent.shape[0]):
+    attempt = int(0)
+    while attempt < parent.shape[0]:  # while loops: Warp's CPU code runs them faster than for loops
         ra = find_root(parent, a)
         rb = find_root(parent, b)
         if ra == rb:
@@ -36,6 +37,7 @@ def union(parent: wp.array(dtype=wp.int32), a: int, b: int):
         lo = wp.min(ra, rb)
         if wp.atomic_cas(parent, hi, hi, lo) == hi:
             break
+        attempt += 1
 
 
 @wp.func
@@ -46,13 +48,15 @@ def link_voxel(i: int, grid: wp.array(dtype=wp.vec3i), centroids: wp.array(dtype
     and `tolerance` metres, found in the voxel hash table."""
     g = grid[i]
     c = centroids[i]
-    for k in range(offsets.shape[0]):
+    k = int(0)
+    while k < offsets.shape[0]:
         o = offsets[k]
         slot = find_slot(keys, pack_key(g[0] + o[0], g[1] + o[1], g[2] + o[2]))
         if slot >= 0:
             j = slot_voxel[slot]
             if keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
                 union(parent, i, j)
+        k += 1
 
 
 @wp.kernel
@@ -107,12 +111,18 @@ def link_neighbours_dense(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=
     c = centroids[i]
     lo = window_lo(g, reach)
     hi = window_hi(dense, g, reach)
-    for x in range(g[0], hi[0] + 1):
-        for y in range(wp.where(x == g[0], g[1], lo[1]), hi[1] + 1):
-            for z in range(wp.where(x == g[0] and y == g[1], g[2] + 1, lo[2]), hi[2] + 1):
+    x = g[0]
+    while x <= hi[0]:
+        y = wp.where(x == g[0], g[1], lo[1])
+        while y <= hi[1]:
+            z = wp.where(x == g[0] and y == g[1], g[2] + 1, lo[2])
+            while z <= hi[2]:
                 j = dense[x, y, z]
                 if j >= 0 and keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
                     union(parent, i, j)
+                z += 1
+            y += 1
+        x += 1
 
 
 @wp.kernel
@@ -127,12 +137,18 @@ def link_all_neighbours_dense(index: wp.array(dtype=wp.int32), grid: wp.array(dt
     c = centroids[i]
     lo = window_lo(g, reach)
     hi = window_hi(dense, g, reach)
-    for x in range(lo[0], hi[0] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for z in range(lo[2], hi[2] + 1):
+    x = lo[0]
+    while x <= hi[0]:
+        y = lo[1]
+        while y <= hi[1]:
+            z = lo[2]
+            while z <= hi[2]:
                 j = dense[x, y, z]
                 if j >= 0 and j != i and keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
                     union(parent, i, j)
+                z += 1
+            y += 1
+        x += 1
 
 
 @wp.kernel
@@ -151,12 +167,18 @@ def grow_labels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i),
     best = float(1.0e30)
     lo = window_lo(g, reach)
     hi = window_hi(dense, g, reach)
-    for x in range(lo[0], hi[0] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for z in range(lo[2], hi[2] + 1):
+    x = lo[0]
+    while x <= hi[0]:
+        y = lo[1]
+        while y <= hi[1]:
+            z = lo[2]
+            while z <= hi[2]:
                 j = dense[x, y, z]
                 if j >= 0 and label_in[j] >= 0 and cluster[j] == cluster[i]:
                     d = wp.length(centroids[j] - c)
                     if d < best:
                         best = d
                         label_out[i] = label_in[j]
+                z += 1
+            y += 1
+        x += 1

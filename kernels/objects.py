@@ -51,7 +51,8 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
     cur = int(-1)
     # running statistics of object `cur` along the row (plain locals: a struct is copied on every update)
     n, total, lo, hi, box = empty_run()
-    for u in range(u0, u1):
+    u = u0
+    while u < u1:  # a while loop: Warp's CPU code runs it several times faster than a for loop
         z = depth[v, u]
         if region[v, u] != 0 and z >= min_depth and z <= max_depth:
             p = deproject_pixel(u, v, z, inv_fx, inv_fy, cx, cy)
@@ -77,5 +78,6 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
                         uc = cfx * q[0] / q[2] + ccx
                         vc = cfy * q[1] / q[2] + ccy
                         box = wp.vec4(wp.min(box[0], uc), wp.min(box[1], vc), wp.max(box[2], uc), wp.max(box[3], vc))
+        u += 1
     if cur >= 0:
         flush(cur, n, total, lo, hi, box, counts, sums, box3d_min, box3d_max, box2d)

@@ -56,13 +56,15 @@ def find_slot(keys: wp.array(dtype=wp.int64), key: wp.int64):
     """Slot holding key, or -1 when the key is absent."""
     mask = keys.shape[0] - 1
     slot = hash_slot(key, mask)
-    for _probe in range(keys.shape[0]):
+    probe = int(0)
+    while probe < keys.shape[0]:  # a while loop: Warp's CPU code runs it several times faster than a for loop
         k = keys[slot]
         if k == key:
             return slot
         if k == EMPTY:
             return -1
         slot = (slot + 1) & mask
+        probe += 1
     return -1
 
 
@@ -89,13 +91,16 @@ def insert_key_ranked(keys: wp.array(dtype=wp.int64), key: wp.int64, n_keys: wp.
         return -1, -1
     mask = keys.shape[0] - 1
     slot = hash_slot(key, mask)
-    for _probe in range(wp.min(keys.shape[0], MAX_PROBES)):
+    probes = wp.min(keys.shape[0], MAX_PROBES)
+    probe = int(0)
+    while probe < probes:
         prev = wp.atomic_cas(keys, slot, EMPTY, key)
         if prev == EMPTY:
             return slot, wp.atomic_add(n_keys, 0, 1)
         if prev == key:
             return slot, -1
         slot = (slot + 1) & mask
+        probe += 1
     wp.atomic_add(n_keys, 1, 1)
     return -1, -1
 
@@ -169,7 +174,8 @@ def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx
     sy = wp.int64(0)
     sz = wp.int64(0)
     n = int(0)
-    for u in range((u0 + stride - 1) / stride * stride, u1, stride):  # the stride grid, wherever the run starts
+    u = (u0 + stride - 1) / stride * stride  # the stride grid, wherever the run starts
+    while u < u1:  # a while loop: Warp's CPU code runs it several times faster than a for loop
         slot_out = int(-1)
         z = depth[v, u]
         if z >= min_depth and z <= max_depth:
@@ -195,6 +201,7 @@ def hash_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx
                 n += 1
                 slot_out = cur_slot
         pixel_slot[v, u] = slot_out
+        u += stride
     if n > 0:
         flush_fixed(sums, counts, cur_slot, sx, sy, sz, n)
 

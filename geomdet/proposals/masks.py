@@ -27,9 +27,10 @@ def hole_pixels(labels: np.ndarray, depth: np.ndarray, min_depth: float = 0.0, m
     """Rows, columns and labels of the pixels that fill the pinholes of the label image (uint16, 0 = none) by
     the rule of this module's docstring: holes of up to `max_hole_fraction` of the image's pixels; `depth` in
     metres on the same grid, pixels from min_depth to max_depth metres."""
-    rows, cols = np.flatnonzero(labels.any(axis=1)), np.flatnonzero(labels.any(axis=0))
+    rows = np.flatnonzero(labels.max(axis=1))
     if len(rows) == 0:
         return NONE
+    cols = np.flatnonzero(labels[rows[0]:rows[-1] + 1].max(axis=0))  # the labelled window's columns
     win = np.s_[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
     lab, z = labels[win], depth[win]
     n, comp = cv2.connectedComponents((lab == 0).astype(np.uint8), connectivity=4)
@@ -52,8 +53,12 @@ def hole_pixels(labels: np.ndarray, depth: np.ndarray, min_depth: float = 0.0, m
     label_count = np.bincount(keys >> 16, minlength=n)
     only = np.zeros(n, np.int64)
     only[keys >> 16] = keys & 0xFFFF
-    farthest = np.zeros(n)
-    np.maximum.at(farthest, hole, nz)
+    farthest = np.zeros(n)  # the farthest bordering depth of each hole, over its sorted run of borders
+    if len(hole):
+        order = np.argsort(hole, kind="stable")
+        sorted_hole = hole[order]
+        first = np.flatnonzero(np.r_[True, sorted_hole[1:] != sorted_hole[:-1]])
+        farthest[sorted_hole[first]] = np.maximum(np.maximum.reduceat(nz[order], first), 0)
     c, zc = flat_comp[idx], flat_z[idx]
     measured = (zc > 0) & (zc >= min_depth) & (zc <= max_depth)
     fill = (label_count[c] == 1) & measured & (zc <= farthest[c] + max_behind)
