@@ -165,6 +165,9 @@ def distinct_best(sample: np.ndarray, planes: np.ndarray, scores: np.ndarray, di
     """Indices of up to `count` best-scoring hypotheses (planes (H, 4), sample scores (H,)) that are distinct
     planes: each shares at most half its sample inliers with any better one kept. Without this, the best few
     hypotheses are all the same plane, the one the sample happened to favour."""
+    if count == 1:  # the greedy choice below keeps the best (the first of equal scores) and stops there
+        best = int(np.argmax(scores)) if len(scores) else 0
+        return [best] if len(scores) and scores[best] >= 3 else []
     order = np.argsort(-scores, kind="stable")
     order = order[scores[order] >= 3]
     half = scores[order] / 2
