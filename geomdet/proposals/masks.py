@@ -53,12 +53,8 @@ def hole_pixels(labels: np.ndarray, depth: np.ndarray, min_depth: float = 0.0, m
     label_count = np.bincount(keys >> 16, minlength=n)
     only = np.zeros(n, np.int64)
     only[keys >> 16] = keys & 0xFFFF
-    farthest = np.zeros(n)  # the farthest bordering depth of each hole, over its sorted run of borders
-    if len(hole):
-        order = np.argsort(hole, kind="stable")
-        sorted_hole = hole[order]
-        first = np.flatnonzero(np.r_[True, sorted_hole[1:] != sorted_hole[:-1]])
-        farthest[sorted_hole[first]] = np.maximum(np.maximum.reduceat(nz[order], first), 0)
+    farthest = np.zeros(n)
+    np.maximum.at(farthest, hole, nz.astype(np.float64))  # float64 like farthest: numpy's fast path, no casting
     c, zc = flat_comp[idx], flat_z[idx]
     measured = (zc > 0) & (zc >= min_depth) & (zc <= max_depth)
     fill = (label_count[c] == 1) & measured & (zc <= farthest[c] + max_behind)
