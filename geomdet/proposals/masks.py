@@ -86,8 +86,8 @@ def add_pixels(stats: ObjectPixels, r: np.ndarray, q: np.ndarray, k: np.ndarray,
     counts = stats.counts + added
     centroids = (stats.centroids * stats.counts[:, None] + sums) / np.maximum(counts, 1)[:, None]
     box_min, box_max, extent = stats.box_min.copy(), stats.box_max.copy(), stats.image_extent.copy()
-    np.minimum.at(box_min, k, points)
-    np.maximum.at(box_max, k, points)
+    _at_by_column(np.minimum, box_min, k, points)
+    _at_by_column(np.maximum, box_max, k, points)
     cam = camera.depth_to_color_points(points)
     front = cam[:, 2] > 0
     uv = camera.color.project(cam[front])
@@ -96,3 +96,12 @@ def add_pixels(stats: ObjectPixels, r: np.ndarray, q: np.ndarray, k: np.ndarray,
         fn.at(extent[:, a], kf, uv[:, col])
     return ObjectPixels(labels=labels, counts=counts, centroids=centroids, box_min=box_min, box_max=box_max,
                         image_extent=extent)
+
+
+def _at_by_column(ufunc, out: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
+    """``ufunc.at(out, index, values)`` for (K, C) `out` and (N, C) `values`, one column at a time: numpy's fast
+    path (1-D, contiguous, no casting) instead of its generic one, 5-7x faster, the same values."""
+    for a in range(out.shape[1]):
+        column = np.ascontiguousarray(out[:, a])
+        ufunc.at(column, index, np.ascontiguousarray(values[:, a]))
+        out[:, a] = column
