@@ -247,12 +247,13 @@ async def measure_processes(client: AsyncDetectClient, opts: dict, cfg: LoadConf
         wall1, cpu1 = time.time(), os.times()
         after = {i.instance: i.raw for i in await client.infos()}
     finally:
-        for conn, proc in links:
+        for conn, _ in links:
+            conn.close()  # a process still waiting for "go" reads the end of its pipe and exits
+        for _, proc in links:
             proc.join(timeout=5.0)
             if proc.is_alive():
                 proc.kill()
                 proc.join(timeout=5.0)
-            conn.close()
     samples = [Sample(*t) for rows, _, _ in done for t in rows]
     generator_cpu_s = sum(c for _, c, _ in done) + (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)
     report = summarize(samples, cfg)
