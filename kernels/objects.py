@@ -31,6 +31,16 @@ def empty_run():
             wp.vec4(1.0e30, 1.0e30, -1.0e30, -1.0e30))
 
 
+@wp.func
+def is_identity(rotation: wp.mat33, translation: wp.vec3):
+    """Whether the depth->colour transform is the identity (a registered camera)."""
+    same = translation[0] == 0.0 and translation[1] == 0.0 and translation[2] == 0.0
+    for i in range(3):  # constant bounds: unrolled
+        for j in range(3):
+            same = same and rotation[i, j] == wp.where(i == j, 1.0, 0.0)
+    return same
+
+
 @wp.kernel
 def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, cx: float, cy: float,
                   inv_leaf: float, min_depth: float, max_depth: float,
@@ -51,6 +61,7 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
     cur = int(-1)
     # running statistics of object `cur` along the row (plain locals: a struct is copied on every update)
     n, total, lo, hi, box = empty_run()
+    registered = is_identity(rotation, translation)
     u = u0
     while u < u1:  # a while loop: Warp's CPU code runs it several times faster than a for loop
         z = depth[v, u]
@@ -73,7 +84,9 @@ def object_pixels(depth: wp.array2d(dtype=float), inv_fx: float, inv_fy: float, 
                     total = total + wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
                     lo = wp.min(lo, p)
                     hi = wp.max(hi, p)
-                    q = rotation * p + translation
+                    q = p  # a registered camera's colour frame is the depth frame: the same q without the product
+                    if not registered:
+                        q = rotation * p + translation
                     if q[2] > 0.0:
                         uc = cfx * q[0] / q[2] + ccx
                         vc = cfy * q[1] / q[2] + ccy
