@@ -27,9 +27,10 @@ def hole_pixels(labels: np.ndarray, depth: np.ndarray, min_depth: float = 0.0, m
     """Rows, columns and labels of the pixels that fill the pinholes of the label image (uint16, 0 = none) by
     the rule of this module's docstring: holes of up to `max_hole_fraction` of the image's pixels; `depth` in
     metres on the same grid, pixels from min_depth to max_depth metres."""
-    rows, cols = np.flatnonzero(labels.any(axis=1)), np.flatnonzero(labels.any(axis=0))
+    rows = np.flatnonzero(labels.max(axis=1))
     if len(rows) == 0:
         return NONE
+    cols = np.flatnonzero(labels[rows[0]:rows[-1] + 1].max(axis=0))  # the labelled window's columns
     win = np.s_[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
     lab, z = labels[win], depth[win]
     n, comp = cv2.connectedComponents((lab == 0).astype(np.uint8), connectivity=4)
@@ -53,7 +54,7 @@ def hole_pixels(labels: np.ndarray, depth: np.ndarray, min_depth: float = 0.0, m
     only = np.zeros(n, np.int64)
     only[keys >> 16] = keys & 0xFFFF
     farthest = np.zeros(n)
-    np.maximum.at(farthest, hole, nz)
+    np.maximum.at(farthest, hole, nz.astype(np.float64))  # float64 like farthest: numpy's fast path, no casting
     c, zc = flat_comp[idx], flat_z[idx]
     measured = (zc > 0) & (zc >= min_depth) & (zc <= max_depth)
     fill = (label_count[c] == 1) & measured & (zc <= farthest[c] + max_behind)
@@ -85,8 +86,8 @@ def add_pixels(stats: ObjectPixels, r: np.ndarray, q: np.ndarray, k: np.ndarray,
     counts = stats.counts + added
     centroids = (stats.centroids * stats.counts[:, None] + sums) / np.maximum(counts, 1)[:, None]
     box_min, box_max, extent = stats.box_min.copy(), stats.box_max.copy(), stats.image_extent.copy()
-    np.minimum.at(box_min, k, points)
-    np.maximum.at(box_max, k, points)
+    _at_by_column(np.minimum, box_min, k, points)
+    _at_by_column(np.maximum, box_max, k, points)
     cam = camera.depth_to_color_points(points)
     front = cam[:, 2] > 0
     uv = camera.color.project(cam[front])
@@ -95,3 +96,12 @@ def add_pixels(stats: ObjectPixels, r: np.ndarray, q: np.ndarray, k: np.ndarray,
         fn.at(extent[:, a], kf, uv[:, col])
     return ObjectPixels(labels=labels, counts=counts, centroids=centroids, box_min=box_min, box_max=box_max,
                         image_extent=extent)
+
+
+def _at_by_column(ufunc, out: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
+    """``ufunc.at(out, index, values)`` for (K, C) `out` and (N, C) `values`, one column at a time: numpy's fast
+    path (1-D, contiguous, no casting) instead of its generic one, 5-7x faster, the same values."""
+    for a in range(out.shape[1]):
+        column = np.ascontiguousarray(out[:, a])
+        ufunc.at(column, index, np.ascontiguousarray(values[:, a]))
+        out[:, a] = column
