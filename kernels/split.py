@@ -35,9 +35,12 @@ def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
     off = wp.vec3(0.0, 0.0, 0.0)  # xy, xz, yz
     lo = window_lo(g, reach)
     hi = window_hi(dense, g, reach)
-    for x in range(lo[0], hi[0] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for z in range(lo[2], hi[2] + 1):
+    x = lo[0]
+    while x <= hi[0]:  # while loops: Warp's CPU code runs them much faster than run-time-bound for loops
+        y = lo[1]
+        while y <= hi[1]:
+            z = lo[2]
+            while z <= hi[2]:
                 j = dense[x, y, z]
                 if j >= 0 and j != i and keep[j] != 0:
                     d = centroids[j] - c
@@ -45,6 +48,9 @@ def crease_voxels(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i
                     diagonal += wp.cw_mul(d, d)
                     off += wp.cw_mul(wp.vec3(d[0], d[0], d[1]), wp.vec3(d[1], d[2], d[2]))
                     n += 1
+                z += 1
+            y += 1
+        x += 1
     cov = wp.mat33(diagonal[0], off[0], off[1], off[0], diagonal[1], off[2], off[1], off[2], diagonal[2])
     if n < min_neighbours:
         return
@@ -64,12 +70,18 @@ def any_neighbour_set(mask: wp.array(dtype=wp.int32), g: wp.vec3i, dense: wp.arr
     """Whether a voxel in one of the 26 cells around dense-grid cell g is set in mask."""
     lo = window_lo(g, 1)
     hi = window_hi(dense, g, 1)
-    for x in range(lo[0], hi[0] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for z in range(lo[2], hi[2] + 1):
+    x = lo[0]
+    while x <= hi[0]:
+        y = lo[1]
+        while y <= hi[1]:
+            z = lo[2]
+            while z <= hi[2]:
                 j = dense[x, y, z]
                 if j >= 0 and mask[j] != 0:
                     return True
+                z += 1
+            y += 1
+        x += 1
     return False
 
 
@@ -99,15 +111,21 @@ def dilate_pair(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i),
         g = grid[i] - origin
         lo = window_lo(g, 1)
         hi = window_hi(dense, g, 1)
-        for x in range(lo[0], hi[0] + 1):
-            for y in range(lo[1], hi[1] + 1):
-                for z in range(lo[2], hi[2] + 1):
+        x = lo[0]
+        while x <= hi[0]:
+            y = lo[1]
+            while y <= hi[1]:
+                z = lo[2]
+                while z <= hi[2]:
                     j = dense[x, y, z]
                     if j >= 0:
                         if a_in[j] != 0:
                             a = 1
                         if b_in[j] != 0:
                             b = 1
+                    z += 1
+                y += 1
+            x += 1
     a_out[i] = a
     b_out[i] = b
 
@@ -125,12 +143,18 @@ def erode(index: wp.array(dtype=wp.int32), grid: wp.array(dtype=wp.vec3i), mask_
     g = grid[i] - origin
     lo = window_lo(g, reach)
     hi = window_hi(dense, g, reach)
-    for x in range(lo[0], hi[0] + 1):
-        for y in range(lo[1], hi[1] + 1):
-            for z in range(lo[2], hi[2] + 1):
+    x = lo[0]
+    while x <= hi[0]:
+        y = lo[1]
+        while y <= hi[1]:
+            z = lo[2]
+            while z <= hi[2]:
                 j = dense[x, y, z]
                 if j >= 0 and keep[j] != 0 and mask_in[j] == 0:
                     return
+                z += 1
+            y += 1
+        x += 1
     mask_out[i] = 1
 
 
@@ -185,7 +209,9 @@ def behind_depth_edges(slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dt
     r, part = wp.tid()
     v = (first_row + r) * stride
     start = first_column + part * run
-    for c in range(start, wp.min(start + run, last_column + 1)):
+    c = start
+    stop = wp.min(start + run, last_column + 1)
+    while c < stop:
         u = c * stride
         s = slot[v, u]
         if s >= 0:
@@ -195,3 +221,4 @@ def behind_depth_edges(slot: wp.array2d(dtype=wp.int32), slot_voxel: wp.array(dt
                 if z > 0.0:
                     _mark_edge(slot, slot_voxel, keep, depth, v, u + stride, i, z, jump, far)
                     _mark_edge(slot, slot_voxel, keep, depth, v + stride, u, i, z, jump, far)
+        c += 1
