@@ -57,12 +57,14 @@ def score_block(planes: wp.array(dtype=wp.vec4), h: int, points: wp.array(dtype=
     c1 = int(0)
     c2 = int(0)
     c3 = int(0)
-    for i in range(n):
+    i = int(0)
+    while i < n:  # while loops: Warp's CPU code runs them faster than run-time-bound for loops
         p = points[i]
         c0 += near(q0, p, threshold)
         c1 += near(q1, p, threshold)
         c2 += near(q2, p, threshold)
         c3 += near(q3, p, threshold)
+        i += 1
     scores[h] = score(q0, c0)
     scores[h + 1] = score(q1, c1)
     scores[h + 2] = score(q2, c2)
