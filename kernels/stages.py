@@ -197,8 +197,10 @@ def paint_boxes(boxes: wp.array2d(dtype=wp.int32), region: wp.array2d(dtype=wp.u
     k, v = wp.tid()
     if v < boxes[k, 2] or v >= boxes[k, 3]:
         return
-    for u in range(boxes[k, 0], boxes[k, 1]):
+    u = boxes[k, 0]
+    while u < boxes[k, 1]:  # while loops: Warp's CPU code runs them faster than run-time-bound for loops
         region[v, u] = wp.uint8(1)
+        u += 1
 
 
 BIG_CELL = wp.constant(1 << 30)  # grid-box identities (cells): beyond any packed grid coordinate
