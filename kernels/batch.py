@@ -69,7 +69,8 @@ def hash_frames(depth: wp.array3d(dtype=float), inv_fx: float, inv_fy: float, cx
     cur_slot = int(-1)
     total = wp.vec3d(0.0, 0.0, 0.0)
     n = int(0)
-    for u in range((u0 + stride - 1) / stride * stride, u1, stride):
+    u = (u0 + stride - 1) / stride * stride
+    while u < u1:  # while loops: Warp's CPU code runs them faster than run-time-bound for loops
         z = depth[f, v, u]
         if z >= min_depth and z <= max_depth:
             p = deproject_pixel(u, v, z, inv_fx, inv_fy, cx, cy)
@@ -86,6 +87,7 @@ def hash_frames(depth: wp.array3d(dtype=float), inv_fx: float, inv_fy: float, cx
                 if cur_slot >= 0:
                     total += wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
                     n += 1
+        u += stride
     if n > 0:
         flush_voxel(sums, counts, cur_slot, total[0], total[1], total[2], n)
 
@@ -162,10 +164,12 @@ def best_planes(planes: wp.array2d(dtype=wp.vec4), scores: wp.array2d(dtype=wp.i
     f = wp.tid()
     k = int(0)
     top = scores[f, 0]
-    for h in range(1, num_hypotheses):
+    h = int(1)
+    while h < num_hypotheses:
         if scores[f, h] > top:
             top = scores[f, h]
             k = h
+        h += 1
     best[f] = wp.vec4(0.0, 0.0, 0.0, 0.0)
     if top >= 3:
         best[f] = planes[f, k]
@@ -192,7 +196,8 @@ def inlier_moments(centroids: wp.array(dtype=wp.vec3), frame_start: wp.array(dty
     n = int(0)
     m1 = wp.vec3d(0.0, 0.0, 0.0)
     m2 = wp.mat33d(0.0)
-    for i in range(start + r, frame_end[f], lanes):
+    i = start + r
+    while i < frame_end[f]:
         p = centroids[i]
         if near(q, p, threshold) != 0:
             d = p - ref
@@ -200,6 +205,7 @@ def inlier_moments(centroids: wp.array(dtype=wp.vec3), frame_start: wp.array(dty
             n += 1
             m1 += e
             m2 += wp.outer(e, e)
+        i += lanes
     if n == 0:
         return
     wp.atomic_add(moments, f, 0, wp.int64(n))
@@ -269,7 +275,8 @@ def above_planes(centroids: wp.array(dtype=wp.vec3), frame_start: wp.array(dtype
     count = int(0)
     lo = wp.vec2(1.0e30, 1.0e30)
     hi = wp.vec2(-1.0e30, -1.0e30)
-    for i in range(frame_start[f] + r, frame_end[f], lanes):
+    i = frame_start[f] + r
+    while i < frame_end[f]:
         parent[i] = i
         if plane:
             p = centroids[i]
@@ -281,6 +288,7 @@ def above_planes(centroids: wp.array(dtype=wp.vec3), frame_start: wp.array(dtype
                 hi = wp.max(hi, t)
             elif h > low and h <= high:
                 keep[i] = 1
+        i += lanes
     if count > 0:
         wp.atomic_add(inliers, f, count)
         wp.atomic_min(inlier_lo, f, lo)
@@ -311,13 +319,15 @@ def link_frame_voxels(grid: wp.array(dtype=wp.vec3i), frame: wp.array(dtype=wp.i
         return
     g = grid[i]
     c = centroids[i]
-    for k in range(offsets.shape[0]):
+    k = int(0)
+    while k < offsets.shape[0]:
         o = offsets[k]
         s = find_slot(keys, pack_frame_key(frame[i], g[0] + o[0], g[1] + o[1], g[2] + o[2]))
         if s >= 0:
             j = slot_voxel[s]
             if keep[j] != 0 and wp.length(centroids[j] - c) <= tolerance:
                 union(parent, i, j)
+        k += 1
 
 
 @wp.kernel
