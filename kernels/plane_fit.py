@@ -122,10 +122,12 @@ def refine_plane(points: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int3
     lanes = wp.block_dim()
     best = int(-1)
     top = int(2)
-    for h in range(num_hypotheses):
+    h = int(0)
+    while h < num_hypotheses:  # while loops: Warp's CPU code runs them faster than run-time-bound for loops
         if scores[h] > top:
             best = h
             top = scores[h]
+        h += 1
     if best < 0:
         if lane == 0:
             result[4] = wp.float64(0.0)
@@ -137,7 +139,7 @@ def refine_plane(points: wp.array(dtype=wp.vec3), active: wp.array(dtype=wp.int3
     total = wp.tile_extract(wp.tile_sum(wp.tile(acc, preserve_type=True)), 0)
     runs = int(0)
     converged = int(0)
-    for _it in range(iterations):
+    while runs < iterations:
         if total[0] < wp.float64(3.0):
             break
         normal, d = lstsq_plane(total, ref)
