@@ -32,10 +32,18 @@ def onnx_params(onnx_path, layers: tuple) -> tuple[dict, np.ndarray | None]:
 
     from .recognition.layers import Conv, Dense, Residual
 
+    graph = onnx.load(str(onnx_path)).graph
+    arrays = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    for n in graph.node:  # an int8 (QDQ) graph's weights, dequantized: "conv1.w_3_quantized" -> "conv1.w_3"
+        if n.op_type == "DequantizeLinear" and n.input[0] in arrays and n.input[0].endswith("_quantized"):
+            q, scale, zero = (arrays[i] for i in n.input[:3])
+            axis = next((a.i for a in n.attribute if a.name == "axis"), 1) if scale.ndim else 0
+            shape = [-1 if d == axis % q.ndim else 1 for d in range(q.ndim)] if scale.ndim else []
+            arrays[n.input[0][:-len("_quantized")]] = ((q.astype(np.float32) - zero.reshape(shape).astype(np.float32))
+                                                       * scale.reshape(shape))
     inits = {}
-    for t in onnx.load(str(onnx_path)).graph.initializer:
-        base = t.name.rsplit("_", 1)[0]  # "conv1.w_3" -> "conv1.w"
-        inits[base] = numpy_helper.to_array(t)
+    for name, a in arrays.items():
+        inits[name.rsplit("_", 1)[0]] = a  # "conv1.w_3" -> "conv1.w"
     params = {}
 
     def walk(seq):

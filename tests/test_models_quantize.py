@@ -108,3 +108,20 @@ def test_quantized_effnet_is_int8_reproducible_and_keeps_the_float_answers(quant
     sure = rf["probs"].max(1) >= float_clf.info.open_set.min_prob
     assert sure.sum() >= 5
     assert np.array_equal(rf["probs"].argmax(1)[sure], rq["probs"].argmax(1)[sure])
+
+
+def test_device_path_reads_the_int8_graph_as_dequantized_float_weights(quantized):
+    """The GPU path rebuilds a graph's layers from its weights: for the int8 graph they are its int8 codes times
+    their per-channel scale, which lie within half a quantization step of the float graph's weights."""
+    from geomdet.device_recognition import model_layers, onnx_params
+
+    float_clf, (a, _) = quantized
+    layers = model_layers("effnet", len(float_clf.classes))
+    pf, protos_f = onnx_params(resolve_model_dir("effnet") / "model.onnx", layers)
+    pq, protos_q = onnx_params(a / "model.onnx", layers)
+    assert set(pq) == set(pf) and np.array_equal(protos_f, protos_q)
+    for name, p in pf.items():
+        w, wq = p["w"], pq[name]["w"]
+        assert wq.shape == w.shape and wq.dtype == np.float32
+        step = np.max(np.abs(w).reshape(-1, w.shape[-1]), axis=0) / 127  # symmetric int8 per output channel
+        assert np.all(np.abs(wq - w) <= step / 2 + 1e-6 * (1 + np.abs(w))), name
