@@ -6,7 +6,9 @@ each round, medians and ratios to the first model at the same thread count, the 
 
 The crops are the frame's proposals (`Pipeline.detect`, each box grown by the model's border), the first --crops
 of them (repeated in order when the frame has fewer), timed through `Classifier.classify` (cut, resize, the one
-onnxruntime call, the open-set rule with the objects' extents).
+onnxruntime call, the open-set rule with the objects' extents). Also the CPU time of the calling thread: with one
+onnxruntime thread the graph runs on it, so on a machine shared with other jobs this stays near the idle
+single-thread cost where wall time does not (with two, the pool's second thread is not counted).
 """
 from __future__ import annotations
 
@@ -68,15 +70,18 @@ def main(argv=None) -> int:
         for _ in range(a.warmup):
             clf.classify(color, boxes, extents=ext)
     times = {k: [] for k in runs}
+    cpu = {k: [] for k in runs}
     for _ in tqdm(range(a.rounds), desc="rounds", file=sys.stderr):
         for k, (clf, boxes, ext) in runs.items():
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             clf.classify(color, boxes, extents=ext)
             times[k].append((time.perf_counter() - t0) * 1e3)
+            cpu[k].append((time.thread_time() - c0) * 1e3)
     load_after = os.getloadavg()
     base = a.model[0].partition("=")[0]
     rows = [{"model": n, "threads": t, "median_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90)),
-             "ratio_to_" + base: float(np.median(v) / np.median(times[(base, t)]))} for (n, t), v in times.items()]
+             "ratio_to_" + base: float(np.median(v) / np.median(times[(base, t)])),
+             "cpu_ms_median": float(np.median(cpu[(n, t)]))} for (n, t), v in times.items()]
     out = {"frame": f"{a.frames.name}/{a.frame}", "proposals": found, "crops": a.crops, "rounds": a.rounds,
            "load_average_before": [round(x, 2) for x in load_before],
            "load_average_after": [round(x, 2) for x in load_after], "rows": rows}
@@ -85,11 +90,11 @@ def main(argv=None) -> int:
         return 0
     print(f"{a.crops} crops of {out['frame']} ({found} proposals), {a.rounds} interleaved rounds; load average "
           f"before {out['load_average_before']}, after {out['load_average_after']}")
-    print(f"| model | threads | median ms | p90 ms | ratio to {base} |")
-    print("|---|---|---|---|---|")
+    print(f"| model | threads | median ms | p90 ms | ratio to {base} | calling thread CPU ms (median) |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['model']} | {r['threads']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | "
-              f"{r['ratio_to_' + base]:.2f} |")
+              f"{r['ratio_to_' + base]:.2f} | {r['cpu_ms_median']:.2f} |")
     return 0
 
 

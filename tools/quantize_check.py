@@ -5,8 +5,8 @@ proposals.
     python tools/quantize_check.py geomdet/models/effnet models/effnet-int8 --held-out /tmp/i13/crops_ho \
         --frames ../shared/data/real-dev/posecnn-nv ../shared/data/real-dev/m2t2 ...
 
-Both models see the same prepared crops (PNG -> RGB -> `preprocess.resize`; real crops cut by `preprocess.batch`
-from each proposal's box grown by the model's border), so any difference is the graph's.
+Both models see the same crops (held-out PNGs; real crops cut from each proposal's box grown by the border), each
+resized to its model's input as at run time; at the same input size any difference is the graph's.
 """
 from __future__ import annotations
 
@@ -19,14 +19,14 @@ import numpy as np
 from tqdm import tqdm
 
 from geomdet.recognition import Classifier
-from geomdet.recognition.preprocess import batch
+from geomdet.recognition.preprocess import cut, resize
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_prototypes import load_crops  # noqa: E402
 
 
-def real_crops(frame_dirs, size: int, border: float) -> np.ndarray:
-    """float32 (N, size, size, 3) crops of every proposal of every frame in ``frame_dirs``."""
+def real_crops(frame_dirs, border: float) -> list[np.ndarray]:
+    """The uint8 pixels of every proposal's box grown by ``border`` in every frame of ``frame_dirs``."""
     from geomdet.camera import CameraModel
     from geomdet.frame import find_frames, load_png_pair
     from geomdet.pipeline import Pipeline
@@ -40,26 +40,32 @@ def real_crops(frame_dirs, size: int, border: float) -> np.ndarray:
         for _, cp, dp in tqdm(find_frames(d), desc=Path(d).name, file=sys.stderr, leave=False):
             frame = load_png_pair(cp, dp, camera)
             boxes = np.array([o.box for o in pipe.detect(frame).objects], np.int64).reshape(-1, 4)
-            if len(boxes):
-                crops = grow_boxes(boxes, border, camera.color.width, camera.color.height).tolist()
-                images, valid = batch(frame.color, crops, size)
-                out.append(images[valid])
-    return np.concatenate(out) if out else np.zeros((0, size, size, 3), np.float32)
+            for box in grow_boxes(boxes, border, camera.color.width, camera.color.height).tolist():
+                c = cut(frame.color, box)
+                if c is not None:
+                    out.append(c.copy())
+    return out
 
 
-def compare(a: Classifier, b: Classifier, images: np.ndarray, labels=None, chunk: int = 64) -> dict:
-    """Agreement of a and b on float32 crops (and each one's accuracy where labels are given)."""
+def at_size(crops, size: int) -> np.ndarray:
+    """float32 (N, size, size, 3): each crop resized as at run time."""
+    return np.stack([resize(c, size) for c in crops]).astype(np.float32)
+
+
+def compare(a: Classifier, b: Classifier, xa: np.ndarray, xb: np.ndarray, labels=None, chunk: int = 64) -> dict:
+    """Agreement of a and b on the same crops prepared for each (xa, xb: float32 at each model's input size), and
+    each one's accuracy where labels are given."""
     ra, rb = {"probs": [], "features": []}, {"probs": [], "features": []}
-    for i in range(0, len(images), chunk):
-        for clf, r in ((a, ra), (b, rb)):
-            res = clf.scores(images[i:i + chunk])
+    for i in range(0, len(xa), chunk):
+        for clf, x, r in ((a, xa, ra), (b, xb, rb)):
+            res = clf.scores(x[i:i + chunk])
             r["probs"].append(res["probs"])
             r["features"].append(res["features"])
     pa, pb = np.concatenate(ra["probs"]), np.concatenate(rb["probs"])
     fa, fb = np.concatenate(ra["features"]), np.concatenate(rb["features"])
     unit = lambda f: f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)  # noqa: E731
     cos = np.sum(unit(fa) * unit(fb), axis=1)
-    out = {"crops": int(len(images)), "top1_agreement": float(np.mean(pa.argmax(1) == pb.argmax(1))),
+    out = {"crops": int(len(xa)), "top1_agreement": float(np.mean(pa.argmax(1) == pb.argmax(1))),
            "embedding_cosine_median": float(np.median(cos)), "embedding_cosine_p01": float(np.quantile(cos, 0.01)),
            "embedding_cosine_min": float(cos.min()), "max_prob_abs_diff_median": float(np.median(np.abs(
                pa.max(1) - pb.max(1))))}
@@ -79,10 +85,12 @@ def main(argv=None) -> int:
     fa, qb = Classifier.load(a.float_model), Classifier.load(a.quant_model)
     result = {"float": str(a.float_model), "quantized": str(a.quant_model)}
     if a.held_out:
-        x, y, _ = load_crops(a.held_out, fa.classes, qb.input_size)
-        result["held_out"] = compare(fa, qb, x.astype(np.float32), y)
+        xa, y, _ = load_crops(a.held_out, fa.classes, fa.input_size)
+        xb, _, _ = load_crops(a.held_out, fa.classes, qb.input_size)
+        result["held_out"] = compare(fa, qb, xa.astype(np.float32), xb.astype(np.float32), y)
     if a.frames:
-        result["real"] = compare(fa, qb, real_crops(a.frames, qb.input_size, qb.border))
+        crops = real_crops(a.frames, qb.border)
+        result["real"] = compare(fa, qb, at_size(crops, fa.input_size), at_size(crops, qb.input_size))
     print(json.dumps(result, indent=1))
     return 0
 
