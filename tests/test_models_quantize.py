@@ -50,10 +50,8 @@ def test_input_normalisation_is_found_only_where_pixels_are_its_uint8_codes():
     assert (sub.op_type, mul.op_type, mean, inv) == ("Sub", "Mul", 127, 1 / 128)
     x = np.arange(256, dtype=np.float32)
     assert np.array_equal(np.round((x - mean) * inv / inv + mean), x)  # the code of each pixel is the pixel
-    small = REPO / "geomdet" / "models" / "small" / "model.onnx"
-    if not small.is_file():
-        small = REPO / "geomdet" / "models" / "default" / "model.onnx"
-    assert quantize_model.input_normalisation(onnx.load(str(small))) is None
+    small = onnx.load(str(resolve_model_dir("small") / "model.onnx"))
+    assert quantize_model.input_normalisation(small) is None
 
 
 @pytest.fixture(scope="module")

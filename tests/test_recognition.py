@@ -365,6 +365,39 @@ def test_default_model_ships_and_classifies():
         assert (label in YCB_CLASSES) == known and (label == "unknown") != known and 0 <= score <= 1
 
 
+def test_default_model_is_the_int8_effnet_and_agrees_with_the_float_one():
+    """The shipped default is the effnet's graph in int8 (every convolution a QLinearConv after onnxruntime's
+    optimisation) at 112 px with prototypes; on the proposals of the real mOSD frames its embedding stays close to the
+    float effnet's (the oracle), the resolution being the only other difference."""
+    import onnx
+    import onnxruntime as ort
+
+    from geomdet import CameraModel, load_png_pair
+    from geomdet.frame import find_frames
+    from geomdet.pipeline import Pipeline
+    from geomdet.proposals.objects import grow_boxes
+    from geomdet.recognition.preprocess import batch
+
+    d = default_model_dir()
+    clf, ref = Classifier.load(threads=1), Classifier.load("effnet", threads=1)
+    assert clf.info.arch == "effnet" and clf.input_size == 112 and clf.prototypes is not None
+    assert clf.info.open_set.dims == ref.info.open_set.dims  # the size gate is effnet's
+    assert sum(p.stat().st_size for p in d.iterdir()) < 6e6
+    g = onnx.load(str(d / "model.onnx")).graph
+    assert sum(t.data_type == onnx.TensorProto.INT8 for t in g.initializer) >= 49
+    sess = ort.InferenceSession(str(d / "model.onnx"), providers=["CPUExecutionProvider"])
+    assert [o.name for o in sess.get_outputs()] == ["probs", "features", "cosine"]
+    cam, pipe, cos = CameraModel.load(MOSD / "camera.json"), Pipeline(), []
+    for _, color_path, depth_path in find_frames(MOSD):
+        frame = load_png_pair(color_path, depth_path, cam)
+        boxes = np.array([o.box for o in pipe.detect(frame).objects], np.int64).reshape(-1, 4)
+        crops = grow_boxes(boxes, 0.4, cam.color.width, cam.color.height).tolist()
+        fa = clf.scores(batch(frame.color, crops, 112)[0])["features"]
+        fb = ref.scores(batch(frame.color, crops, 128)[0])["features"]
+        cos += list(np.sum(fa * fb, 1) / np.linalg.norm(fa, axis=1) / np.linalg.norm(fb, axis=1))
+    assert len(cos) >= 10 and np.median(cos) > 0.9
+
+
 def test_collect_from_frame_folder(tmp_path):
     import shutil
 
@@ -554,8 +587,9 @@ def test_per_class_cosine_threshold_replaces_the_global_one(toy_model, tmp_path)
 def test_shipped_models_resolve_by_name(tmp_path, monkeypatch):
     from geomdet.recognition.classifier import resolve_model_dir, shipped_models
 
-    assert "default" in shipped_models()
+    assert {"default", "small", "effnet"} <= set(shipped_models())
     assert resolve_model_dir(None) == default_model_dir() == resolve_model_dir("default")
+    assert Classifier.load("small", threads=1).info.arch == "small"
     for name in shipped_models():
         assert Classifier.load(name, threads=1).classes == YCB_CLASSES
     with pytest.raises(ModelDirError, match="not found"):

@@ -21,7 +21,8 @@ def add_arguments(p):
     p.add_argument("--camera", help="camera.json (see DESIGN.md); with --bag, overrides the bag's CameraInfo")
     p.add_argument("--model", default="default",
                    help="classifier folder (ONNX + labels.json), or the name of a shipped model: 'default' (the "
-                        "default; the small CNN) or 'effnet' (EfficientNet-Lite0); 'none' for geometry only (every "
+                        "default: EfficientNet-Lite0 in int8), 'effnet' (the same network in float) or 'small' (the "
+                        "paper's small CNN); 'none' for geometry only (every "
                         "object labelled 'object')")
     p.add_argument("--config", help="JSON file of ProposalConfig parameters overriding the defaults (nested or flat keys, see geomdet/config.py)")
     p.add_argument("--json", help="write the result here instead of printing it")
