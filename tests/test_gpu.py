@@ -531,13 +531,14 @@ def test_crop_resize_like_opencv(frame):
 
 
 def test_device_classifier_scores_like_onnxruntime(frame):
-    """The JAX rebuild of the shipped ONNX classifier, fed crops resized on the device, gives onnxruntime's scores
-    on the host path's crops and the same decisions (JAX's default device: the GPU where there is one)."""
+    """The JAX rebuild of a shipped float ONNX classifier (the small CNN; the int8 default's activations are
+    quantized on the host only), fed crops resized on the device, gives onnxruntime's scores on the host path's
+    crops and the same decisions (JAX's default device: the GPU where there is one)."""
     from geomdet.device_recognition import DeviceClassifier
     from geomdet.recognition import Classifier
     from geomdet.recognition.preprocess import batch, clamp_box
 
-    host = Classifier.load("default")
+    host = Classifier.load("small")
     dev = DeviceClassifier(host)
     det = Pipeline(device="cpu").detect(frame)
     crops, ext = [o.crop for o in det.objects] + BOXES, [o.extent for o in det.objects] + [None] * len(BOXES)

@@ -108,6 +108,7 @@ def test_quantized_effnet_is_int8_reproducible_and_keeps_the_float_answers(quant
     assert np.array_equal(rf["probs"].argmax(1)[sure], rq["probs"].argmax(1)[sure])
 
 
+@pytest.mark.slow
 def test_device_path_reads_the_int8_graph_as_dequantized_float_weights(quantized):
     """The GPU path rebuilds a graph's layers from its weights: for the int8 graph they are its int8 codes times
     their per-channel scale, which lie within half a quantization step of the float graph's weights."""
@@ -123,3 +124,29 @@ def test_device_path_reads_the_int8_graph_as_dequantized_float_weights(quantized
         assert wq.shape == w.shape and wq.dtype == np.float32
         step = np.max(np.abs(w).reshape(-1, w.shape[-1]), axis=0) / 127  # symmetric int8 per output channel
         assert np.all(np.abs(wq - w) <= step / 2 + 1e-6 * (1 + np.abs(w))), name
+
+
+@pytest.mark.slow
+def test_device_path_on_the_int8_default_makes_the_host_decisions():
+    """The GPU path runs the int8 default as float layers (dequantized weights, float activations): on the mOSD
+    frames' proposals (JAX's default device) it names every crop as onnxruntime's int8 graph does, prototype
+    cosines within 0.05 (the activations' quantization is the only difference)."""
+    from geomdet import CameraModel, load_png_pair
+    from geomdet.device_recognition import DeviceClassifier
+    from geomdet.frame import find_frames
+    from geomdet.pipeline import Pipeline
+    from geomdet.recognition.preprocess import batch
+
+    host = Classifier.load("default", threads=1)
+    dev = DeviceClassifier(host)
+    cam, pipe, n = CameraModel.load(MOSD / "camera.json"), Pipeline(), 0
+    for _, color_path, depth_path in find_frames(MOSD):
+        frame = load_png_pair(color_path, depth_path, cam)
+        objs = pipe.detect(frame).objects
+        crops, ext = [o.crop for o in objs], [o.extent for o in objs]
+        images, valid = batch(frame.color, crops, host.input_size)
+        ours, _ = dev.scores(frame.color, crops)
+        np.testing.assert_allclose(ours["cosine"], host.scores(images[valid])["cosine"], atol=0.05)
+        assert [x[0] for x in dev.classify(frame.color, crops, ext)] == [x[0] for x in host.classify(frame.color, crops, ext)]
+        n += len(crops)
+    assert n >= 10
