@@ -147,6 +147,7 @@ def test_device_path_on_the_int8_default_makes_the_host_decisions():
         images, valid = batch(frame.color, crops, host.input_size)
         ours, _ = dev.scores(frame.color, crops)
         np.testing.assert_allclose(ours["cosine"], host.scores(images[valid])["cosine"], atol=0.05)
-        assert [x[0] for x in dev.classify(frame.color, crops, ext)] == [x[0] for x in host.classify(frame.color, crops, ext)]
+        named = [[x[0] for x in c.classify(frame.color, crops, ext)] for c in (dev, host)]
+        assert named[0] == named[1]
         n += len(crops)
     assert n >= 10

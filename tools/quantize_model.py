@@ -8,7 +8,8 @@ crops drawn evenly over the classes of the --calib crop sets, read and resized e
 run time: PNG -> RGB -> `preprocess.resize` to the input size -> float32 0-255), and copies labels.json (with a
 ``training.quantization`` record of how) and prototypes.npz, which should then be refitted on the int8 graph
 (tools/fit_prototypes.py). The graph keeps its inputs and outputs (``probs``, ``features``, ``cosine``); the
-input normalisation and the open-set head (cosine to the class means) stay float.
+open-set head (cosine to the class means) stays float; an input normalisation ``(x - m) * s`` with one integer m
+is folded into the input's uint8 code (the code of a pixel is the pixel), otherwise it stays float.
 --input-size re-declares the graph's input side in pixels (the convolutions and the global pool take any size).
 Crop sets: DATASET/CLASS/*.png (geomdet collect); a folder named `unknown` is skipped.
 """
@@ -133,8 +134,9 @@ def fold_normalisation(path: Path, sub_out: str, norm_out: str) -> None:
 
 
 def excluded_nodes(model, exclude: set[str]) -> list[str]:
-    """Names of the nodes kept float: the input normalisation and the open-set head always; 'stem' (first convolution), 'head' (the 1x1 head
-    convolution and the dense layers) on request."""
+    """Names of the nodes kept float: the input normalisation (folded away later where it can be) and the open-set
+    head always; 'stem' (the first convolution) and 'head' (the 1x1 head convolution and the dense layers) on
+    request."""
     names = [n.name for n in model.graph.node if n.op_type in FLOAT_OPS]
     convs = [n for n in model.graph.node if n.op_type == "Conv"]
     if "stem" in exclude and convs:
