@@ -232,13 +232,7 @@ def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved:
     if lab is not None and contrast > 0:
         wanted = np.zeros(len(core) + 1, dtype=bool)
         wanted[list(set(target) | set().union(*others.values()))] = True
-        index = np.flatnonzero(wanted[np.where(core >= 0, core, len(core))])
-        colours = lab(index)
-        good = np.isfinite(colours).all(axis=1)
-        index, colours = index[good], colours[good]
-        order = np.argsort(core[index], kind="stable")
-        ids, first = np.unique(core[index][order], return_index=True)
-        median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
+        median = median_lab(lab, np.flatnonzero(wanted[np.where(core >= 0, core, len(core))]), core)
     for piece, t in target.items():
         alone = shared is not None and max_shared > 0 and shared[piece] < max_shared  # NaN: not seen, not alone
         if alone and centroids is not None and min_roundness > 0:
@@ -250,6 +244,17 @@ def keep_separate(label: np.ndarray, core: np.ndarray, sized: np.ndarray, saved:
         if alone or differs:
             out[(sized == piece) & (label == t)] = piece
     return out
+
+
+def median_lab(lab, index: np.ndarray, labels: np.ndarray) -> dict[int, np.ndarray]:
+    """The median CIE Lab colour of each label's voxels among `index` (`lab`: voxel indices -> (k, 3) Lab,
+    `voxel_lab`; labels: a label per voxel), voxels without a finite colour left out."""
+    colours = lab(index)
+    good = np.isfinite(colours).all(axis=1)
+    index, colours = index[good], colours[good]
+    order = np.argsort(labels[index], kind="stable")
+    ids, first = np.unique(labels[index][order], return_index=True)
+    return {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
 
 
 def patch_verdicts(voxels: VoxelCloud, keep: np.ndarray, cut: np.ndarray, patches: np.ndarray, lab,
@@ -283,13 +288,7 @@ def patch_verdicts(voxels: VoxelCloud, keep: np.ndarray, cut: np.ndarray, patche
     wanted = np.zeros(n, dtype=bool)
     wanted[list(set().union(*touching.values()) | set(touching))] = True
     group = np.where(patch >= 0, patch, pieces)  # labels are member voxels: patch and piece labels never clash
-    index = np.flatnonzero(wanted[np.maximum(group, 0)] & (group >= 0))
-    colours = lab(index)
-    good = np.isfinite(colours).all(axis=1)
-    index, colours = index[good], colours[good]
-    order = np.argsort(group[index], kind="stable")
-    ids, first = np.unique(group[index][order], return_index=True)
-    median = {int(i): np.median(c, axis=0) for i, c in zip(ids, np.split(colours[order], first[1:]))}
+    median = median_lab(lab, np.flatnonzero(wanted[np.maximum(group, 0)] & (group >= 0)), group)
     for p, qs in touching.items():
         c = [median[q] for q in qs if q in median]
         if cfg.patch_contrast > 0 and any(float(np.linalg.norm(a - b)) > cfg.patch_contrast
