@@ -61,13 +61,6 @@ def onnx_params(onnx_path, layers: tuple) -> tuple[dict, np.ndarray | None]:
     return params, (None if protos is None else np.ascontiguousarray(protos.T))
 
 
-def model_layers(arch: str, n_classes: int) -> tuple:
-    """The layer tuple of a classifier architecture (labels.json ``arch``)."""
-    from .recognition import models
-
-    return models.arch_layers(arch, n_classes)
-
-
 def resize_weights(starts, stops, n: int, size: int):
     """(crops, size, n) float32 weights (JAX) resizing source pixels [start, stop) of n to `size` pixels per crop
     as OpenCV does: INTER_AREA (each output pixel the mean of the source interval it covers, partial pixels by
@@ -148,13 +141,15 @@ class DeviceClassifier:
         import jax
         import jax.numpy as jnp
 
+        from .recognition.models import arch_layers
+
         self.base = classifier
         self.border = classifier.border
         self.classes = classifier.classes
         self.input_size = classifier.input_size
         self.device = device or jax.devices()[0]
         self.last_ms: dict = {}
-        layers = model_layers(classifier.info.arch, len(classifier.classes))
+        layers = arch_layers(classifier.info.arch, len(classifier.classes))
         path = getattr(getattr(classifier, "session", None), "_model_path", None)  # onnxruntime keeps it
         if path is None:
             raise ValueError("the classifier's onnxruntime session does not say which graph it runs")

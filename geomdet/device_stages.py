@@ -294,7 +294,6 @@ class ObjectStage:
     def __init__(self, device: str):
         self.device = device
         self.holes = DeviceHoles(device)
-        self._cuda = wp.get_device(device).is_cuda
         self._shape = None
         self._capacity = 0
 

@@ -585,8 +585,8 @@ def build_pipelines(n: int, device: str, model: str | None, config=None, threads
                     calibration: CameraModel | None = None) -> list:
     """n warmed-up pipelines on ``device`` with ProposalConfig ``config`` (None: defaults) sharing one classifier
     (or none) with ``threads`` onnxruntime threads (None: the CPU cores split between the workers), each warmed up
-    by a detect on a synthetic frame of ``calibration``'s sizes (None: 640x480). Raises ValueError/ImportError with a message for the
-    user."""
+    by a detect on a synthetic frame of ``calibration``'s sizes (None: 640x480). Raises ValueError/ImportError
+    with a message for the user."""
     from geomdet.pipeline import Pipeline, ProposalConfig
 
     config = config or ProposalConfig()

@@ -112,10 +112,11 @@ def test_quantized_effnet_is_int8_reproducible_and_keeps_the_float_answers(quant
 def test_device_path_reads_the_int8_graph_as_dequantized_float_weights(quantized):
     """The GPU path rebuilds a graph's layers from its weights: for the int8 graph they are its int8 codes times
     their per-channel scale, which lie within half a quantization step of the float graph's weights."""
-    from geomdet.device_recognition import model_layers, onnx_params
+    from geomdet.device_recognition import onnx_params
+    from geomdet.recognition.models import arch_layers
 
     float_clf, (a, _) = quantized
-    layers = model_layers("effnet", len(float_clf.classes))
+    layers = arch_layers("effnet", len(float_clf.classes))
     pf, protos_f = onnx_params(resolve_model_dir("effnet") / "model.onnx", layers)
     pq, protos_q = onnx_params(a / "model.onnx", layers)
     assert set(pq) == set(pf) and np.array_equal(protos_f, protos_q)
