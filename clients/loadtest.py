@@ -126,9 +126,14 @@ async def measure(client: AsyncDetectClient, payloads: list[bytes], cfg: LoadCon
     wall1, cpu1 = time.time(), os.times()
     after = {i.instance: i.raw for i in await client.infos()}
     report = summarize(samples, cfg)
-    _add_cpu(report, before, after, (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system), wall1 - wall0)
+    _add_cpu(report, before, after, _cpu_s(cpu0, cpu1), wall1 - wall0)
     report["processes"] = 1
     return report, samples
+
+
+def _cpu_s(t0: os.times_result, t1: os.times_result) -> float:
+    """This process's CPU seconds (user + system) between two ``os.times()``."""
+    return (t1.user + t1.system) - (t0.user + t0.system)
 
 
 READY_TIMEOUT_S = 90.0
@@ -179,7 +184,7 @@ async def _generator(conn, opts: dict, cfg: LoadConfig, tasks: list[int]) -> Non
         samples, _ = await _phase(client, payloads, cfg, cfg.duration, progress, tasks=tasks, t0=t0)
         cpu1 = os.times()
         conn.send(("done", ([astuple(s) for s in samples],
-                            (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system), len(client.instances))))
+                            _cpu_s(cpu0, cpu1), len(client.instances))))
 
 
 def _counts(samples: list[Sample]) -> tuple[int, int, int]:
@@ -255,7 +260,7 @@ async def measure_processes(client: AsyncDetectClient, opts: dict, cfg: LoadConf
                 proc.kill()
                 proc.join(timeout=5.0)
     samples = [Sample(*t) for rows, _, _ in done for t in rows]
-    generator_cpu_s = sum(c for _, c, _ in done) + (cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)
+    generator_cpu_s = sum(c for _, c, _ in done) + _cpu_s(cpu0, cpu1)
     report = summarize(samples, cfg)
     _add_cpu(report, before, after, generator_cpu_s, wall1 - wall0)
     report["processes"] = processes
